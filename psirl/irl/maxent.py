@@ -1,0 +1,144 @@
+"""MaxEnt IRL (Ziebart et al. 2008) and Deep MaxEnt IRL (Wulfmeier et al. 2015).
+
+Both maximise the maxent-form trajectory likelihood (psirl.likelihood) by gradient ascent; they differ only
+in the reward model: linear in the features for MaxEnt, an MLP (two sigmoid hidden layers by default) for
+Deep MaxEnt. The reward gradient is the analytic visitation difference, pulled back through the reward model
+by a vector-Jacobian product (for a linear model this is the classic feature-count difference).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from psirl import rewards
+from psirl.likelihood import demo_counts, maxent_reward_gradient, weighted_counts
+from psirl.mdp import Demos, TabularMDP, check_demos, check_features
+
+__all__ = ["PointFitConfig", "PointFitResult", "fit_point", "fit_maxent", "fit_deep_maxent", "make_optimizer"]
+
+
+@dataclasses.dataclass(frozen=True)
+class PointFitConfig:
+    """Hyperparameters of a MaxEnt-style fit (recorded in the result's attrs).
+
+    The defaults are the paper's budget for its baselines (20 epochs, rate 0.01, plain gradient ascent);
+    ``grad_tol`` is the per-demo-step gradient norm below which the fit counts as converged.
+    """
+
+    epochs: int = 20
+    learning_rate: float = 0.01
+    optimizer: str = "sgd"
+    init_scale: float = 1.0
+    grad_tol: float = 1e-3
+
+    def __post_init__(self):
+        if int(self.epochs) < 1:
+            raise ValueError(f"epochs must be >= 1, got {self.epochs}")
+        if not self.learning_rate > 0:
+            raise ValueError(f"learning_rate must be > 0, got {self.learning_rate}")
+        if self.optimizer not in OPTIMIZERS:
+            raise ValueError(f"unknown optimizer {self.optimizer!r}; expected one of {', '.join(OPTIMIZERS)}")
+        if not self.init_scale > 0:
+            raise ValueError(f"init_scale must be > 0, got {self.init_scale}")
+
+
+OPTIMIZERS = {"sgd": optax.sgd, "adam": optax.adam}
+
+
+def make_optimizer(name: str, learning_rate: float) -> optax.GradientTransformation:
+    """An optax optimiser by name (``sgd``: plain gradient steps, as in the paper's baselines)."""
+    return OPTIMIZERS[name](learning_rate)
+
+
+class PointFitResult(NamedTuple):
+    """A point estimate: flat parameters, the reward they give, and the optimisation trace."""
+
+    method: str
+    params: jax.Array  # flat parameter vector [P]
+    reward: jax.Array  # r[S]
+    log_likelihood: jax.Array  # [epochs], before each update
+    grad_norm: jax.Array  # [epochs], per demo step
+    converged: bool
+    config: dict
+    reward_model: str
+    wall_time: float
+
+
+def fit_point(
+    key: jax.Array,
+    mdp: TabularMDP,
+    features,
+    demos: Demos,
+    model: rewards.RewardModel,
+    *,
+    config: PointFitConfig = PointFitConfig(),
+    method: str = "maxent",
+) -> PointFitResult:
+    """Gradient ascent on the maxent-form likelihood of ``demos`` over the parameters of ``model``."""
+    import time
+
+    features = jnp.asarray(check_features(features, mdp.n_states))
+    demos = check_demos(demos, mdp)
+    counts = demo_counts(demos, mdp.n_states, dtype=features.dtype)
+    empirical, starts = weighted_counts(counts, jnp.ones((demos.n_demos, 1), features.dtype))
+    n_steps = float(demos.mask.sum())
+    params0, unravel = rewards.flat(model, key)
+    opt = make_optimizer(config.optimizer, config.learning_rate)
+
+    @jax.jit
+    def run(params0):
+        def reward_of(p):
+            return model.apply(unravel(p), features)[:, None]
+
+        def epoch(carry, _):
+            p, opt_state = carry
+            r, pullback = jax.vjp(reward_of, p)
+            g_r, log_g = maxent_reward_gradient(mdp, r, empirical, starts)
+            (g,) = pullback(g_r)
+            updates, opt_state = opt.update(-g, opt_state, p)  # ascent
+            return (optax.apply_updates(p, updates), opt_state), (log_g[0], jnp.linalg.norm(g) / n_steps)
+
+        (p, _), (ll, gn) = jax.lax.scan(epoch, (params0, opt.init(params0)), None, length=config.epochs)
+        return p, ll, gn
+
+    t0 = time.perf_counter()
+    params, ll, gn = jax.block_until_ready(run(params0))
+    wall = time.perf_counter() - t0
+    reward = model.apply(unravel(params), features)
+    return PointFitResult(
+        method=method,
+        params=params,
+        reward=reward,
+        log_likelihood=ll,
+        grad_norm=gn,
+        converged=bool(gn[-1] < config.grad_tol),
+        config=dataclasses.asdict(config),
+        reward_model=model.name,
+        wall_time=wall,
+    )
+
+
+def fit_maxent(key, mdp, features, demos, *, config: PointFitConfig = PointFitConfig()) -> PointFitResult:
+    """MaxEnt IRL with a linear reward ``r = features @ w``, ``w ~ N(0, init_scale^2)`` at the start."""
+    n_features = jnp.shape(features)[1]
+    model = rewards.linear(n_features, init_scale=config.init_scale)
+    return fit_point(key, mdp, features, demos, model, config=config, method="maxent")
+
+
+def fit_deep_maxent(
+    key, mdp, features, demos, *, config: PointFitConfig = PointFitConfig(), hidden=(32, 32), activation: Any = None
+) -> PointFitResult:
+    """Deep MaxEnt IRL: the reward is an MLP of the features (sigmoid hidden layers by default)."""
+    n_features = jnp.shape(features)[1]
+    model = rewards.mlp(
+        n_features,
+        hidden=tuple(hidden),
+        activation=jax.nn.sigmoid if activation is None else activation,
+        init_scale=config.init_scale,
+    )
+    return fit_point(key, mdp, features, demos, model, config=config, method="deepmaxent")

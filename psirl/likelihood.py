@@ -1,0 +1,144 @@
+"""The trajectory likelihood ``g(O | W)`` (design.md section 6) as a NumPyro model, and its analytic gradient.
+
+Finite-horizon soft value iteration with ``H`` = the demos' (padded) length, ``V_H = 0``, undiscounted by
+default. A demo of length ``L < H`` is scored with the horizon-``L`` values, which are ``V_{H-L}`` of the
+horizon-``H`` recursion (the dynamics are time-homogeneous), so ragged demos share one backward pass.
+
+- ``maxent`` form (default): ``log g = sum_i [ sum_t r(s_t^i) - V_{H-L_i}(s_0^i) ]``, the MaxEnt /
+  MaxCausalEnt dual objective. Its gradient w.r.t. ``r`` is empirical visit counts minus expected visit counts
+  under ``pi_t`` started from the demos' own start states (:func:`maxent_reward_gradient`).
+- ``causal`` form: ``log g = sum_i sum_t log pi_t(a_t^i | s_t^i)``.
+
+Demo subsets (SIRL's representative trajectory class) enter as non-negative demo weights ``w[n, b]``: sample
+``b`` scores ``sum_i w[i, b] log g_i``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+import numpyro
+import numpyro.distributions as dist
+
+from psirl.mdp import Demos, TabularMDP
+from psirl.planning import _soft_backup, expected_next, propagate, soft_value_iteration
+
+__all__ = [
+    "DemoCounts",
+    "demo_counts",
+    "weighted_counts",
+    "maxent_log_likelihood",
+    "causal_log_likelihood",
+    "maxent_reward_gradient",
+    "trajectory_likelihood",
+]
+
+
+class DemoCounts(NamedTuple):
+    """Per-demo sufficient statistics of the maxent form.
+
+    ``visits[s, n]``: visits of demo ``n`` to ``s`` (valid steps); ``starts[t, s, n]``: 1 where demo ``n``
+    starts at ``s`` and its scoring begins at time index ``t = H - L_n``.
+    """
+
+    visits: jax.Array
+    starts: jax.Array
+
+
+def demo_counts(demos: Demos, n_states: int, *, dtype=jnp.float32) -> DemoCounts:
+    """Visit and start counts of each demo (computed once, outside the hot loop)."""
+    states = np.asarray(demos.states)
+    mask = np.asarray(demos.mask)
+    n, horizon = states.shape
+    visits = np.zeros((n_states, n))
+    np.add.at(visits, (states[mask], np.nonzero(mask)[0]), 1.0)
+    starts = np.zeros((horizon, n_states, n))
+    offsets = horizon - mask.sum(axis=1)
+    starts[offsets, states[:, 0], np.arange(n)] = 1.0
+    return DemoCounts(jnp.asarray(visits, dtype), jnp.asarray(starts, dtype))
+
+
+def weighted_counts(counts: DemoCounts, weights: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Empirical visits ``[S, B]`` and start mass ``[H, S, B]`` of demo weights ``weights[n, B]``."""
+    return counts.visits @ weights, jnp.einsum("tsn,nb->tsb", counts.starts, weights)
+
+
+def maxent_reward_gradient(
+    mdp: TabularMDP, reward: jax.Array, empirical: jax.Array, starts: jax.Array, *, discount: float = 1.0
+) -> tuple[jax.Array, jax.Array]:
+    """Analytic ``d log g / d r`` of the maxent form and ``log g`` itself, batched (``reward[S, B]``).
+
+    One backward soft-VI pass and one forward occupancy pass (the "custom first-stage update"):
+    ``grad[s] = empirical[s] - sum_t d_t[s]``, ``d_t = propagate(d_{t-1} * pi_{t-1}) + starts[t]``.
+    Returns ``(grad[S, B], log_g[B])``.
+    """
+    horizon = starts.shape[0]
+    n_states, n_actions = mdp.n_states, mdp.n_actions
+    v = jnp.zeros_like(reward)
+    values, policies = [], []
+    for t in range(horizon):
+        q = jnp.broadcast_to(reward[:, None, :], (n_states, n_actions, reward.shape[1]))
+        if t > 0:
+            q = q + discount * expected_next(mdp, v)
+        v, pi = _soft_backup(q)
+        values.append(v)
+        policies.append(pi)
+    values, policies = values[::-1], policies[::-1]  # index t = 0..H-1
+    log_g = jnp.sum(empirical * reward, axis=0) - sum(
+        jnp.sum(starts[t] * values[t], axis=0) for t in range(horizon)
+    )
+    d = starts[0]
+    total = d
+    for t in range(1, horizon):
+        d = discount * propagate(mdp, d[:, None, :] * policies[t - 1]) + starts[t]
+        total = total + d
+    return empirical - total, log_g
+
+
+def maxent_log_likelihood(mdp: TabularMDP, reward: jax.Array, demos: Demos, *, discount: float = 1.0):
+    """Maxent-form ``log g(O | r)`` of all demos for one reward ``r[S]`` (differentiable by ``jax.grad``)."""
+    horizon = demos.horizon
+    plan = soft_value_iteration(mdp, reward, horizon=horizon, discount=discount)
+    lengths = demos.mask.sum(axis=1)
+    v_start = plan.values[horizon - lengths, demos.states[:, 0]]
+    return jnp.sum(jnp.where(demos.mask, reward[demos.states], 0.0)) - jnp.sum(v_start)
+
+
+def _log_policy_per_step(mdp, reward, demos, discount):
+    """``log pi_{t_i + t}(. | s_t^i)`` for every demo step: ``[n, T, A]`` (``t_i = H - L_i``)."""
+    horizon = demos.horizon
+    plan = soft_value_iteration(mdp, reward, horizon=horizon, discount=discount)
+    # Q_t = r + discount * E[V_{t+1}], t = 0..H-1, from the plan's values (batch axis = time)
+    q = reward[:, None, None] + discount * expected_next(mdp, plan.values[1:].T)  # [S, A, H]
+    log_pi = jnp.moveaxis(q, -1, 0) - plan.values[:-1, :, None]  # [H, S, A]
+    offsets = horizon - demos.mask.sum(axis=1)
+    times = jnp.clip(offsets[:, None] + jnp.arange(horizon)[None, :], 0, horizon - 1)
+    return log_pi[times, demos.states]
+
+
+def causal_log_likelihood(mdp: TabularMDP, reward: jax.Array, demos: Demos, *, discount: float = 1.0):
+    """Causal-form ``log g = sum_i sum_t log pi_t(a_t^i | s_t^i)`` for one reward ``r[S]``."""
+    log_pi = _log_policy_per_step(mdp, reward, demos, discount)
+    chosen = jnp.take_along_axis(log_pi, demos.actions[..., None], axis=-1)[..., 0]
+    return jnp.sum(jnp.where(demos.mask, chosen, 0.0))
+
+
+def trajectory_likelihood(
+    mdp: TabularMDP, reward: jax.Array, demos: Demos, *, form: str = "maxent", discount: float = 1.0
+) -> None:
+    """NumPyro model of ``g(O | W)`` given the reward ``r[S] = R_W``.
+
+    ``maxent``: ``numpyro.factor("log_g", ...)``. ``causal``: the demonstrated actions as observed
+    ``Categorical(logits=log pi_t(. | s_t))`` draws under a ``demos`` plate, padding masked out.
+    """
+    if form == "maxent":
+        numpyro.factor("log_g", maxent_log_likelihood(mdp, reward, demos, discount=discount))
+    elif form == "causal":
+        log_pi = _log_policy_per_step(mdp, reward, demos, discount)
+        with numpyro.plate("demos", demos.n_demos, dim=-2), numpyro.plate("steps", demos.horizon, dim=-1):
+            with numpyro.handlers.mask(mask=demos.mask):
+                numpyro.sample("actions", dist.Categorical(logits=log_pi), obs=demos.actions)
+    else:
+        raise ValueError(f"unknown likelihood form {form!r}; expected 'maxent' or 'causal'")

@@ -1,0 +1,301 @@
+"""Core types: tabular MDPs with sparse transitions, demonstrations, worlds.
+
+Index conventions (used throughout psirl):
+
+- ``successors[s, a, k]`` (int32) is the k-th possible next state after action ``a`` in state ``s`` and
+  ``probs[s, a, k]`` its probability; ``sum_k probs[s, a, k] == 1``. Duplicated successors are allowed
+  (their probabilities add up). A dense ``T[s, a, s']`` is accepted by :func:`from_dense`.
+- ``features[s, d]`` is the feature vector of state ``s``; rewards are state rewards ``r[s]``, received in
+  the current state before the transition (design.md section 5).
+- Demonstrations are padded: ``states[n, t]``, ``actions[n, t]``, ``mask[n, t]``; the mask of a demo is a
+  prefix (``True`` for its first ``length_n`` steps).
+
+Validation happens eagerly at public boundaries (:func:`make_mdp`, :func:`make_demos`) and raises
+``ValueError`` naming the problem; code under ``jit`` never validates.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+#: Tolerance on ``sum_k probs[s, a, k] == 1`` (float32 transition tables are accepted).
+ROW_SUM_TOL = 1e-5
+
+
+class TabularMDP(NamedTuple):
+    """A finite MDP with a sparse transition table (a pytree: it can be passed through ``jit``).
+
+    Attributes
+    ----------
+    successors : int32[S, A, K]
+        ``successors[s, a, k]``: the k-th possible next state of ``(s, a)``.
+    probs : float[S, A, K]
+        ``probs[s, a, k]``: probability of that successor; rows sum to 1.
+    discount : float
+        ``gamma`` in ``[0, 1)``.
+    init_dist : float[S]
+        Start-state distribution (used to sample demonstrations).
+    union_successors : int32[S, J]
+        Derived by :func:`make_mdp`: ``union_successors[s, j]``, the distinct states reachable from ``s``
+        by any action (padded with ``s``).
+    union_probs : float[S, A, J]
+        Derived: ``union_probs[s, a, j] = P(union_successors[s, j] | s, a)``.
+    predecessors : int32[S, I]
+        Derived: ``predecessors[s', i]`` indexes the flattened ``[S * J]`` table of ``(s, j)`` pairs with
+        ``union_successors[s, j] == s'``; the pad value ``S * J`` points at an appended zero row.
+
+    The derived tables let the planning core gather whole rows ``V[union_successors]`` (batch axis last)
+    for backups and gather (never scatter) for the forward occupancy pass: on grids, every action shares
+    the same five successor cells, so J = 5 and backups cost a 5 x 5 mix per state instead of 25 gathers.
+    """
+
+    successors: Any
+    probs: Any
+    discount: Any
+    init_dist: Any
+    union_successors: Any
+    union_probs: Any
+    predecessors: Any
+
+    @property
+    def n_states(self) -> int:
+        return int(self.successors.shape[0])
+
+    @property
+    def n_actions(self) -> int:
+        return int(self.successors.shape[1])
+
+    @property
+    def n_successors(self) -> int:
+        return int(self.successors.shape[2])
+
+
+class Demos(NamedTuple):
+    """Padded expert demonstrations: ``states[n, t]``, ``actions[n, t]``, ``mask[n, t]`` (a prefix)."""
+
+    states: Any
+    actions: Any
+    mask: Any
+
+    @property
+    def n_demos(self) -> int:
+        return int(self.states.shape[0])
+
+    @property
+    def horizon(self) -> int:
+        return int(self.states.shape[1])
+
+    @property
+    def lengths(self) -> np.ndarray:
+        return np.asarray(self.mask).sum(axis=1)
+
+
+class World(NamedTuple):
+    """An environment instance.
+
+    Attributes
+    ----------
+    mdp : TabularMDP
+    features : float[S, D]
+    true_reward : float[S]
+    grid_size : int
+        Side N of the grid (state ``s = x + N * y``).
+    objects : int[n_objects, 4]
+        Rows ``(x, y, inner_colour, outer_colour)``; empty for worlds without objects.
+    settings : dict
+        The builder's settings (preset, wind, feature kind, ...), recorded in saved files.
+    """
+
+    mdp: TabularMDP
+    features: Any
+    true_reward: Any
+    grid_size: int
+    objects: Any
+    settings: dict
+
+
+def _check_discount(discount: float) -> float:
+    try:
+        gamma = float(discount)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"discount must be a number in [0, 1), got {discount!r}") from err
+    if not (0.0 <= gamma < 1.0):
+        raise ValueError(f"discount must be in [0, 1), got {gamma}")
+    return gamma
+
+
+def make_mdp(successors, probs, discount: float, init_dist=None, *, dtype=jnp.float32) -> TabularMDP:
+    """Build a validated :class:`TabularMDP` from a sparse transition table.
+
+    Raises
+    ------
+    ValueError
+        If shapes disagree, a successor index is out of range, a probability is negative or not finite,
+        a row does not sum to 1, ``discount`` is outside ``[0, 1)`` or ``init_dist`` is not a distribution.
+    """
+    succ = np.asarray(successors)
+    p = np.asarray(probs, dtype=np.float64)
+    if succ.ndim != 3:
+        raise ValueError(f"successors must have shape [S, A, K], got shape {succ.shape}")
+    if p.shape != succ.shape:
+        raise ValueError(f"probs shape {p.shape} does not match successors shape {succ.shape}")
+    if not np.issubdtype(succ.dtype, np.integer):
+        raise ValueError(f"successors must be integers, got dtype {succ.dtype}")
+    n_states = succ.shape[0]
+    if n_states == 0 or succ.shape[1] == 0 or succ.shape[2] == 0:
+        raise ValueError(f"transition table must be non-empty, got shape {succ.shape}")
+    if succ.min() < 0 or succ.max() >= n_states:
+        raise ValueError(
+            f"successor state indices must be in [0, {n_states}), got range [{succ.min()}, {succ.max()}]"
+        )
+    if not np.all(np.isfinite(p)):
+        raise ValueError("transition probabilities contain NaN or inf")
+    if p.min() < 0:
+        raise ValueError(f"transition probabilities must be non-negative, min is {p.min()}")
+    row_sums = p.sum(axis=2)
+    bad = np.abs(row_sums - 1.0) > ROW_SUM_TOL
+    if bad.any():
+        s, a = np.argwhere(bad)[0]
+        raise ValueError(
+            f"transition probabilities must sum to 1 over successors: row (s={s}, a={a}) sums to "
+            f"{row_sums[s, a]:.6g} ({int(bad.sum())} bad rows)"
+        )
+    gamma = _check_discount(discount)
+    if init_dist is None:
+        init = np.full(n_states, 1.0 / n_states)
+    else:
+        init = np.asarray(init_dist, dtype=np.float64)
+        if init.shape != (n_states,):
+            raise ValueError(f"init_dist must have shape ({n_states},), got {init.shape}")
+        if not np.all(np.isfinite(init)) or init.min() < 0 or abs(init.sum() - 1.0) > ROW_SUM_TOL:
+            raise ValueError("init_dist must be a probability distribution (non-negative, sums to 1)")
+    union, union_p, pred = _operator_tables(succ, p)
+    return TabularMDP(
+        successors=jnp.asarray(succ, dtype=jnp.int32),
+        probs=jnp.asarray(p, dtype=dtype),
+        discount=gamma,
+        init_dist=jnp.asarray(init, dtype=dtype),
+        union_successors=jnp.asarray(union, dtype=jnp.int32),
+        union_probs=jnp.asarray(union_p, dtype=dtype),
+        predecessors=jnp.asarray(pred, dtype=jnp.int32),
+    )
+
+
+def _operator_tables(succ: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Union-of-successors form of a sparse table and its transposed (predecessor) index."""
+    n_states, n_actions, _ = succ.shape
+    unions = [np.unique(succ[s][p[s] > 0]) for s in range(n_states)]
+    n_union = max(1, max(len(u) for u in unions))
+    union = np.repeat(np.arange(n_states)[:, None], n_union, axis=1)
+    union_p = np.zeros((n_states, n_actions, n_union))
+    for s, u in enumerate(unions):
+        union[s, : len(u)] = u
+        # position of each original successor in the union row; zero-probability entries are dropped
+        pos = np.searchsorted(u, succ[s])
+        keep = p[s] > 0
+        a_idx = np.broadcast_to(np.arange(n_actions)[:, None], succ[s].shape)
+        np.add.at(union_p[s], (a_idx[keep], pos[keep]), p[s][keep])
+    flat = union.reshape(-1)
+    real = (union_p.sum(axis=1) > 0).reshape(-1)  # padded (s, j) pairs carry no mass
+    counts = np.bincount(flat[real], minlength=n_states)
+    pred = np.full((n_states, max(1, counts.max())), n_states * n_union)
+    fill = np.zeros(n_states, dtype=np.int64)
+    for i in np.flatnonzero(real):
+        target = flat[i]
+        pred[target, fill[target]] = i
+        fill[target] += 1
+    return union, union_p, pred
+
+
+def from_dense(transitions, discount: float, init_dist=None, *, dtype=jnp.float32) -> TabularMDP:
+    """Build a :class:`TabularMDP` from a dense ``T[s, a, s']``.
+
+    K is the largest number of non-zero successors of any ``(s, a)``; shorter rows are padded with
+    zero-probability self-transitions.
+    """
+    t = np.asarray(transitions, dtype=np.float64)
+    if t.ndim != 3 or t.shape[0] != t.shape[2]:
+        raise ValueError(f"dense transitions must have shape [S, A, S], got {t.shape}")
+    if not np.all(np.isfinite(t)):
+        raise ValueError("transition probabilities contain NaN or inf")
+    n_states, n_actions, _ = t.shape
+    nonzero = t != 0
+    k = max(1, int(nonzero.sum(axis=2).max()))
+    succ = np.zeros((n_states, n_actions, k), dtype=np.int64)
+    probs = np.zeros((n_states, n_actions, k))
+    for s in range(n_states):
+        for a in range(n_actions):
+            idx = np.flatnonzero(nonzero[s, a])
+            succ[s, a, : len(idx)] = idx
+            succ[s, a, len(idx) :] = s
+            probs[s, a, : len(idx)] = t[s, a, idx]
+    return make_mdp(succ, probs, discount, init_dist, dtype=dtype)
+
+
+def dense_transitions(mdp: TabularMDP) -> np.ndarray:
+    """The dense ``T[s, a, s']`` (float64 NumPy) of a sparse MDP; duplicated successors are summed."""
+    succ = np.asarray(mdp.successors)
+    p = np.asarray(mdp.probs, dtype=np.float64)
+    n_states, n_actions, _ = succ.shape
+    t = np.zeros((n_states, n_actions, n_states))
+    s_idx, a_idx, _ = np.indices(succ.shape)
+    np.add.at(t, (s_idx, a_idx, succ), p)
+    return t
+
+
+def make_demos(states, actions, mask=None, *, n_states: int | None = None, n_actions: int | None = None) -> Demos:
+    """Build validated :class:`Demos` from padded arrays (``mask`` defaults to all valid).
+
+    Raises
+    ------
+    ValueError
+        On empty demos, shape mismatches, a mask that is not a prefix, or indices out of range.
+    """
+    st = np.asarray(states)
+    ac = np.asarray(actions)
+    if st.ndim == 1:
+        st, ac = st[None], (ac[None] if ac.ndim == 1 else ac)
+    if st.ndim != 2 or st.shape[0] == 0 or st.shape[1] == 0:
+        raise ValueError(f"demos must be non-empty with shape [n_demos, length], got states shape {st.shape}")
+    if ac.shape != st.shape:
+        raise ValueError(f"actions shape {ac.shape} does not match states shape {st.shape}")
+    if not (np.issubdtype(st.dtype, np.integer) and np.issubdtype(ac.dtype, np.integer)):
+        raise ValueError("demo states and actions must be integers")
+    m = np.ones(st.shape, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
+    if m.shape != st.shape:
+        raise ValueError(f"mask shape {m.shape} does not match states shape {st.shape}")
+    lengths = m.sum(axis=1)
+    if lengths.min() == 0:
+        raise ValueError(f"demo {int(np.argmin(lengths))} is empty (its mask has no valid step)")
+    prefix = np.arange(st.shape[1])[None, :] < lengths[:, None]
+    if not np.array_equal(prefix, m):
+        raise ValueError("each demo's mask must be a prefix (valid steps first, padding after)")
+    valid_s, valid_a = st[m], ac[m]
+    if valid_s.min() < 0 or (n_states is not None and valid_s.max() >= n_states):
+        raise ValueError(f"demo state indices must be in [0, {n_states}), got range [{valid_s.min()}, {valid_s.max()}]")
+    if valid_a.min() < 0 or (n_actions is not None and valid_a.max() >= n_actions):
+        raise ValueError(
+            f"demo action indices must be in [0, {n_actions}), got range [{valid_a.min()}, {valid_a.max()}]"
+        )
+    # padding entries are set to 0 so they are always valid gather indices
+    st = np.where(m, st, 0)
+    ac = np.where(m, ac, 0)
+    return Demos(jnp.asarray(st, jnp.int32), jnp.asarray(ac, jnp.int32), jnp.asarray(m))
+
+
+def check_demos(demos: Demos, mdp: TabularMDP) -> Demos:
+    """Validate ``demos`` against ``mdp`` (index ranges); returns the demos."""
+    return make_demos(demos.states, demos.actions, demos.mask, n_states=mdp.n_states, n_actions=mdp.n_actions)
+
+
+def check_features(features, n_states: int) -> np.ndarray:
+    """Validate ``features[s, d]``: two-dimensional, one row per state, finite."""
+    f = np.asarray(features)
+    if f.ndim != 2 or f.shape[0] != n_states:
+        raise ValueError(f"features must have shape [{n_states}, D], got {f.shape}")
+    if not np.all(np.isfinite(f)):
+        raise ValueError("features contain NaN or inf")
+    return f
