@@ -108,7 +108,9 @@ def load_world(path) -> World:
     if ds.attrs.get("kind") != "psirl.world":
         raise ValueError(f"{path} is not a psirl world file (attribute kind={ds.attrs.get('kind')!r})")
     try:
-        mdp = make_mdp(ds["successors"].values, ds["probs"].values, ds.attrs["discount"], ds["init_dist"].values)
+        mdp = make_mdp(
+            ds["successors"].values, ds["probs"].values, ds.attrs["discount"], ds["init_dist"].values
+        )
         features = ds["features"].values
         if not np.all(np.isfinite(features)):
             raise ValueError("features contain NaN or inf")
@@ -189,8 +191,12 @@ def point_fit_datatree(result, demos: Demos, *, seed=None) -> xr.DataTree:
     )
     attrs = _root_attrs(result.method, result.config, seed, {"reward_model": result.reward_model})
     return xr.DataTree.from_dict(
-        {"/": xr.Dataset(attrs=attrs), "posterior": posterior, "optimization": optimization,
-         "observed_data": demos_dataset(demos)}
+        {
+            "/": xr.Dataset(attrs=attrs),
+            "posterior": posterior,
+            "optimization": optimization,
+            "observed_data": demos_dataset(demos),
+        }
     )
 
 

@@ -246,7 +246,9 @@ def dense_transitions(mdp: TabularMDP) -> np.ndarray:
     return t
 
 
-def make_demos(states, actions, mask=None, *, n_states: int | None = None, n_actions: int | None = None) -> Demos:
+def make_demos(
+    states, actions, mask=None, *, n_states: int | None = None, n_actions: int | None = None
+) -> Demos:
     """Build validated :class:`Demos` from padded arrays (``mask`` defaults to all valid).
 
     Raises
@@ -275,7 +277,9 @@ def make_demos(states, actions, mask=None, *, n_states: int | None = None, n_act
         raise ValueError("each demo's mask must be a prefix (valid steps first, padding after)")
     valid_s, valid_a = st[m], ac[m]
     if valid_s.min() < 0 or (n_states is not None and valid_s.max() >= n_states):
-        raise ValueError(f"demo state indices must be in [0, {n_states}), got range [{valid_s.min()}, {valid_s.max()}]")
+        raise ValueError(
+            f"demo state indices must be in [0, {n_states}), got range [{valid_s.min()}, {valid_s.max()}]"
+        )
     if valid_a.min() < 0 or (n_actions is not None and valid_a.max() >= n_actions):
         raise ValueError(
             f"demo action indices must be in [0, {n_actions}), got range [{valid_a.min()}, {valid_a.max()}]"

@@ -38,9 +38,7 @@ def optimal_values(mdp: TabularMDP, true_reward) -> tuple[jax.Array, jax.Array]:
     actions = greedy_policy(q)
     for _ in range(100):
         v = policy_evaluation(mdp, true_reward, actions)
-        q = true_reward[:, None] + mdp.discount * jnp.einsum(
-            "sak,sak->sa", mdp.probs, v[mdp.successors]
-        )
+        q = true_reward[:, None] + mdp.discount * jnp.einsum("sak,sak->sa", mdp.probs, v[mdp.successors])
         best = q.max(axis=1)
         # keep the current action unless another is strictly better (avoids cycling on ties)
         improve = best > q[jnp.arange(mdp.n_states), actions] + 1e-6 * (1 + jnp.abs(best))

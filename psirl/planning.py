@@ -198,8 +198,8 @@ def _state_transitions(mdp: TabularMDP, pi: jax.Array) -> jax.Array:
 def policy_evaluation(mdp: TabularMDP, reward, policy, *, discount: float | None = None) -> jax.Array:
     """Exact discounted values of a policy: solves ``(I - gamma P_pi) V = r`` (dense linear solve).
 
-    ``policy`` is actions ``[S(, B)]`` or probabilities ``pi[s, a(, b)]``; ``reward`` is ``[S]`` (shared by the
-    batch) or ``[S, B]``. Returns ``V[S(, B)]``. Cost is cubic in S: meant for metrics and tests.
+    ``policy`` is actions ``[S(, B)]`` or probabilities ``pi[s, a(, b)]``; ``reward`` is ``[S]`` (shared by
+    the batch) or ``[S, B]``. Returns ``V[S(, B)]``. Cost is cubic in S: meant for metrics and tests.
     """
     pi = policy_matrix(policy, mdp.n_actions)
     squeeze = pi.ndim == 2

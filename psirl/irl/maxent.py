@@ -131,7 +131,14 @@ def fit_maxent(key, mdp, features, demos, *, config: PointFitConfig = PointFitCo
 
 
 def fit_deep_maxent(
-    key, mdp, features, demos, *, config: PointFitConfig = PointFitConfig(), hidden=(32, 32), activation: Any = None
+    key,
+    mdp,
+    features,
+    demos,
+    *,
+    config: PointFitConfig = PointFitConfig(),
+    hidden=(32, 32),
+    activation: Any = None,
 ) -> PointFitResult:
     """Deep MaxEnt IRL: the reward is an MLP of the features (sigmoid hidden layers by default)."""
     n_features = jnp.shape(features)[1]
