@@ -9,8 +9,9 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from psirl.mdp import Demos, TabularMDP
+from psirl.mdp import ROW_SUM_TOL, Demos, TabularMDP
 from psirl.planning import greedy_policy, policy_matrix, value_iteration
 
 __all__ = ["optimal_policy", "boltzmann_policy", "noisy_policy", "expert_policy", "sample_demos", "EXPERTS"]
@@ -53,6 +54,8 @@ def sample_demos(
     """Sample ``n`` demonstrations of ``length`` steps from ``policy[s, a]`` through the dynamics.
 
     Start states come from ``start_dist[s]`` (default: ``mdp.init_dist``, uniform for the built-in worlds).
+    Raises ``ValueError`` if ``n`` or ``length`` is below 1, or ``policy`` / ``start_dist`` has the wrong
+    shape or is not a probability distribution (per row).
     """
     if int(n) < 1 or int(length) < 1:
         raise ValueError(f"need n >= 1 demos of length >= 1, got n={n}, length={length}")
@@ -62,14 +65,24 @@ def sample_demos(
     start = mdp.init_dist if start_dist is None else jnp.asarray(start_dist)
     if start.shape != (mdp.n_states,):
         raise ValueError(f"start_dist must have shape [{mdp.n_states}], got {start.shape}")
+    _check_distribution(policy, "policy rows")
+    _check_distribution(start, "start_dist")
     states, actions = _sample(key, mdp, policy, start, int(n), int(length))
     return Demos(states, actions, jnp.ones(states.shape, dtype=bool))
+
+
+def _check_distribution(p, what: str) -> None:
+    """Non-negative, finite, summing to 1 over the last axis (else sampling would silently go wrong)."""
+    p = np.asarray(p, dtype=np.float64)
+    if not np.all(np.isfinite(p)) or p.min() < 0 or np.abs(p.sum(axis=-1) - 1.0).max() > ROW_SUM_TOL:
+        raise ValueError(f"{what} must be probability distributions (finite, non-negative, summing to 1)")
 
 
 @jax.jit(static_argnums=(4, 5))
 def _sample(key, mdp, policy, start, n, length):
     k_start, k_steps = jax.random.split(key)
-    s0 = jax.random.categorical(k_start, jnp.log(start), shape=(n,))
+    # the carry must keep the successor table's dtype (categorical gives int64 under x64)
+    s0 = jax.random.categorical(k_start, jnp.log(start), shape=(n,)).astype(mdp.successors.dtype)
     log_pi = jnp.log(policy)
     log_p = jnp.log(mdp.probs)
 

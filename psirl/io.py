@@ -218,3 +218,54 @@ def load_result(path) -> xr.DataTree:
     if tree.attrs.get("kind") != "psirl.result" or "posterior" not in tree.children:
         raise ValueError(f"{path} is not a psirl result file (no posterior group / kind attribute)")
     return tree
+
+
+def sirl_datatree(
+    result, stage, demos: Demos, *, method: str = "sirl", seed=None, extra_attrs=None
+) -> xr.DataTree:
+    """An MCEM :class:`~psirl.irl.sirl.SIRLResult` as a DataTree.
+
+    ``posterior``: draws of ``W`` from the final mixture and their rewards; ``sample_stats``: each draw's
+    mixture log density; ``mixture``: alpha, mu, Sigma, and the rewards of the mixture mean and of each
+    component mean; ``mcem``: the per-iteration history; ``observed_data``: the demos.
+    """
+    from psirl.irl.sirl import mixture_mean
+    from psirl.mixture import log_prob
+
+    mix = result.mixture
+    draws = np.asarray(result.draws)
+    rewards = np.asarray(stage.reward(jnp.asarray(draws))).T  # [draw, state]
+    mean_w = mixture_mean(mix)
+    posterior = xr.Dataset(
+        {
+            "W": (("chain", "draw", "weight"), draws[None]),
+            "reward": (("chain", "draw", "state"), rewards[None]),
+        }
+    )
+    sample_stats = xr.Dataset(
+        {"lp": (("chain", "draw"), np.asarray(log_prob(mix, jnp.asarray(draws)))[None])}
+    )
+    mixture = xr.Dataset(
+        {
+            "weights": (("component",), np.asarray(mix.weights)),
+            "means": (("component", "weight"), np.asarray(mix.means)),
+            "covariances": (("component", "weight", "weight_bis"), np.asarray(mix.covariances)),
+            "mean_W": (("weight",), np.asarray(mean_w)),
+            "mean_reward": (("state",), np.asarray(stage.reward(mean_w[None]))[:, 0]),
+            "component_reward": (("component", "state"), np.asarray(stage.reward(mix.means)).T),
+        }
+    )
+    mcem = xr.Dataset({k: (("iteration",), np.asarray(v)) for k, v in result.history.items()})
+    mcem.attrs.update({"converged": int(result.converged), "n_iterations": int(result.state.iteration)})
+    attrs = _root_attrs(method, result.config, seed, extra_attrs)
+    attrs["converged"] = int(result.converged)
+    return xr.DataTree.from_dict(
+        {
+            "/": xr.Dataset(attrs=attrs),
+            "posterior": posterior,
+            "sample_stats": sample_stats,
+            "mixture": mixture,
+            "mcem": mcem,
+            "observed_data": demos_dataset(demos),
+        }
+    )

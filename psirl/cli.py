@@ -1,0 +1,475 @@
+"""The ``psirl`` command: build worlds, sample demos, fit rewards, evaluate results.
+
+::
+
+    psirl world --preset sirl --grid-size 10 --n-objects 25 --seed 0 --out world.nc
+    psirl world --objects layout.json --grid-size 10 --out world.nc
+    psirl demos world.nc --n 20 --length 5 --expert optimal --seed 1 --out demos.nc
+    psirl fit maxent world.nc demos.nc --seed 2 --out maxent.nc
+    psirl evaluate world.nc maxent.nc --json
+
+Every command that draws takes ``--seed`` (default 0) and builds ``jax.random.key(seed)``; the seed is
+recorded in the files it writes. Errors are one line on stderr, ``psirl: error: ...``, with exit status 2
+for usage errors and 1 for everything else (missing or invalid files, settings rejected by the library).
+Progress messages go to stderr only when it is a terminal and ``--quiet`` is not given.
+
+Extending
+---------
+- A fit method is one entry of :data:`FIT_METHODS`: ``name -> FitMethod(help, add_arguments, run)``.
+  ``add_arguments(parser)`` adds the method's own options to ``psirl fit NAME`` (the positional world and
+  demos files, ``--seed`` and ``--out`` are added for every method); ``run(args, world, demos)`` returns the
+  result ``xarray.DataTree`` (:mod:`psirl.io` layout), which the command saves to ``--out``.
+- ``FitMethod.evaluate(world, tree) -> dict``, optional, adds method-specific metrics to what
+  :func:`evaluate_result` reports for results whose ``method`` attribute is that name.
+
+Heavy modules (JAX and everything that imports it) are imported inside the commands so that ``psirl --help``
+stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, NamedTuple
+
+__all__ = ["FIT_METHODS", "FitMethod", "build_parser", "evaluate_result", "main"]
+
+# Choices offered by argparse; the library's own tables (imported lazily) are the source of truth and
+# tests/test_cli.py checks these agree with them.
+PRESET_CHOICES = ("sirl", "levine")  # psirl.envs.PRESETS
+FEATURE_CHOICES = ("continuous", "discrete")  # psirl.envs.objectworld.OBJECTWORLD_FEATURES
+EXPERT_CHOICES = ("optimal", "boltzmann", "noisy")  # psirl.demos.EXPERTS
+OPTIMIZER_CHOICES = ("sgd", "adam")  # psirl.irl.maxent.OPTIMIZERS
+
+#: Order of the foundation metrics in the table printed by ``psirl evaluate``.
+FOUNDATION_METRICS = ("evd_mean", "evd_sum", "evd_l2", "reward_correlation", "misprediction")
+
+
+# --------------------------------------------------------------------------------------------- parsing
+
+
+class UsageError(Exception):
+    """A bad combination of command-line options found after parsing (exit status 2)."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose usage errors are one line on stderr (exit status 2)."""
+
+    def error(self, message):
+        self.exit(2, f"psirl: error: {message} (see '{self.prog} --help')\n")
+
+
+def _int_at_least(lowest: int) -> Callable[[str], int]:
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < lowest:
+            raise argparse.ArgumentTypeError(f"must be an integer >= {lowest}, got {value}")
+        return value
+
+    parse.__name__ = f"integer >= {lowest}"
+    return parse
+
+
+def _hidden_sizes(text: str) -> tuple[int, ...]:
+    """``"32,32"`` -> ``(32, 32)``: comma-separated positive layer widths."""
+    try:
+        sizes = tuple(int(part) for part in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated integers such as 32,32, got {text!r}"
+        ) from None
+    if not sizes or min(sizes) < 1:
+        raise argparse.ArgumentTypeError(f"layer widths must be integers >= 1, got {text!r}")
+    return sizes
+
+
+def _add_seed(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--seed",
+        type=_int_at_least(0),
+        default=0,
+        help="random seed: all randomness comes from jax.random.key(SEED) (default: 0)",
+    )
+
+
+def _add_out(parser: argparse.ArgumentParser, what: str) -> None:
+    parser.add_argument("--out", type=Path, required=True, metavar="FILE", help=f"{what} file to write (.nc)")
+
+
+class FitMethod(NamedTuple):
+    """One ``psirl fit`` method (see the module docstring)."""
+
+    help: str
+    add_arguments: Callable[[argparse.ArgumentParser], None]
+    run: Callable[[argparse.Namespace, Any, Any], Any]  # (args, World, Demos) -> xarray.DataTree
+    evaluate: Callable[[Any, Any], dict] | None = None  # (World, DataTree) -> extra metrics
+
+
+def _add_point_fit_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of :class:`psirl.irl.maxent.PointFitConfig` (defaults: the paper's baseline budget)."""
+    parser.add_argument("--epochs", type=_int_at_least(1), default=20, help="gradient steps (default: 20)")
+    parser.add_argument("--lr", type=float, default=0.01, help="learning rate (default: 0.01)")
+    parser.add_argument(
+        "--optimizer",
+        choices=OPTIMIZER_CHOICES,
+        default="sgd",
+        help="optimiser (default: sgd, as in the paper)",
+    )
+    parser.add_argument(
+        "--init-scale", type=float, default=1.0, help="scale of the random initial weights (default: 1.0)"
+    )
+
+
+def _point_fit_config(args: argparse.Namespace):
+    from psirl.irl.maxent import PointFitConfig
+
+    return PointFitConfig(
+        epochs=args.epochs, learning_rate=args.lr, optimizer=args.optimizer, init_scale=args.init_scale
+    )
+
+
+def _add_deep_maxent_arguments(parser: argparse.ArgumentParser) -> None:
+    _add_point_fit_arguments(parser)
+    parser.add_argument(
+        "--hidden",
+        type=_hidden_sizes,
+        default=(32, 32),
+        metavar="N[,N...]",
+        help="hidden layer widths of the sigmoid MLP reward (default: 32,32)",
+    )
+
+
+def _run_maxent(args, world, demos):
+    import jax
+
+    from psirl.io import point_fit_datatree
+    from psirl.irl.maxent import fit_maxent
+
+    result = fit_maxent(
+        jax.random.key(args.seed), world.mdp, world.features, demos, config=_point_fit_config(args)
+    )
+    return point_fit_datatree(result, demos, seed=args.seed)
+
+
+def _run_deep_maxent(args, world, demos):
+    import jax
+
+    from psirl.io import point_fit_datatree
+    from psirl.irl.maxent import fit_deep_maxent
+
+    result = fit_deep_maxent(
+        jax.random.key(args.seed),
+        world.mdp,
+        world.features,
+        demos,
+        config=_point_fit_config(args),
+        hidden=args.hidden,
+    )
+    return point_fit_datatree(result, demos, seed=args.seed)
+
+
+#: ``psirl fit`` methods by name; add an entry to add a method.
+FIT_METHODS: dict[str, FitMethod] = {
+    "maxent": FitMethod("MaxEnt IRL (linear reward)", _add_point_fit_arguments, _run_maxent),
+    "deepmaxent": FitMethod(
+        "Deep MaxEnt IRL (MLP reward, sigmoid hidden layers)", _add_deep_maxent_arguments, _run_deep_maxent
+    ),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    # --quiet is accepted before or after the command; SUPPRESS keeps a subcommand from resetting it
+    quiet = _Parser(add_help=False)
+    quiet.add_argument(
+        "-q", "--quiet", action="store_true", default=argparse.SUPPRESS, help="no progress messages"
+    )
+
+    parser = _Parser(
+        prog="psirl",
+        description="Stochastic inverse reinforcement learning on tabular MDPs.",
+        epilog="Run 'psirl COMMAND --help' for a command's options.",
+    )
+    parser.add_argument("-q", "--quiet", action="store_true", default=False, help="no progress messages")
+    commands = parser.add_subparsers(dest="command_name", metavar="COMMAND", required=True)
+
+    world = commands.add_parser(
+        "world",
+        parents=[quiet],
+        help="build an objectworld and save it",
+        description="Build an objectworld (random, or from an explicit object layout) and save it.",
+    )
+    world.add_argument(
+        "--preset", choices=PRESET_CHOICES, default="sirl", help="objectworld preset (default: sirl)"
+    )
+    world.add_argument("--grid-size", type=_int_at_least(2), default=10, help="grid side N (default: 10)")
+    world.add_argument(
+        "--n-objects",
+        type=_int_at_least(0),
+        default=None,
+        help="number of random objects, preset sirl (default: 25; not with --objects)",
+    )
+    world.add_argument("--n-colours", type=_int_at_least(2), default=2, help="number of colours (default: 2)")
+    world.add_argument(
+        "--features", choices=FEATURE_CHOICES, default="continuous", help="feature kind (default: continuous)"
+    )
+    world.add_argument("--discount", type=float, default=0.9, help="discount gamma in [0, 1) (default: 0.9)")
+    world.add_argument("--wind", type=float, default=None, help="wind in [0, 1] (default: the preset's, 0.3)")
+    world.add_argument(
+        "--objects",
+        type=Path,
+        default=None,
+        metavar="LAYOUT.json",
+        help='explicit layout: a JSON list of {"x": .., "y": .., "inner": .., "outer": ..} or of '
+        "[x, y, inner, outer] (replaces the random objects)",
+    )
+    _add_seed(world)
+    _add_out(world, "world")
+    world.set_defaults(command=_cmd_world)
+
+    demos = commands.add_parser(
+        "demos",
+        parents=[quiet],
+        help="sample expert demonstrations in a world",
+        description="Sample expert demonstrations from a policy over the world's true reward.",
+    )
+    demos.add_argument("world", type=Path, help="world file")
+    demos.add_argument("--n", type=_int_at_least(1), default=20, help="number of demos (default: 20)")
+    demos.add_argument("--length", type=_int_at_least(1), default=5, help="steps per demo (default: 5)")
+    demos.add_argument(
+        "--expert", choices=EXPERT_CHOICES, default="optimal", help="expert policy (default: optimal)"
+    )
+    demos.add_argument(
+        "--temperature",
+        type=float,
+        default=None,
+        help="Boltzmann temperature (--expert boltzmann; default: 1.0)",
+    )
+    demos.add_argument(
+        "--epsilon", type=float, default=None, help="random-action probability (--expert noisy; default: 0.1)"
+    )
+    _add_seed(demos)
+    _add_out(demos, "demos")
+    demos.set_defaults(command=_cmd_demos)
+
+    fit = commands.add_parser(
+        "fit",
+        parents=[quiet],
+        help="fit a reward to demos",
+        description="Fit a reward to demonstrations and save the result (a DataTree) as netCDF.",
+    )
+    methods = fit.add_subparsers(dest="method", metavar="METHOD", required=True)
+    for name, method in FIT_METHODS.items():
+        sub = methods.add_parser(name, parents=[quiet], help=method.help, description=method.help)
+        sub.add_argument("world", type=Path, help="world file")
+        sub.add_argument("demos", type=Path, help="demos file")
+        _add_seed(sub)
+        _add_out(sub, "result")
+        method.add_arguments(sub)
+        sub.set_defaults(command=_cmd_fit, fit_method=method)
+
+    evaluate = commands.add_parser(
+        "evaluate",
+        parents=[quiet],
+        help="evaluate a result's reward in a world",
+        description="Evaluate the posterior-mean reward of a result against the world's true reward "
+        f"({', '.join(FOUNDATION_METRICS)}).",
+    )
+    evaluate.add_argument("world", type=Path, help="world file")
+    evaluate.add_argument("result", type=Path, help="result file (from psirl fit)")
+    evaluate.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    evaluate.set_defaults(command=_cmd_evaluate)
+    return parser
+
+
+# -------------------------------------------------------------------------------------------- commands
+
+
+def _log(args: argparse.Namespace, message: str) -> None:
+    if not args.quiet and sys.stderr.isatty():
+        print(message, file=sys.stderr)
+
+
+def _read_layout(path: Path) -> list:
+    """The object list of a layout JSON file (validated further by the objectworld builder)."""
+    try:
+        layout = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"layout file {path} is not valid JSON ({err})") from None
+    except FileNotFoundError:
+        raise FileNotFoundError(f"layout file not found: {path}") from None
+    if not isinstance(layout, list):
+        raise ValueError(f"layout file {path} must hold a JSON list of objects, got {type(layout).__name__}")
+    for i, obj in enumerate(layout):
+        if not isinstance(obj, dict | list):
+            raise ValueError(
+                f'layout file {path}: object {i} must be {{"x": .., "y": .., "inner": .., "outer": ..}} or '
+                f"[x, y, inner, outer], got {obj!r}"
+            )
+    return layout
+
+
+def _cmd_world(args: argparse.Namespace) -> int:
+    if args.objects is not None and args.n_objects is not None:
+        raise UsageError("give either --objects or --n-objects, not both")
+    import jax
+
+    from psirl.envs import objectworld, objectworld_from_objects
+    from psirl.io import save_world
+
+    options = dict(
+        preset=args.preset,
+        grid_size=args.grid_size,
+        n_colours=args.n_colours,
+        discount=args.discount,
+        features=args.features,
+        wind=args.wind,
+    )
+    if args.objects is not None:
+        world = objectworld_from_objects(_read_layout(args.objects), **options)
+    else:
+        n_objects = 25 if args.n_objects is None else args.n_objects
+        world = objectworld(jax.random.key(args.seed), n_objects=n_objects, **options)
+        world.settings["seed"] = args.seed
+    save_world(world, args.out)
+    _log(
+        args, f"wrote {args.out}: {args.grid_size}x{args.grid_size} objectworld, {len(world.objects)} objects"
+    )
+    return 0
+
+
+def _cmd_demos(args: argparse.Namespace) -> int:
+    if args.temperature is not None and args.expert != "boltzmann":
+        raise UsageError("--temperature applies to --expert boltzmann only")
+    if args.epsilon is not None and args.expert != "noisy":
+        raise UsageError("--epsilon applies to --expert noisy only")
+    import jax
+
+    from psirl.demos import expert_policy, sample_demos
+    from psirl.io import load_world, save_demos
+
+    world = load_world(args.world)
+    options = {
+        k: v for k, v in (("temperature", args.temperature), ("epsilon", args.epsilon)) if v is not None
+    }
+    policy = expert_policy(world.mdp, world.true_reward, args.expert, **options)
+    demos = sample_demos(jax.random.key(args.seed), world.mdp, policy, n=args.n, length=args.length)
+    attrs = {
+        "seed": args.seed,
+        "expert": args.expert,
+        "expert_options": json.dumps(options),
+        "world_file": str(args.world),
+    }
+    save_demos(demos, args.out, attrs=attrs)
+    _log(args, f"wrote {args.out}: {args.n} demos of {args.length} steps ({args.expert} expert)")
+    return 0
+
+
+def _load_world_and_demos(world_path: Path, demos_path: Path):
+    from psirl.io import load_demos, load_world
+    from psirl.mdp import check_demos
+
+    world = load_world(world_path)
+    demos = load_demos(demos_path)
+    try:
+        demos = check_demos(demos, world.mdp)
+    except ValueError as err:
+        raise ValueError(f"demos {demos_path} do not fit world {world_path}: {err}") from None
+    return world, demos
+
+
+def _cmd_fit(args: argparse.Namespace) -> int:
+    from psirl.io import save_result
+
+    world, demos = _load_world_and_demos(args.world, args.demos)
+    _log(args, f"fitting {args.method} to {demos.n_demos} demos ...")
+    tree = args.fit_method.run(args, world, demos)
+    tree.attrs.update(world_file=str(args.world), demos_file=str(args.demos))
+    save_result(tree, args.out)
+    _log(args, f"wrote {args.out}")
+    return 0
+
+
+def evaluate_result(world, tree) -> dict:
+    """Metrics of a result DataTree's reward in ``world``.
+
+    The reward evaluated is the posterior mean of ``posterior["reward"]`` over ``(chain, draw)`` (the single
+    draw of a point fit). Returns the foundation keys :data:`FOUNDATION_METRICS` from
+    :func:`psirl.metrics.evaluate_reward`, plus whatever the result method's ``FitMethod.evaluate`` adds.
+    """
+    from psirl.metrics import evaluate_reward
+
+    posterior = tree["posterior"]
+    if "reward" not in posterior.data_vars:
+        raise ValueError("result has no posterior reward (variable posterior/reward)")
+    reward = posterior["reward"].mean(("chain", "draw")).values
+    if reward.shape != (world.mdp.n_states,):
+        raise ValueError(
+            f"result reward has shape {reward.shape} but the world has {world.mdp.n_states} states"
+        )
+    metrics = evaluate_reward(world.mdp, world.true_reward, reward)
+    method = FIT_METHODS.get(tree.attrs.get("method"))
+    if method is not None and method.evaluate is not None:
+        metrics.update(method.evaluate(world, tree))
+    return metrics
+
+
+def _json_value(value):
+    """Plain JSON: NumPy scalars become Python numbers, NaN and infinities become ``null``."""
+    if hasattr(value, "item"):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from psirl.io import load_result, load_world
+
+    world = load_world(args.world)
+    tree = load_result(args.result)
+    metrics = evaluate_result(world, tree)
+    if args.json:
+        print(json.dumps({k: _json_value(v) for k, v in metrics.items()}, allow_nan=False))
+    else:
+        width = max(map(len, metrics))
+        for key, value in metrics.items():
+            text = f"{value:.6g}" if isinstance(value, float) else str(value)
+            print(f"{key:<{width}}  {text}")
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------- main
+
+
+def _one_line(err: BaseException) -> str:
+    text = f"missing entry {err}" if isinstance(err, KeyError) else str(err) or type(err).__name__
+    return " ".join(text.split())
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the ``psirl`` command with ``argv`` (default: ``sys.argv[1:]``); returns the exit status."""
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exit_:  # --help (0) or a usage error (2, already reported on one line)
+        return 0 if exit_.code is None else int(exit_.code)
+    try:
+        return args.command(args)
+    except UsageError as err:
+        print(f"psirl: error: {err} (see '{parser.prog} {args.command_name} --help')", file=sys.stderr)
+        return 2
+    # ValueError covers json.JSONDecodeError, OSError covers FileNotFoundError; RuntimeError covers JAX's
+    # runtime failures (e.g. out of memory)
+    except (ValueError, OSError, KeyError, RuntimeError) as err:
+        print(f"psirl: error: {_one_line(err)}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("psirl: interrupted", file=sys.stderr)
+        return 130
