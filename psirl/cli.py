@@ -73,7 +73,6 @@ def _int_at_least(lowest: int) -> Callable[[str], int]:
             raise argparse.ArgumentTypeError(f"must be an integer >= {lowest}, got {value}")
         return value
 
-    parse.__name__ = f"integer >= {lowest}"
     return parse
 
 
@@ -85,7 +84,7 @@ def _hidden_sizes(text: str) -> tuple[int, ...]:
         raise argparse.ArgumentTypeError(
             f"expected comma-separated integers such as 32,32, got {text!r}"
         ) from None
-    if not sizes or min(sizes) < 1:
+    if min(sizes) < 1:
         raise argparse.ArgumentTypeError(f"layer widths must be integers >= 1, got {text!r}")
     return sizes
 
