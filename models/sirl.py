@@ -1,6 +1,7 @@
 """Linear SIRL (the paper's model), written with the model-definition API.
 
-Generative story: ``W ~ h(W | Theta2)`` (a K-component Gaussian mixture, :func:`models.mixture.reward_mixture`),
+Generative story: ``W ~ h(W | Theta2)`` (a K-component Gaussian mixture,
+:func:`models.mixture.reward_mixture`),
 ``r(s) = phi(s) . W``, and the demonstrations score ``log g(O | W)`` (maxent form,
 :func:`psirl.likelihood.trajectory_likelihood`).
 
@@ -39,6 +40,10 @@ def first_stage(mdp, features, demos):
     return maxent_first_stage(mdp, features, demos, reward_model(jnp.shape(features)[1]))
 
 
-def fit(key, mdp, features, demos, *, config: sirl.SIRLConfig = sirl.SIRLConfig(), **kwargs) -> sirl.SIRLResult:
+#: SIRL's defaults (full covariances), design.md section 7.
+CONFIG = sirl.SIRLConfig()
+
+
+def fit(key, mdp, features, demos, *, config: sirl.SIRLConfig = CONFIG, **kwargs) -> sirl.SIRLResult:
     """Run SIRL by MCEM (full covariances by default)."""
     return sirl.fit(key, first_stage(mdp, features, demos), config=config, **kwargs)

@@ -174,11 +174,165 @@ def _run_deep_maxent(args, world, demos):
     return point_fit_datatree(result, demos, seed=args.seed)
 
 
+def _add_sirl_arguments(parser: argparse.ArgumentParser, *, covariance: str = "full") -> None:
+    """Every :class:`psirl.irl.sirl.SIRLConfig` field (defaults: design.md section 7 / the paper)."""
+    pos = _int_at_least(1)
+    add = parser.add_argument
+    add("--components", type=pos, default=3, help="mixture components K (default: 3)")
+    add("--n0", type=pos, default=10, help="initial Monte Carlo sample size N_0 (default: 10)")
+    add("--growth", type=pos, default=2, help="N_{t+1} = growth * N_t (default: 2)")
+    add("--n-max", type=pos, default=5120, help="cap on N_t (default: 5120)")
+    add("--m-steps", type=pos, default=20, help="first-stage ascent steps m (default: 20)")
+    add("--lr", type=float, default=0.01, help="first-stage learning rate lambda (default: 0.01)")
+    add("--eps", type=float, default=0.95, help="demo fraction of each representative subset (default: 0.95)")
+    add("--max-em-iter", type=pos, default=1000, help="EM iterations per second stage (default: 1000)")
+    add("--em-tol", type=float, default=1e-6, help="EM log-likelihood tolerance (default: 1e-6)")
+    add("--reg-covar", type=float, default=1e-6, help="covariance regularisation (default: 1e-6)")
+    add(
+        "--covariance",
+        choices=("full", "diag"),
+        default=covariance,
+        help=f"covariance type (default: {covariance})",
+    )
+    add("--delta", type=float, default=1e-3, help="delta of the stopping rule (default: 1e-3)")
+    add("--eps-mcem", type=float, default=1e-2, help="threshold of the stopping rule (default: 1e-2)")
+    add("--consecutive", type=pos, default=3, help="consecutive iterations under eps-mcem (default: 3)")
+    add("--max-iterations", type=pos, default=15, help="MCEM iteration cap (default: 15)")
+    add(
+        "--stop-on",
+        choices=("all", "alpha_mu"),
+        default="all",
+        help="parameters the rule watches (default: all)",
+    )
+    add("--init-scale", type=float, default=1.0, help="s0 of the initial mixture (default: 1.0)")
+    add(
+        "--draws", type=pos, default=1000, help="posterior draws saved from the final mixture (default: 1000)"
+    )
+
+
+def _add_dsirl_arguments(parser: argparse.ArgumentParser) -> None:
+    _add_sirl_arguments(parser, covariance="diag")
+    parser.add_argument(
+        "--hidden",
+        type=_hidden_sizes,
+        default=(16, 16),
+        metavar="N[,N...]",
+        help="hidden layer widths of the sigmoid MLP reward (default: 16,16)",
+    )
+
+
+def _sirl_config(args: argparse.Namespace):
+    from psirl.irl.sirl import SIRLConfig
+
+    return SIRLConfig(
+        n_components=args.components,
+        n0=args.n0,
+        growth=args.growth,
+        n_max=args.n_max,
+        m_steps=args.m_steps,
+        learning_rate=args.lr,
+        eps=args.eps,
+        max_em_iter=args.max_em_iter,
+        em_tol=args.em_tol,
+        reg_covar=args.reg_covar,
+        covariance_type=args.covariance,
+        delta=args.delta,
+        eps_mcem=args.eps_mcem,
+        n_consecutive=args.consecutive,
+        max_iterations=args.max_iterations,
+        stop_on=args.stop_on,
+        init_scale=args.init_scale,
+        n_draws=args.draws,
+    )
+
+
+def _run_mcem(args, world, demos, *, hidden=None):
+    import jax
+
+    from psirl.io import sirl_datatree
+    from psirl.irl import sirl
+    from psirl.metrics import evd_function
+
+    config = _sirl_config(args)
+    stage = _first_stage(world, demos, hidden)
+    evd_of = evd_function(world.mdp, world.true_reward)
+    result = sirl.fit(
+        jax.random.key(args.seed),
+        stage,
+        config=config,
+        evd_fn=lambda w: evd_of(stage.reward(w[None]))[0][0],
+        progress=not args.quiet and sys.stderr.isatty(),
+    )
+    extra = {"reward_model": "linear" if hidden is None else "mlp", "hidden": json.dumps(list(hidden or []))}
+    return sirl_datatree(result, stage, demos, method=args.method, seed=args.seed, extra_attrs=extra)
+
+
+def _first_stage(world, demos, hidden):
+    if hidden is None:
+        import models.sirl as model
+    else:
+        import models.dsirl as model
+
+        return model.first_stage(world.mdp, world.features, demos, hidden=tuple(hidden))
+    return model.first_stage(world.mdp, world.features, demos)
+
+
+def _stage_from_tree(world, tree):
+    """Rebuild a SIRL/DSIRL result's first stage (its reward function) from the file's attrs and demos."""
+    from psirl.mdp import make_demos
+
+    obs = tree["observed_data"]
+    demos = make_demos(obs["states"].values, obs["actions"].values, obs["mask"].values.astype(bool))
+    hidden = json.loads(tree.attrs.get("hidden", "[]"))
+    return _first_stage(world, demos, tuple(hidden) if tree.attrs.get("reward_model") == "mlp" else None)
+
+
+def _evaluate_distribution(world, tree) -> dict:
+    """EVD of each component mean and the EVD distribution over the saved posterior draws."""
+    import numpy as np
+
+    from psirl.metrics import evd_function
+
+    evd_of = evd_function(world.mdp, world.true_reward)
+    components = tree["mixture"]["component_reward"].values.T  # [state, component]
+    draws = tree["posterior"]["reward"].values.reshape(-1, world.mdp.n_states).T  # [state, draw]
+    evd_draws = np.asarray(evd_of(draws)[0])
+    return {
+        "evd_component_means": [float(v) for v in np.asarray(evd_of(components)[0])],
+        "evd_draws": {
+            "mean": float(evd_draws.mean()),
+            "q05": float(np.quantile(evd_draws, 0.05)),
+            "q50": float(np.quantile(evd_draws, 0.50)),
+            "q95": float(np.quantile(evd_draws, 0.95)),
+        },
+    }
+
+
+def _run_sirl(args, world, demos):
+    return _run_mcem(args, world, demos)
+
+
+def _run_dsirl(args, world, demos):
+    return _run_mcem(args, world, demos, hidden=args.hidden)
+
+
 #: ``psirl fit`` methods by name; add an entry to add a method.
 FIT_METHODS: dict[str, FitMethod] = {
     "maxent": FitMethod("MaxEnt IRL (linear reward)", _add_point_fit_arguments, _run_maxent),
     "deepmaxent": FitMethod(
         "Deep MaxEnt IRL (MLP reward, sigmoid hidden layers)", _add_deep_maxent_arguments, _run_deep_maxent
+    ),
+    "sirl": FitMethod(
+        "SIRL by Monte Carlo EM (linear reward, Gaussian mixture)",
+        _add_sirl_arguments,
+        _run_sirl,
+        _evaluate_distribution,
+    ),
+    "dsirl": FitMethod(
+        "Deep SIRL by Monte Carlo EM (MLP reward, diagonal mixture)",
+        _add_dsirl_arguments,
+        _run_dsirl,
+        _evaluate_distribution,
     ),
 }
 
@@ -284,6 +438,30 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("result", type=Path, help="result file (from psirl fit)")
     evaluate.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     evaluate.set_defaults(command=_cmd_evaluate)
+
+    solutions = commands.add_parser(
+        "solutions",
+        parents=[quiet],
+        help="robust solution set from a SIRL/DSIRL result (paper Algorithm 2)",
+        description="Draw weights from a fitted mixture; keep those with EVD below a threshold that are "
+        "farther than a minimum distance from every member kept so far.",
+    )
+    solutions.add_argument("world", type=Path, help="world file")
+    solutions.add_argument("result", type=Path, help="SIRL or DSIRL result file")
+    solutions.add_argument("--n", type=_int_at_least(1), default=5, help="members wanted (default: 5)")
+    solutions.add_argument("--evd-below", type=float, required=True, help="EVD threshold (aggregate below)")
+    solutions.add_argument(
+        "--aggregate", choices=("mean", "sum", "l2"), default="mean", help="EVD aggregate (default: mean)"
+    )
+    solutions.add_argument(
+        "--min-distance", type=float, required=True, help="minimum Frobenius distance between members"
+    )
+    solutions.add_argument(
+        "--max-draws", type=_int_at_least(1), default=10_000, help="draw budget (default: 10000)"
+    )
+    _add_seed(solutions)
+    _add_out(solutions, "solution set")
+    solutions.set_defaults(command=_cmd_solutions)
     return parser
 
 
@@ -407,7 +585,10 @@ def evaluate_result(world, tree) -> dict:
     posterior = tree["posterior"]
     if "reward" not in posterior.data_vars:
         raise ValueError("result has no posterior reward (variable posterior/reward)")
-    reward = posterior["reward"].mean(("chain", "draw")).values
+    if "mixture" in tree.children:  # SIRL / DSIRL: the paper's headline is the mixture mean's reward
+        reward = tree["mixture"]["mean_reward"].values
+    else:
+        reward = posterior["reward"].mean(("chain", "draw")).values
     if reward.shape != (world.mdp.n_states,):
         raise ValueError(
             f"result reward has shape {reward.shape} but the world has {world.mdp.n_states} states"
@@ -441,6 +622,67 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         for key, value in metrics.items():
             text = f"{value:.6g}" if isinstance(value, float) else str(value)
             print(f"{key:<{width}}  {text}")
+    return 0
+
+
+def _cmd_solutions(args: argparse.Namespace) -> int:
+    import jax
+    import numpy as np
+    import xarray as xr
+
+    from psirl.io import atomic_write, load_result, load_world
+    from psirl.irl.generative import solution_set
+    from psirl.metrics import evd_function
+    from psirl.mixture import GaussianMixture
+
+    world = load_world(args.world)
+    tree = load_result(args.result)
+    if "mixture" not in tree.children:
+        raise ValueError(f"{args.result} has no mixture group: solution sets need a SIRL or DSIRL result")
+    m = tree["mixture"]
+    mixture = GaussianMixture(*(jax.numpy.asarray(m[k].values) for k in ("weights", "means", "covariances")))
+    stage = _stage_from_tree(world, tree)
+    evd_of = evd_function(world.mdp, world.true_reward)
+    which = {"mean": 0, "sum": 1, "l2": 2}[args.aggregate]
+    result = solution_set(
+        jax.random.key(args.seed),
+        mixture,
+        lambda w: evd_of(stage.reward(w))[which],
+        size=args.n,
+        evd_below=args.evd_below,
+        min_distance=args.min_distance,
+        max_draws=args.max_draws,
+    )
+    rewards = (
+        np.asarray(stage.reward(jax.numpy.asarray(result.members))).T
+        if len(result.members)
+        else np.zeros((0, world.mdp.n_states))
+    )
+    ds = xr.Dataset(
+        {
+            "W": (("member", "weight"), result.members),
+            "reward": (("member", "state"), rewards),
+            "evd": (("member",), result.evds),
+        },
+        attrs={
+            "kind": "psirl.solutions",
+            "evd_aggregate": args.aggregate,
+            "evd_below": args.evd_below,
+            "min_distance": args.min_distance,
+            "n_requested": args.n,
+            "n_drawn": result.n_drawn,
+            "n_below_threshold": result.n_below_threshold,
+            "n_rejected_separation": result.n_rejected_separation,
+            "complete": int(result.complete),
+            "seed": args.seed,
+            "source": str(args.result),
+        },
+    )
+    atomic_write(args.out, lambda tmp: ds.to_netcdf(tmp, engine="h5netcdf"))
+    print(
+        f"{len(result.members)}/{args.n} members after {result.n_drawn} draws "
+        f"({result.n_below_threshold} below EVD {args.evd_below}, {result.n_rejected_separation} too close)"
+    )
     return 0
 
 

@@ -17,7 +17,20 @@ import numpy as np
 from psirl.mdp import TabularMDP
 from psirl.planning import greedy_policy, policy_evaluation, value_iteration
 
-__all__ = ["EVD", "optimal_values", "evd", "reward_correlation", "misprediction", "evaluate_reward"]
+__all__ = [
+    "EVD",
+    "optimal_values",
+    "evd",
+    "evd_function",
+    "reward_correlation",
+    "misprediction",
+    "evaluate_reward",
+]
+
+
+# One compiled evaluation path for V* and V^pi alike, so the true reward's own policy gets EVD exactly 0.
+_value_iteration = jax.jit(value_iteration)
+_policy_evaluation = jax.jit(policy_evaluation)
 
 
 class EVD(NamedTuple):
@@ -34,10 +47,10 @@ def optimal_values(mdp: TabularMDP, true_reward) -> tuple[jax.Array, jax.Array]:
     Value iteration alone stops at a tolerance; the policy-iteration polish makes ``V*`` the exact value of
     an optimal policy, so ``EVD(true reward) = 0`` exactly and EVD is never negative beyond round-off.
     """
-    _, q = value_iteration(mdp, true_reward)
+    _, q = _value_iteration(mdp, true_reward)
     actions = greedy_policy(q)
     for _ in range(100):
-        v = policy_evaluation(mdp, true_reward, actions)
+        v = _policy_evaluation(mdp, true_reward, actions)
         q = true_reward[:, None] + mdp.discount * jnp.einsum("sak,sak->sa", mdp.probs, v[mdp.successors])
         best = q.max(axis=1)
         # keep the current action unless another is strictly better (avoids cycling on ties)
@@ -48,23 +61,44 @@ def optimal_values(mdp: TabularMDP, true_reward) -> tuple[jax.Array, jax.Array]:
     raise RuntimeError("policy iteration did not converge in 100 iterations")
 
 
+@jax.jit
+def _evd_batch(mdp: TabularMDP, true_reward, reward, v_star) -> EVD:
+    _, q = value_iteration(mdp, reward)
+    v_pi = jax.vmap(policy_evaluation, in_axes=(None, None, 1), out_axes=1)(
+        mdp, true_reward, greedy_policy(q)
+    )
+    diff = v_star[:, None] - v_pi
+    return EVD(diff.mean(axis=0), diff.sum(axis=0), jnp.sqrt((diff**2).sum(axis=0)))
+
+
 def evd(mdp: TabularMDP, true_reward, reward, *, v_star=None) -> EVD:
     """Expected value difference of reward(s) ``reward[S]`` or ``reward[S, B]`` under ``true_reward``."""
     true_reward = jnp.asarray(true_reward)
     reward = jnp.asarray(reward)
     if v_star is None:
         v_star, _ = optimal_values(mdp, true_reward)
-    _, q = value_iteration(mdp, reward)
-    v_pi = policy_evaluation(mdp, true_reward, greedy_policy(q))
-    diff = v_star[:, None] - v_pi if v_pi.ndim == 2 else v_star - v_pi
-    return EVD(diff.mean(axis=0), diff.sum(axis=0), jnp.sqrt((diff**2).sum(axis=0)))
+    if reward.ndim == 1:
+        return EVD(*(x[0] for x in _evd_batch(mdp, true_reward, reward[:, None], v_star)))
+    return _evd_batch(mdp, true_reward, reward, v_star)
+
+
+def evd_function(mdp: TabularMDP, true_reward):
+    """``reward[S, B] -> EVD`` for one world, with ``V*`` computed once (compiled once per batch size)."""
+    true_reward = jnp.asarray(true_reward)
+    v_star, _ = optimal_values(mdp, true_reward)
+
+    def evd_of(reward) -> EVD:
+        return _evd_batch(mdp, true_reward, jnp.asarray(reward), v_star)
+
+    return evd_of
 
 
 def reward_correlation(true_reward, reward) -> float:
     """Pearson correlation of recovered and true reward over states (NaN if either is constant)."""
     a = np.asarray(true_reward, dtype=np.float64)
     b = np.asarray(reward, dtype=np.float64)
-    if a.std() == 0 or b.std() == 0:
+    # exact constancy: the float std of a constant array can be ~1e-16 rather than 0 (e.g. all 0.7)
+    if np.ptp(a) == 0 or np.ptp(b) == 0:
         return float("nan")
     return float(np.corrcoef(a, b)[0, 1])
 

@@ -1,7 +1,8 @@
 """SIRL's first stage: batched m-step gradient ascent on ``log g(O_i | W_i)`` (paper eq. for W^m).
 
 A :class:`FirstStage` is the model-definition API of the likelihood side: a batched gradient
-``gradient(params[B, P], demo_weights[n, B]) -> (grad[B, P], log_g[B])`` over flat parameter vectors. Builders:
+``gradient(params[B, P], demo_weights[n, B]) -> (grad[B, P], log_g[B])`` over flat parameter vectors.
+Builders:
 
 - :func:`maxent_first_stage`: the paper's likelihood (maxent form, analytic gradient) for any
   :class:`~psirl.rewards.RewardModel` — linear for SIRL, an MLP for DSIRL, or the user's own;

@@ -142,7 +142,7 @@ def subset_size(n_demos: int, eps: float) -> int:
 
 
 def draw_subsets(key: jax.Array, n_demos: int, n_samples: int, size: int) -> jax.Array:
-    """0/1 demo weights ``[n_demos, n_samples]``: for each sample a uniform random subset of ``size`` demos."""
+    """0/1 demo weights ``[n_demos, n_samples]``: per sample, a uniform random subset of ``size`` demos."""
     u = jax.random.uniform(key, (n_samples, n_demos))
     ranks = jnp.argsort(jnp.argsort(u, axis=1), axis=1)
     return (ranks < size).T.astype(jnp.float32)
