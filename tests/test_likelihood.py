@@ -22,7 +22,6 @@ from psirl.envs import grid_transitions, gridworld, objectworld
 from psirl.likelihood import (
     causal_log_likelihood,
     demo_counts,
-    maxent_log_likelihood,
     maxent_reward_gradient,
     trajectory_likelihood,
     weighted_counts,
@@ -223,7 +222,7 @@ def test_analytic_gradient_matches_autodiff_on_stochastic_mdp(worlds, name, disc
 
 
 def test_forms_agree_on_deterministic_mdp():
-    """With deterministic dynamics log pi_t(a|s) = r(s) + V_{t+1}(s') - V_t(s) telescopes to the maxent form."""
+    """Deterministic dynamics: log pi_t(a|s) = r(s) + V_{t+1}(s') - V_t(s) telescopes to the maxent form."""
     gw = gridworld(4, goal=(3, 3), wind=0.0)
     mdp = _grid_mdp64(4, wind=0.0)
     t = dense_transitions(mdp)
@@ -306,7 +305,9 @@ def test_causal_log_density_matches_numpy_loop(worlds, name, discount):
     t = dense_transitions(mdp)
     expected = np_causal(t, np.asarray(r), demos, discount)
     model, _ = autodiff(mdp, r, demos, "causal", discount)
-    direct = float(jax.jit(causal_log_likelihood, static_argnames="discount")(mdp, r, demos, discount=discount))
+    direct = float(
+        jax.jit(causal_log_likelihood, static_argnames="discount")(mdp, r, demos, discount=discount)
+    )
     assert model == pytest.approx(direct, rel=0, abs=TOL)
     assert model == pytest.approx(expected, rel=0, abs=TOL)
     # the padding is masked: changing padded actions changes nothing

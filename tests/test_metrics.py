@@ -14,8 +14,8 @@ import pytest
 from scipy import stats
 
 from psirl.envs import grid_transitions, gridworld, objectworld, objectworld_from_objects
-from psirl.metrics import evaluate_reward, evd, misprediction, optimal_values, reward_correlation
 from psirl.mdp import dense_transitions, make_mdp
+from psirl.metrics import evaluate_reward, evd, misprediction, optimal_values, reward_correlation
 from psirl.planning import greedy_policy, value_iteration
 
 LEVINE_LAYOUT = [(1, 1, 0, 0), (3, 2, 1, 1), (5, 5, 0, 1), (6, 1, 1, 0), (2, 5, 0, 1)]
@@ -140,7 +140,9 @@ def test_evd_of_a_batch_equals_per_column_evd(worlds, name):
     for b in range(rewards.shape[1]):
         col = evd(w.mdp, w.true_reward, rewards[:, b])
         for agg in ("mean", "sum", "l2"):
-            assert float(getattr(batch, agg)[b]) == pytest.approx(float(getattr(col, agg)), rel=1e-5, abs=1e-5)
+            assert float(getattr(batch, agg)[b]) == pytest.approx(
+                float(getattr(col, agg)), rel=1e-5, abs=1e-5
+            )
 
 
 @pytest.mark.parametrize("name", WORLDS)

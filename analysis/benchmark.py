@@ -1,0 +1,152 @@
+"""Benchmarks: print throughput and wall-time figures (never asserted; see DEVELOPERS' standards).
+
+Run: ``python -m analysis.benchmark`` (``--quick`` for fewer repeats, ``--only planning,maxent,sirl``).
+
+A "gradient step" is one evaluation of the maxent likelihood gradient for one reward (one backward soft-VI
+pass and one forward occupancy pass over the demo horizon); a batch of B rewards doing m steps counts B * m.
+Timings are medians over repeats after a warm-up call; compile time is reported separately (first call
+minus the median). Peak memory is the process's maximum resident set size.
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def _timed(fn, *args, repeats: int):
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    median = statistics.median(times)
+    return median, max(0.0, first - median)
+
+
+def _peak_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def _paper_world_and_demos(seed: int = 0):
+    from psirl.demos import optimal_policy, sample_demos
+    from psirl.envs import objectworld
+
+    world = objectworld(jax.random.key(seed))
+    policy = optimal_policy(world.mdp, world.true_reward)
+    demos = sample_demos(jax.random.key(seed + 1), world.mdp, policy, n=20, length=5)
+    return world, demos
+
+
+def bench_planning(repeats: int) -> None:
+    """Soft VI and batched MaxEnt gradients over 256 rewards at 100, 1024 and 4096 states."""
+    from psirl.demos import optimal_policy, sample_demos
+    from psirl.envs import gridworld
+    from psirl.likelihood import demo_counts, maxent_reward_gradient, weighted_counts
+    from psirl.planning import soft_value_iteration
+
+    batch, horizon = 256, 5
+    print(f"\n## Planning core, batch of {batch} rewards, horizon {horizon} (float32)")
+    print(f"{'states':>7} {'soft VI /s':>12} {'grad steps/s':>14} {'compile VI s':>13} {'compile grad s':>15}")
+    for n in (10, 32, 64):
+        world = gridworld(n, goal=(n - 1, n - 1))
+        mdp = world.mdp
+        demos = sample_demos(jax.random.key(1), mdp, optimal_policy(mdp, world.true_reward), n=20, length=horizon)
+        counts = demo_counts(demos, mdp.n_states)
+        emp, starts = weighted_counts(counts, jnp.ones((demos.n_demos, batch)))
+        rewards = jax.random.normal(jax.random.key(0), (mdp.n_states, batch))
+        svi = jax.jit(lambda r, mdp=mdp: soft_value_iteration(mdp, r, horizon=horizon).values[0])
+        grad = jax.jit(lambda r, mdp=mdp, e=emp, s=starts: maxent_reward_gradient(mdp, r, e, s)[0])
+        t_vi, c_vi = _timed(svi, rewards, repeats=repeats)
+        t_g, c_g = _timed(grad, rewards, repeats=repeats)
+        print(f"{n * n:>7} {batch / t_vi:>12,.0f} {batch / t_g:>14,.0f} {c_vi:>13.2f} {c_g:>15.2f}")
+
+
+def bench_first_stage(repeats: int) -> None:
+    """The batched first stage on the paper's world: 5120 samples x 20 steps (the 200,000 steps/s target)."""
+    import models.sirl as linear_sirl
+    from psirl import mixture as gmm
+    from psirl.irl.first_stage import Ascent
+    from psirl.irl.sirl import draw_subsets
+
+    world, demos = _paper_world_and_demos()
+    stage = linear_sirl.first_stage(world.mdp, world.features, demos)
+    n, m = 5120, 20
+    ascent = Ascent(stage, m_steps=m, learning_rate=0.01)
+    mix = gmm.init_mixture(jax.random.key(0), n_components=3, n_features=stage.n_params)
+    w = gmm.sample(jax.random.key(1), mix, n)
+    weights = draw_subsets(jax.random.key(2), demos.n_demos, n, 19)
+    t, c = _timed(ascent, w, weights, repeats=repeats)
+    print("\n## SIRL first stage on the paper's world (10x10, 25 objects, 20 demos x 5 steps, linear reward)")
+    print(f"{n} samples x {m} steps: median {t:.3f} s -> {n * m / t:,.0f} gradient steps/s (compile {c:.2f} s)")
+
+
+def bench_maxent(repeats: int) -> None:
+    """One 20-epoch MaxEnt fit (and Deep MaxEnt) on the paper's world."""
+    from psirl.irl.maxent import fit_deep_maxent, fit_maxent
+
+    world, demos = _paper_world_and_demos()
+    print("\n## 20-epoch fits on the paper's world (wall time of the fit call)")
+    for name, fit in (("MaxEnt", fit_maxent), ("Deep MaxEnt", fit_deep_maxent)):
+        times = []
+        t0 = time.perf_counter()
+        fit(jax.random.key(2), world.mdp, world.features, demos)
+        first = time.perf_counter() - t0
+        for r in range(repeats):
+            t0 = time.perf_counter()
+            fit(jax.random.key(3 + r), world.mdp, world.features, demos)
+            times.append(time.perf_counter() - t0)
+        median = statistics.median(times)
+        print(f"{name:<12} median {median * 1e3:8.1f} ms   (first call incl. compile {first:.2f} s)")
+
+
+def bench_sirl(repeats: int) -> None:
+    """Full SIRL and DSIRL fits with the paper's defaults, to the stopping rule or the iteration cap."""
+    import models.dsirl as deep_sirl
+    import models.sirl as linear_sirl
+
+    world, demos = _paper_world_and_demos()
+    print("\n## Full MCEM fits on the paper's setting, paper defaults (N_0=10 doubling to 5120, m=20, K=3)")
+    header = f"{'method':<6} {'cold s':>8} {'warm s':>8} {'iters':>6} {'final N':>8} {'conv':>5} "
+    print(header + f"{'steps':>10} {'steps/s (warm, whole fit)':>26}")
+    for name, module in (("SIRL", linear_sirl), ("DSIRL", deep_sirl)):
+        walls = []
+        for r in range(1 + repeats):
+            t0 = time.perf_counter()
+            result = module.fit(jax.random.key(10 + r), world.mdp, world.features, demos, progress=False)
+            walls.append(time.perf_counter() - t0)
+        warm = statistics.median(walls[1:])
+        n_samples = np.asarray(result.history["n_samples"])
+        steps = int(n_samples.sum()) * result.config["m_steps"]
+        print(
+            f"{name:<6} {walls[0]:>8.2f} {warm:>8.2f} {len(n_samples):>6} {int(n_samples[-1]):>8} "
+            f"{str(result.converged):>5} {steps:>10,} {steps / warm:>26,.0f}"
+        )
+
+
+BENCHES = {"planning": bench_planning, "first_stage": bench_first_stage, "maxent": bench_maxent, "sirl": bench_sirl}
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer repeats")
+    parser.add_argument("--only", default=",".join(BENCHES), help=f"comma-separated subset of {list(BENCHES)}")
+    args = parser.parse_args(argv)
+    repeats = 3 if args.quick else 7
+    print(f"jax {jax.__version__} on {jax.devices()[0].platform}, {jax.device_count()} device(s); repeats={repeats}")
+    for name in args.only.split(","):
+        BENCHES[name.strip()](repeats if name != "sirl" else (1 if args.quick else 2))
+    print(f"\npeak resident memory: {_peak_mib():,.0f} MiB")
+
+
+if __name__ == "__main__":
+    main()
