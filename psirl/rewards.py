@@ -7,7 +7,8 @@ a user's own model is any pair of functions with those signatures.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+import functools
+from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import jax
@@ -23,6 +24,7 @@ class RewardModel(NamedTuple):
     name: str
 
 
+@functools.lru_cache(maxsize=64)
 def linear(n_features: int, *, init_scale: float = 1.0) -> RewardModel:
     """Linear reward ``r = features @ w`` with ``w ~ N(0, init_scale^2 I)`` at initialisation."""
 
@@ -35,10 +37,11 @@ def linear(n_features: int, *, init_scale: float = 1.0) -> RewardModel:
     return RewardModel(init, apply, "linear")
 
 
+@functools.lru_cache(maxsize=64)
 def mlp(
     n_features: int,
     *,
-    hidden: Sequence[int] = (32, 32),
+    hidden: tuple[int, ...] = (32, 32),
     activation: Callable[[jax.Array], jax.Array] = jax.nn.sigmoid,
     init_scale: float = 1.0,
 ) -> RewardModel:
@@ -65,8 +68,20 @@ def mlp(
 
 
 def flat(model: RewardModel, key: jax.Array) -> tuple[jax.Array, Callable[[jax.Array], Any]]:
-    """Initial parameters flattened to a vector, and the function that unflattens such vectors."""
-    return ravel_pytree(model.init(key))
+    """Initial parameters flattened to a vector, and the function that unflattens such vectors.
+
+    The unflatten function is shared by all calls for one model (so compiled code keyed on it is reused).
+    """
+    flat_params, _ = ravel_pytree(model.init(key))
+    return flat_params, unraveler(model)
+
+
+@functools.lru_cache(maxsize=64)
+def unraveler(model: RewardModel) -> Callable[[jax.Array], Any]:
+    """The function mapping a flat parameter vector of ``model`` back to its pytree."""
+    shapes = jax.eval_shape(model.init, jax.random.key(0))
+    zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+    return ravel_pytree(zeros)[1]
 
 
 def batched_apply(model: RewardModel, unravel, features: jax.Array, flat_params: jax.Array) -> jax.Array:

@@ -22,7 +22,6 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.flatten_util import ravel_pytree
 from numpyro.infer.util import log_density
 
 from psirl import rewards
@@ -62,10 +61,10 @@ class FirstStage(NamedTuple):
 
 
 def _flat_spec(model: rewards.RewardModel):
+    """``(P, unravel)`` of a reward model's flattened parameters."""
     shapes = jax.eval_shape(model.init, jax.random.key(0))
-    zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
-    flat, unravel = ravel_pytree(zeros)
-    return int(flat.shape[0]), unravel
+    n_params = sum(int(np.prod(s.shape)) for s in jax.tree.leaves(shapes))
+    return n_params, rewards.unraveler(model)
 
 
 def maxent_first_stage(
@@ -148,7 +147,8 @@ class Ascent:
         ``log_g`` is the log-likelihood at the start of the m-th (last) ascent step.
         """
         n = params.shape[0]
-        size = min(self.chunk, _next_pow2(n))
+        n_dev = jax.device_count()
+        size = min(self.chunk * n_dev, _next_pow2(n))
         n_chunks = -(-n // size)
         pad = n_chunks * size - n
         if pad:
@@ -156,14 +156,33 @@ class Ascent:
             demo_weights = jnp.concatenate(
                 [demo_weights, jnp.ones((demo_weights.shape[0], pad), demo_weights.dtype)], axis=1
             )
+        place = _sample_sharding(size, n_dev)
         outs = [
-            self._run(params[i * size : (i + 1) * size], demo_weights[:, i * size : (i + 1) * size])
+            self._run(
+                place(params[i * size : (i + 1) * size], 0),
+                place(demo_weights[:, i * size : (i + 1) * size], 1),
+            )
             for i in range(n_chunks)
         ]
         p = jnp.concatenate([o[0] for o in outs])[:n]
         log_g = jnp.concatenate([o[1] for o in outs])[:n]
         n_bad = jnp.sum(~jnp.all(jnp.isfinite(p), axis=1))
         return p, log_g, n_bad
+
+
+def _sample_sharding(size: int, n_dev: int):
+    """Split the sample axis over all devices when it divides evenly (several GPUs, or CPU cores exposed
+    as host devices with ``XLA_FLAGS=--xla_force_host_platform_device_count=N``); else a no-op."""
+    if n_dev == 1 or size % n_dev:
+        return lambda x, axis: x
+    mesh = jax.sharding.Mesh(np.array(jax.devices()), ("samples",))
+
+    def place(x, axis):
+        spec = [None] * x.ndim
+        spec[axis] = "samples"
+        return jax.device_put(x, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(*spec)))
+
+    return place
 
 
 def _next_pow2(n: int) -> int:

@@ -9,6 +9,8 @@ by a vector-Jacobian product (for a linear model this is the classic feature-cou
 from __future__ import annotations
 
 import dataclasses
+import functools
+import time
 from typing import Any, NamedTuple
 
 import jax
@@ -80,34 +82,15 @@ def fit_point(
     method: str = "maxent",
 ) -> PointFitResult:
     """Gradient ascent on the maxent-form likelihood of ``demos`` over the parameters of ``model``."""
-    import time
-
     features = jnp.asarray(check_features(features, mdp.n_states))
     demos = check_demos(demos, mdp)
     counts = demo_counts(demos, mdp.n_states, dtype=features.dtype)
     empirical, starts = weighted_counts(counts, jnp.ones((demos.n_demos, 1), features.dtype))
-    n_steps = float(demos.mask.sum())
     params0, unravel = rewards.flat(model, key)
-    opt = make_optimizer(config.optimizer, config.learning_rate)
-
-    @jax.jit
-    def run(params0):
-        def reward_of(p):
-            return model.apply(unravel(p), features)[:, None]
-
-        def epoch(carry, _):
-            p, opt_state = carry
-            r, pullback = jax.vjp(reward_of, p)
-            g_r, log_g = maxent_reward_gradient(mdp, r, empirical, starts)
-            (g,) = pullback(g_r)
-            updates, opt_state = opt.update(-g, opt_state, p)  # ascent
-            return (optax.apply_updates(p, updates), opt_state), (log_g[0], jnp.linalg.norm(g) / n_steps)
-
-        (p, _), (ll, gn) = jax.lax.scan(epoch, (params0, opt.init(params0)), None, length=config.epochs)
-        return p, ll, gn
-
     t0 = time.perf_counter()
-    params, ll, gn = jax.block_until_ready(run(params0))
+    params, ll, gn = jax.block_until_ready(
+        _ascend(model, unravel, config, mdp, features, empirical, starts, params0, float(demos.mask.sum()))
+    )
     wall = time.perf_counter() - t0
     reward = model.apply(unravel(params), features)
     return PointFitResult(
@@ -121,6 +104,26 @@ def fit_point(
         reward_model=model.name,
         wall_time=wall,
     )
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 2))
+def _ascend(model, unravel, config, mdp, features, empirical, starts, params0, n_steps):
+    """``config.epochs`` optimiser steps on the maxent likelihood (compiled once per model and config)."""
+    opt = make_optimizer(config.optimizer, config.learning_rate)
+
+    def reward_of(p):
+        return model.apply(unravel(p), features)[:, None]
+
+    def epoch(carry, _):
+        p, opt_state = carry
+        r, pullback = jax.vjp(reward_of, p)
+        g_r, log_g = maxent_reward_gradient(mdp, r, empirical, starts)
+        (g,) = pullback(g_r)
+        updates, opt_state = opt.update(-g, opt_state, p)  # ascent
+        return (optax.apply_updates(p, updates), opt_state), (log_g[0], jnp.linalg.norm(g) / n_steps)
+
+    (p, _), (ll, gn) = jax.lax.scan(epoch, (params0, opt.init(params0)), None, length=config.epochs)
+    return p, ll, gn
 
 
 def fit_maxent(key, mdp, features, demos, *, config: PointFitConfig = PointFitConfig()) -> PointFitResult:
