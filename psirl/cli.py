@@ -702,6 +702,10 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as exit_:  # --help (0) or a usage error (2, already reported on one line)
         return 0 if exit_.code is None else int(exit_.code)
     try:
+        if args.command_name not in ("world",):  # commands that compute: reuse compiled code across runs
+            from psirl.runtime import enable_compilation_cache
+
+            enable_compilation_cache()
         return args.command(args)
     except UsageError as err:
         print(f"psirl: error: {err} (see '{parser.prog} {args.command_name} --help')", file=sys.stderr)

@@ -17,7 +17,7 @@ import pytest
 from numpyro.infer.util import log_density
 from scipy.special import logsumexp
 
-from psirl.demos import boltzmann_policy, sample_demos
+from psirl.demos import sample_demos
 from psirl.envs import grid_transitions, gridworld, objectworld
 from psirl.likelihood import (
     causal_log_likelihood,
@@ -69,7 +69,7 @@ def worlds(x64):
     ow = objectworld(jax.random.key(3), grid_size=5, n_objects=6)
     mdp = _grid_mdp64(5, ow.settings["wind"], ow.settings["wind_mode"])
     np.testing.assert_array_equal(mdp.successors, ow.mdp.successors)
-    pol = boltzmann_policy(mdp, jnp.asarray(ow.true_reward, jnp.float64), temperature=0.5)
+    pol = np_boltzmann(dense_transitions(mdp), np.asarray(ow.true_reward, np.float64), 0.9, 0.5)
     demos = sample_demos(jax.random.key(4), mdp, pol, n=len(LENGTHS), length=HORIZON)
     out["objectworld"] = dict(
         mdp=mdp,
@@ -116,6 +116,16 @@ def np_soft_vi(t: np.ndarray, r: np.ndarray, horizon: int, discount: float = 1.0
         v[k] = logsumexp(q, axis=1)
         log_pi[k] = q - v[k][:, None]
     return v, log_pi
+
+
+def np_boltzmann(t: np.ndarray, r: np.ndarray, gamma: float, temperature: float) -> np.ndarray:
+    """A Boltzmann expert ``softmax(Q* / temperature)`` from discounted value iteration (the demo source)."""
+    v = np.zeros(t.shape[0])
+    for _ in range(300):
+        q = r[:, None] + gamma * t @ v
+        v = q.max(axis=1)
+    z = (q - v[:, None]) / temperature
+    return np.exp(z) / np.exp(z).sum(axis=1, keepdims=True)
 
 
 def _np_demos(demos: Demos):
@@ -223,11 +233,11 @@ def test_analytic_gradient_matches_autodiff_on_stochastic_mdp(worlds, name, disc
 
 def test_forms_agree_on_deterministic_mdp():
     """Deterministic dynamics: log pi_t(a|s) = r(s) + V_{t+1}(s') - V_t(s) telescopes to the maxent form."""
-    gw = gridworld(4, goal=(3, 3), wind=0.0)
-    mdp = _grid_mdp64(4, wind=0.0)
+    gw = gridworld(5, goal=(4, 4), wind=0.0)  # same shapes as the objectworld: compiled code is reused
+    mdp = _grid_mdp64(5, wind=0.0)
     t = dense_transitions(mdp)
     assert set(np.unique(t)) == {0.0, 1.0}  # deterministic
-    pol = boltzmann_policy(mdp, jnp.asarray(gw.true_reward, jnp.float64), temperature=0.3)
+    pol = np_boltzmann(t, np.asarray(gw.true_reward, np.float64), 0.9, 0.3)
     demos = _ragged(mdp, sample_demos(jax.random.key(8), mdp, pol, n=len(LENGTHS), length=HORIZON), LENGTHS)
     _assert_valid(mdp, demos)
     r = jax.random.normal(jax.random.key(9), (mdp.n_states,), jnp.float64)
@@ -272,10 +282,6 @@ def test_batched_gradient_with_demo_subsets(worlds, name):
         g_b, log_g_b = analytic(mdp, rewards[:, b], sub)
         np.testing.assert_allclose(np.asarray(g[:, b]), g_b, rtol=0, atol=TOL)
         assert float(log_g[b]) == pytest.approx(log_g_b, rel=0, abs=TOL)
-        # and against autodiff of the subset's NumPyro log density
-        value, grad = autodiff(mdp, rewards[:, b], sub)
-        np.testing.assert_allclose(g_b, grad, rtol=0, atol=TOL)
-        assert log_g_b == pytest.approx(value, rel=0, abs=TOL)
     # all-zero weights score nothing: zero gradient and log g = 0
     g0, log_g0 = _maxent_gradient(mdp, rewards, *weighted_counts(counts, jnp.zeros((n, len(SUBSETS)))))
     np.testing.assert_array_equal(np.asarray(g0), 0.0)

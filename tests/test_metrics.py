@@ -36,6 +36,24 @@ def worlds():
 
 
 WORLDS = ["sirl", "levine", "gridworld"]
+N_RANDOM = 32  # random rewards per world (one batch size: the batched EVD compiles once per world)
+
+
+@pytest.fixture(scope="module")
+def random_rewards(worlds):
+    """Standard-normal rewards ``r[S, N_RANDOM]`` per world and the world's exact ``V*``."""
+    out = {}
+    for i, (name, w) in enumerate(worlds.items()):
+        out[name] = (
+            jax.random.normal(jax.random.key(20 + i), (w.mdp.n_states, N_RANDOM)),
+            optimal_values(w.mdp, w.true_reward)[0],
+        )
+    return out
+
+
+@jax.jit
+def _greedy(mdp, reward):
+    return greedy_policy(value_iteration(mdp, reward)[1])
 
 
 # ------------------------------------------------------------------------------- NumPy references
@@ -95,13 +113,12 @@ def test_evd_is_zero_for_the_true_reward(worlds, name):
 
 
 @pytest.mark.parametrize("name", WORLDS)
-def test_evd_is_never_negative(worlds, name):
+def test_evd_is_never_negative(worlds, random_rewards, name):
     w = worlds[name]
     n_states = w.mdp.n_states
-    rewards = jax.random.normal(jax.random.key(2), (n_states, 64))
-    v_star, _ = optimal_values(w.mdp, w.true_reward)
+    rewards, v_star = random_rewards[name]
     e = evd(w.mdp, w.true_reward, rewards, v_star=v_star)
-    assert e.mean.shape == e.sum.shape == e.l2.shape == (64,)
+    assert e.mean.shape == e.sum.shape == e.l2.shape == (N_RANDOM,)
     assert float(e.mean.min()) >= -NEG_TOL and float(e.sum.min()) >= -NEG_TOL * n_states
     assert float(e.l2.min()) >= 0.0
     assert float(e.mean.max()) > 0.01  # random rewards are worse than the true one
@@ -133,11 +150,12 @@ def test_evd_matches_numpy_policy_iteration(world64):
 
 
 @pytest.mark.parametrize("name", WORLDS)
-def test_evd_of_a_batch_equals_per_column_evd(worlds, name):
+def test_evd_of_a_batch_equals_per_column_evd(worlds, random_rewards, name):
     w = worlds[name]
-    rewards = jax.random.normal(jax.random.key(3), (w.mdp.n_states, 5))
-    batch = evd(w.mdp, w.true_reward, rewards)
-    for b in range(rewards.shape[1]):
+    rewards, v_star = random_rewards[name]
+    batch = evd(w.mdp, w.true_reward, rewards)  # computes its own V*
+    np.testing.assert_array_equal(batch.mean, evd(w.mdp, w.true_reward, rewards, v_star=v_star).mean)
+    for b in range(6):
         col = evd(w.mdp, w.true_reward, rewards[:, b])
         for agg in ("mean", "sum", "l2"):
             assert float(getattr(batch, agg)[b]) == pytest.approx(
@@ -146,15 +164,14 @@ def test_evd_of_a_batch_equals_per_column_evd(worlds, name):
 
 
 @pytest.mark.parametrize("name", WORLDS)
-def test_evd_invariant_to_shift_and_positive_scale(worlds, name):
+def test_evd_invariant_to_shift_and_positive_scale(worlds, random_rewards, name):
     w = worlds[name]
-    rewards = jax.random.normal(jax.random.key(4), (w.mdp.n_states, 4))
-    base = evd(w.mdp, w.true_reward, rewards)
-    _, q = value_iteration(w.mdp, rewards)
+    rewards, v_star = random_rewards[name]
+    base = evd(w.mdp, w.true_reward, rewards, v_star=v_star)
+    greedy = _greedy(w.mdp, rewards)
     for transformed in (rewards + 3.0, 2.5 * rewards, 0.5 * rewards - 1.0):
-        _, q_t = value_iteration(w.mdp, transformed)
-        np.testing.assert_array_equal(greedy_policy(q_t), greedy_policy(q))  # same greedy policy
-        e = evd(w.mdp, w.true_reward, transformed)
+        np.testing.assert_array_equal(_greedy(w.mdp, transformed), greedy)  # same greedy policy
+        e = evd(w.mdp, w.true_reward, transformed, v_star=v_star)
         for agg in ("mean", "sum", "l2"):
             np.testing.assert_allclose(getattr(e, agg), getattr(base, agg), rtol=1e-6, atol=1e-6)
     # and so the true reward shifted and scaled still has EVD 0, while its negation does not

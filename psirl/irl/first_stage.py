@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -40,24 +40,39 @@ class FirstStage(NamedTuple):
     Attributes
     ----------
     gradient : callable
-        ``(params[B, P], demo_weights[n, B]) -> (grad[B, P], log_g[B])``; jit-compatible. ``demo_weights``
-        are 0/1 subset indicators (the representative trajectory class).
+        ``(data, params[B, P], context) -> (grad[B, P], log_g[B])``; jit-compatible. ``context`` is
+        ``prepare(data, demo_weights)``, or the 0/1 subset indicators ``demo_weights[n, B]`` themselves
+        when there is no ``prepare``.
     n_params : int
         ``P``.
     n_demos : int
         ``n``: the number of demonstrations subsets are drawn from.
-    reward : callable or None
-        ``params[B, P] -> r[S, B]`` (rewards of a batch), used for EVD and saved reward maps.
-    prepare : callable or None
-        Optional ``demo_weights -> context`` computed once per ascent (hoisted out of the m steps);
-        then ``gradient`` is called as ``gradient(params, context)``.
+    data : pytree, optional
+        The arrays the functions read (MDP, features, demo counts). They are passed to compiled code as
+        arguments, not baked in as constants, so one compilation serves every world of the same shapes.
+    prepare : callable, optional
+        ``(data, demo_weights) -> context``, computed once per ascent (hoisted out of the m steps).
+    reward_fn : callable, optional
+        ``(data, params[B, P]) -> r[S, B]``: rewards of a batch (EVD, saved reward maps).
     """
 
     gradient: Callable
     n_params: int
     n_demos: int
-    reward: Callable | None = None
+    data: Any = None
     prepare: Callable | None = None
+    reward_fn: Callable | None = None
+
+    def reward(self, params) -> jax.Array:
+        """Rewards ``r[S, B]`` of parameter vectors ``params[B, P]``."""
+        if self.reward_fn is None:
+            raise ValueError("this first stage has no reward function (reward_fn)")
+        return _jit_reward(self.reward_fn, self.data, jnp.asarray(params))
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _jit_reward(reward_fn, data, params):
+    return reward_fn(data, params)
 
 
 def _flat_spec(model: rewards.RewardModel):
@@ -67,6 +82,29 @@ def _flat_spec(model: rewards.RewardModel):
     return n_params, rewards.unraveler(model)
 
 
+@functools.lru_cache(maxsize=64)
+def _maxent_functions(model: rewards.RewardModel, discount: float):
+    """The maxent first stage's functions for one reward model (shared by every world: cached)."""
+    unravel = rewards.unraveler(model)
+
+    def reward_fn(data, params):
+        _, features, _ = data
+        return jax.vmap(lambda p: model.apply(unravel(p), features), out_axes=1)(params)
+
+    def prepare(data, demo_weights):
+        return weighted_counts(data[2], demo_weights)
+
+    def gradient(data, params, context):
+        mdp = data[0]
+        empirical, starts = context
+        r, pullback = jax.vjp(lambda p: reward_fn(data, p), params)
+        g_r, log_g = maxent_reward_gradient(mdp, r, empirical, starts, discount=discount)
+        (g,) = pullback(g_r)
+        return g, log_g
+
+    return gradient, prepare, reward_fn
+
+
 def maxent_first_stage(
     mdp: TabularMDP, features, demos: Demos, model: rewards.RewardModel, *, discount: float = 1.0
 ) -> FirstStage:
@@ -74,55 +112,44 @@ def maxent_first_stage(
     features = jnp.asarray(check_features(features, mdp.n_states))
     demos = check_demos(demos, mdp)
     counts = demo_counts(demos, mdp.n_states, dtype=features.dtype)
-    n_params, unravel = _flat_spec(model)
-
-    def reward(params):
-        return jax.vmap(lambda p: model.apply(unravel(p), features), out_axes=1)(params)
-
-    def prepare(demo_weights):
-        return weighted_counts(counts, demo_weights)
-
-    def gradient(params, context):
-        empirical, starts = context
-        r, pullback = jax.vjp(reward, params)
-        g_r, log_g = maxent_reward_gradient(mdp, r, empirical, starts, discount=discount)
-        (g,) = pullback(g_r)
-        return g, log_g
-
-    return FirstStage(gradient, n_params, demos.n_demos, reward, prepare)
+    n_params, _ = _flat_spec(model)
+    gradient, prepare, reward_fn = _maxent_functions(model, float(discount))
+    return FirstStage(gradient, n_params, demos.n_demos, (mdp, features, counts), prepare, reward_fn)
 
 
-def numpyro_first_stage(model: Callable, n_params: int, n_demos: int, *, reward: Callable | None = None):
+def numpyro_first_stage(
+    model: Callable, n_params: int, n_demos: int, *, reward: Callable | None = None, data: Any = None
+) -> FirstStage:
     """A first stage from a NumPyro model ``model(params[P], demo_weights[n])`` of ``log g``.
 
     The model scores the weighted demos with ``numpyro.factor`` / observed sites; its log density is
-    differentiated by ``jax.grad`` and vmapped over the sample batch.
+    differentiated by ``jax.grad`` and vmapped over the sample batch. ``reward(data, params[B, P])``
+    ``-> r[S, B]`` is optional (needed for EVD and reward maps).
     """
 
     def log_g(params, weights):
         return log_density(model, (params, weights), {}, {})[0]
 
-    def gradient(params, demo_weights):
-        value_and_grad = jax.vmap(jax.value_and_grad(log_g), in_axes=(0, 1))
-        values, grads = value_and_grad(params, demo_weights)
+    def gradient(data, params, demo_weights):
+        values, grads = jax.vmap(jax.value_and_grad(log_g), in_axes=(0, 1))(params, demo_weights)
         return grads, values
 
-    return FirstStage(gradient, int(n_params), int(n_demos), reward, None)
+    return FirstStage(gradient, int(n_params), int(n_demos), data, None, reward)
 
 
-def _ascent_fn(stage: FirstStage, m_steps: int, learning_rate: float):
-    def run(params, demo_weights):
-        context = demo_weights if stage.prepare is None else stage.prepare(demo_weights)
+@functools.lru_cache(maxsize=64)
+def _ascent_fn(gradient: Callable, prepare: Callable | None, m_steps: int, learning_rate: float):
+    def run(data, params, demo_weights):
+        context = demo_weights if prepare is None else prepare(data, demo_weights)
 
         def body(_, carry):
             p, _ = carry
-            g, log_g = stage.gradient(p, context)
+            g, log_g = gradient(data, p, context)
             return p + learning_rate * g, log_g
 
         init_log_g = jnp.zeros(params.shape[0], params.dtype)
         p, log_g = jax.lax.fori_loop(0, m_steps, body, (params, init_log_g))
-        n_bad = jnp.sum(~jnp.all(jnp.isfinite(p), axis=1))
-        return p, log_g, n_bad
+        return p, log_g
 
     return jax.jit(run)
 
@@ -132,42 +159,62 @@ class Ascent:
 
     def __init__(self, stage: FirstStage, *, m_steps: int, learning_rate: float, chunk: int = DEFAULT_CHUNK):
         self.stage, self.chunk = stage, int(chunk)
-        self._run = _ascent_fn(stage, int(m_steps), float(learning_rate))
+        # compiled functions are cached per (gradient, prepare, m, lr): one compilation per shape serves
+        # every Ascent and every world
+        self._run = _ascent_fn(stage.gradient, stage.prepare, int(m_steps), float(learning_rate))
 
-    @classmethod
-    @functools.lru_cache(maxsize=32)
-    def cached(cls, stage: FirstStage, *, m_steps: int, learning_rate: float, chunk: int = DEFAULT_CHUNK):
-        """A shared instance per (stage, m, lr, chunk): repeated fits on one stage compile once."""
-        return cls(stage, m_steps=m_steps, learning_rate=learning_rate, chunk=chunk)
+    @property
+    def block(self) -> int:
+        """Samples per compiled call: ``chunk`` on each device."""
+        return self.chunk * jax.device_count()
+
+    def padded_size(self, n: int) -> int:
+        """``n`` rounded up to a whole number of blocks."""
+        return -(-int(n) // self.block) * self.block
 
     def __call__(self, params: jax.Array, demo_weights: jax.Array):
         """``params[N, P]``, ``demo_weights[n, N]`` -> ``(W^m[N, P], log_g[N], n_nonfinite)``.
 
-        Samples are processed in chunks of ``chunk`` (the last one padded), so each chunk size compiles once.
-        ``log_g`` is the log-likelihood at the start of the m-th (last) ascent step.
+        Samples run in blocks of :attr:`block` (the last one padded), so the ascent compiles once for every
+        ``N``; callers that pass ``N = padded_size(N)`` avoid the padding copies. ``log_g`` is the
+        log-likelihood at the start of the m-th (last) ascent step.
         """
         n = params.shape[0]
-        n_dev = jax.device_count()
-        size = min(self.chunk * n_dev, _next_pow2(n))
-        n_chunks = -(-n // size)
-        pad = n_chunks * size - n
-        if pad:
-            params = jnp.concatenate([params, jnp.zeros((pad, params.shape[1]), params.dtype)])
-            demo_weights = jnp.concatenate(
-                [demo_weights, jnp.ones((demo_weights.shape[0], pad), demo_weights.dtype)], axis=1
-            )
-        place = _sample_sharding(size, n_dev)
+        size = self.block
+        padded = self.padded_size(n)
+        if padded != n:
+            params, demo_weights = _pad_samples(params, demo_weights, padded)
+        place = _sample_sharding(size, jax.device_count())
         outs = [
             self._run(
-                place(params[i * size : (i + 1) * size], 0),
-                place(demo_weights[:, i * size : (i + 1) * size], 1),
+                self.stage.data,
+                place(_block(params, i, size, 0), 0),
+                place(_block(demo_weights, i, size, 1), 1),
             )
-            for i in range(n_chunks)
+            for i in range(padded // size)
         ]
-        p = jnp.concatenate([o[0] for o in outs])[:n]
-        log_g = jnp.concatenate([o[1] for o in outs])[:n]
-        n_bad = jnp.sum(~jnp.all(jnp.isfinite(p), axis=1))
+        p, log_g, n_bad = _join(tuple(o[0] for o in outs), tuple(o[1] for o in outs), n)
         return p, log_g, n_bad
+
+
+@functools.partial(jax.jit, static_argnums=2)
+def _pad_samples(params, demo_weights, size):
+    pad = size - params.shape[0]
+    return (
+        jnp.concatenate([params, jnp.zeros((pad, params.shape[1]), params.dtype)]),
+        jnp.concatenate([demo_weights, jnp.ones((demo_weights.shape[0], pad), demo_weights.dtype)], axis=1),
+    )
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2, 3))
+def _block(x, i, size, axis):
+    return jax.lax.slice_in_dim(x, i * size, (i + 1) * size, axis=axis)
+
+
+@functools.partial(jax.jit, static_argnums=2)
+def _join(params, log_g, n):
+    p = jnp.concatenate(params)[:n]
+    return p, jnp.concatenate(log_g)[:n], jnp.sum(~jnp.all(jnp.isfinite(p), axis=1))
 
 
 def _sample_sharding(size: int, n_dev: int):

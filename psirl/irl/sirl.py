@@ -22,6 +22,7 @@ driver loop with the stopping rule, progress display and history.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import sys
 import time
@@ -32,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from psirl import mixture as gmm
-from psirl.irl.first_stage import Ascent, FirstStage, _next_pow2
+from psirl.irl.first_stage import Ascent, FirstStage
 
 __all__ = [
     "SIRLConfig",
@@ -136,6 +137,10 @@ class SIRLResult(NamedTuple):
     config: dict
 
 
+#: Smallest EM bucket (rows); smaller N_t are padded with zero-weight rows.
+EM_MIN_ROWS = 512
+
+
 def subset_size(n_demos: int, eps: float) -> int:
     """``ceil(eps * n)`` demos per representative subset (at least 1, at most n)."""
     return min(n_demos, max(1, math.ceil(eps * n_demos - 1e-9)))
@@ -167,12 +172,10 @@ def init(key: jax.Array, *, n_params: int, config: SIRLConfig = SIRLConfig()) ->
     return MCEMState(key, mix, int(config.n0), 0, 0, False)
 
 
-def _em(x, init_mixture, config: SIRLConfig):
-    """EM on ``x`` padded to a power-of-two row count (zero weights), so each bucket compiles once."""
-    n = x.shape[0]
-    size = _next_pow2(n)
-    weight = jnp.concatenate([jnp.ones(n, x.dtype), jnp.zeros(size - n, x.dtype)])
-    x = jnp.concatenate([x, jnp.zeros((size - n, x.shape[1]), x.dtype)])
+def _em(x, n: int, init_mixture, config: SIRLConfig):
+    """EM on the first ``n`` rows of ``x`` (the rest carry zero weight): ``x`` arrives padded to whole ascent
+    blocks, so EM compiles once per padded size (five with the default schedule), not once per N_t."""
+    weight = jnp.asarray(np.arange(x.shape[0]) < n, dtype=x.dtype)
     return gmm.fit_em(
         x,
         init_mixture,
@@ -182,6 +185,22 @@ def _em(x, init_mixture, config: SIRLConfig):
         reg_covar=config.reg_covar,
         sample_weight=weight,
     )
+
+
+@functools.partial(jax.jit, static_argnums=(2, 3, 4))
+def _draw(key, mixture, size, n_demos, subset):
+    """``size`` weight draws from the mixture and a demo subset for each (one compiled call)."""
+    k_draw, k_subset = jax.random.split(key)
+    return gmm.sample(k_draw, mixture, size), draw_subsets(k_subset, n_demos, size, subset)
+
+
+@functools.partial(jax.jit, static_argnums=(4, 5))
+def _iteration_stats(new, old, log_g, valid, stop_on, delta):
+    change = jnp.max(
+        jnp.abs(gmm.flatten_params(new, stop_on) - gmm.flatten_params(old, stop_on))
+        / (jnp.abs(gmm.flatten_params(new, stop_on)) + delta)
+    )
+    return change, jnp.sum(jnp.where(valid, log_g, 0.0)) / jnp.sum(valid)
 
 
 def step(
@@ -194,24 +213,23 @@ def step(
     """
     t0 = time.perf_counter()
     if ascent is None:
-        ascent = Ascent.cached(stage, m_steps=config.m_steps, learning_rate=config.learning_rate)
-    key, k_draw, k_subset = jax.random.split(state.key, 3)
+        ascent = Ascent(stage, m_steps=config.m_steps, learning_rate=config.learning_rate)
+    key, k_step = jax.random.split(state.key)
     n = state.n_samples
-    w = gmm.sample(k_draw, state.mixture, n)
-    weights = draw_subsets(k_subset, stage.n_demos, n, subset_size(stage.n_demos, config.eps))
-    w_m, log_g, n_bad = ascent(w, weights)
-    new_mixture, em_info = _em(w_m, state.mixture, config)
-    change = relative_change(
-        gmm.flatten_params(new_mixture, which=config.stop_on),
-        gmm.flatten_params(state.mixture, which=config.stop_on),
-        config.delta,
-    )
+    padded = ascent.padded_size(n)  # draw whole blocks: the padding samples are real draws, never used
+    w, weights = _draw(k_step, state.mixture, padded, stage.n_demos, subset_size(stage.n_demos, config.eps))
+    w_m, log_g, _ = ascent(w, weights)
+    valid = jnp.arange(padded) < n
+    n_bad = int(jnp.sum(valid & ~jnp.all(jnp.isfinite(w_m), axis=1)))
+    new_mixture, em_info = _em(w_m, n, state.mixture, config)
+    change, mean_ll = _iteration_stats(new_mixture, state.mixture, log_g, valid, config.stop_on, config.delta)
+    change = float(change)
     stable = state.stable_count + 1 if change < config.eps_mcem else 0
     converged = stable >= config.n_consecutive
     info = MCEMInfo(
         n_samples=n,
         relative_change=change,
-        mean_log_likelihood=float(jnp.mean(log_g)),
+        mean_log_likelihood=float(mean_ll),
         em_iterations=int(em_info.n_iter),
         em_converged=bool(em_info.converged),
         n_empty=int(em_info.n_empty),
@@ -270,7 +288,7 @@ def fit(
         key, k_init = jax.random.split(key)
         state = init(k_init, n_params=stage.n_params, config=config)
     key, k_draws = jax.random.split(key)
-    ascent = Ascent.cached(stage, m_steps=config.m_steps, learning_rate=config.learning_rate)
+    ascent = Ascent(stage, m_steps=config.m_steps, learning_rate=config.learning_rate)
     show = _progress(progress)
     rows: list[dict] = []
     while not state.converged and state.iteration < config.max_iterations:
