@@ -56,15 +56,11 @@ def bench_planning(repeats: int) -> None:
 
     batch, horizon = 256, 5
     print(f"\n## Planning core, batch of {batch} rewards, horizon {horizon} (float32)")
-    print(
-        f"{'states':>7} {'soft VI /s':>12} {'grad steps/s':>14} {'compile VI s':>13} {'compile grad s':>15}"
-    )
+    print(f"{'states':>7} {'soft VI /s':>12} {'grad steps/s':>14} {'compile VI s':>13} {'compile grad s':>15}")
     for n in (10, 32, 64):
         world = gridworld(n, goal=(n - 1, n - 1))
         mdp = world.mdp
-        demos = sample_demos(
-            jax.random.key(1), mdp, optimal_policy(mdp, world.true_reward), n=20, length=horizon
-        )
+        demos = sample_demos(jax.random.key(1), mdp, optimal_policy(mdp, world.true_reward), n=20, length=horizon)
         counts = demo_counts(demos, mdp.n_states)
         emp, starts = weighted_counts(counts, jnp.ones((demos.n_demos, batch)))
         rewards = jax.random.normal(jax.random.key(0), (mdp.n_states, batch))
@@ -91,9 +87,7 @@ def bench_first_stage(repeats: int) -> None:
     weights = draw_subsets(jax.random.key(2), demos.n_demos, n, 19)
     t, c = _timed(ascent, w, weights, repeats=repeats)
     print("\n## SIRL first stage on the paper's world (10x10, 25 objects, 20 demos x 5 steps, linear reward)")
-    print(
-        f"{n} samples x {m} steps: median {t:.3f} s -> {n * m / t:,.0f} gradient steps/s (compile {c:.2f} s)"
-    )
+    print(f"{n} samples x {m} steps: median {t:.3f} s -> {n * m / t:,.0f} gradient steps/s (compile {c:.2f} s)")
 
 
 def bench_maxent(repeats: int) -> None:
@@ -150,14 +144,10 @@ BENCHES = {
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer repeats")
-    parser.add_argument(
-        "--only", default=",".join(BENCHES), help=f"comma-separated subset of {list(BENCHES)}"
-    )
+    parser.add_argument("--only", default=",".join(BENCHES), help=f"comma-separated subset of {list(BENCHES)}")
     args = parser.parse_args(argv)
     repeats = 3 if args.quick else 7
-    print(
-        f"jax {jax.__version__} on {jax.devices()[0].platform}, {jax.device_count()} device(s); repeats={repeats}"
-    )
+    print(f"jax {jax.__version__} on {jax.devices()[0].platform}, {jax.device_count()} device(s); repeats={repeats}")
     for name in args.only.split(","):
         BENCHES[name.strip()](repeats if name != "sirl" else (1 if args.quick else 2))
     print(f"\npeak resident memory: {_peak_mib():,.0f} MiB")

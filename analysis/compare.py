@@ -125,7 +125,7 @@ def run(config: CompareConfig, out: Path, *, progress: bool) -> dict:
                     world.features,
                     demos,
                     config=cfg,
-                    evd_fn=lambda w, stage=stage: evd_of(stage.reward(w[None])).mean[0],
+                    evd_fn=lambda w, stage=stage, evd_of=evd_of: evd_of(stage.reward(w[None])).mean[0],
                     progress=False,
                 )
                 tree = sirl_datatree(result, stage, demos, method=name, seed=seed)
@@ -139,9 +139,7 @@ def run(config: CompareConfig, out: Path, *, progress: bool) -> dict:
                 }
             wall = time.perf_counter() - t0
             metrics = evaluate_reward(world.mdp, world.true_reward, reward)
-            save_result(
-                tree, out / f"world{seed}_{name.split()[0]}{'_conv' if 'converged' in name else ''}.nc"
-            )
+            save_result(tree, out / f"world{seed}_{name.split()[0]}{'_conv' if 'converged' in name else ''}.nc")
             rows.append({"seed": seed, "method": name, "wall_time": wall, **metrics, **extra})
             if progress:
                 print(
@@ -209,9 +207,7 @@ def _report(config: CompareConfig, summary: dict, rows: list[dict]) -> str:
     ]
     for r in rows:
         if "iterations" in r:
-            lines.append(
-                f"| {r['seed']} | {r['method']} | {r['converged']} | {r['iterations']} | {r['final_n']} |"
-            )
+            lines.append(f"| {r['seed']} | {r['method']} | {r['converged']} | {r['iterations']} | {r['final_n']} |")
     lines += [
         "",
         "Not converged means the 3-consecutive relative-change rule (eps_mcem = 1e-2) did not trigger before the "
@@ -222,9 +218,7 @@ def _report(config: CompareConfig, summary: dict, rows: list[dict]) -> str:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(
-        description="Compare MaxEnt, Deep MaxEnt, SIRL and DSIRL (paper setting)."
-    )
+    parser = argparse.ArgumentParser(description="Compare MaxEnt, Deep MaxEnt, SIRL and DSIRL (paper setting).")
     parser.add_argument("--full", action="store_true", help="10 random worlds instead of 2")
     parser.add_argument("--seeds", type=int, default=None, help="number of random worlds")
     parser.add_argument("--out", type=Path, default=Path("results/compare"), help="output folder")

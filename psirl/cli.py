@@ -81,9 +81,7 @@ def _hidden_sizes(text: str) -> tuple[int, ...]:
     try:
         sizes = tuple(int(part) for part in text.split(","))
     except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected comma-separated integers such as 32,32, got {text!r}"
-        ) from None
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers such as 32,32, got {text!r}") from None
     if min(sizes) < 1:
         raise argparse.ArgumentTypeError(f"layer widths must be integers >= 1, got {text!r}")
     return sizes
@@ -151,9 +149,7 @@ def _run_maxent(args, world, demos):
     from psirl.io import point_fit_datatree
     from psirl.irl.maxent import fit_maxent
 
-    result = fit_maxent(
-        jax.random.key(args.seed), world.mdp, world.features, demos, config=_point_fit_config(args)
-    )
+    result = fit_maxent(jax.random.key(args.seed), world.mdp, world.features, demos, config=_point_fit_config(args))
     return point_fit_datatree(result, demos, seed=args.seed)
 
 
@@ -205,9 +201,7 @@ def _add_sirl_arguments(parser: argparse.ArgumentParser, *, covariance: str = "f
         help="parameters the rule watches (default: all)",
     )
     add("--init-scale", type=float, default=1.0, help="s0 of the initial mixture (default: 1.0)")
-    add(
-        "--draws", type=pos, default=1000, help="posterior draws saved from the final mixture (default: 1000)"
-    )
+    add("--draws", type=pos, default=1000, help="posterior draws saved from the final mixture (default: 1000)")
 
 
 def _add_dsirl_arguments(parser: argparse.ArgumentParser) -> None:
@@ -340,9 +334,7 @@ FIT_METHODS: dict[str, FitMethod] = {
 def build_parser() -> argparse.ArgumentParser:
     # --quiet is accepted before or after the command; SUPPRESS keeps a subcommand from resetting it
     quiet = _Parser(add_help=False)
-    quiet.add_argument(
-        "-q", "--quiet", action="store_true", default=argparse.SUPPRESS, help="no progress messages"
-    )
+    quiet.add_argument("-q", "--quiet", action="store_true", default=argparse.SUPPRESS, help="no progress messages")
 
     parser = _Parser(
         prog="psirl",
@@ -358,9 +350,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="build an objectworld and save it",
         description="Build an objectworld (random, or from an explicit object layout) and save it.",
     )
-    world.add_argument(
-        "--preset", choices=PRESET_CHOICES, default="sirl", help="objectworld preset (default: sirl)"
-    )
+    world.add_argument("--preset", choices=PRESET_CHOICES, default="sirl", help="objectworld preset (default: sirl)")
     world.add_argument("--grid-size", type=_int_at_least(2), default=10, help="grid side N (default: 10)")
     world.add_argument(
         "--n-objects",
@@ -395,9 +385,7 @@ def build_parser() -> argparse.ArgumentParser:
     demos.add_argument("world", type=Path, help="world file")
     demos.add_argument("--n", type=_int_at_least(1), default=20, help="number of demos (default: 20)")
     demos.add_argument("--length", type=_int_at_least(1), default=5, help="steps per demo (default: 5)")
-    demos.add_argument(
-        "--expert", choices=EXPERT_CHOICES, default="optimal", help="expert policy (default: optimal)"
-    )
+    demos.add_argument("--expert", choices=EXPERT_CHOICES, default="optimal", help="expert policy (default: optimal)")
     demos.add_argument(
         "--temperature",
         type=float,
@@ -456,9 +444,7 @@ def build_parser() -> argparse.ArgumentParser:
     solutions.add_argument(
         "--min-distance", type=float, required=True, help="minimum Frobenius distance between members"
     )
-    solutions.add_argument(
-        "--max-draws", type=_int_at_least(1), default=10_000, help="draw budget (default: 10000)"
-    )
+    solutions.add_argument("--max-draws", type=_int_at_least(1), default=10_000, help="draw budget (default: 10000)")
     _add_seed(solutions)
     _add_out(solutions, "solution set")
     solutions.set_defaults(command=_cmd_solutions)
@@ -515,9 +501,7 @@ def _cmd_world(args: argparse.Namespace) -> int:
         world = objectworld(jax.random.key(args.seed), n_objects=n_objects, **options)
         world.settings["seed"] = args.seed
     save_world(world, args.out)
-    _log(
-        args, f"wrote {args.out}: {args.grid_size}x{args.grid_size} objectworld, {len(world.objects)} objects"
-    )
+    _log(args, f"wrote {args.out}: {args.grid_size}x{args.grid_size} objectworld, {len(world.objects)} objects")
     return 0
 
 
@@ -532,9 +516,7 @@ def _cmd_demos(args: argparse.Namespace) -> int:
     from psirl.io import load_world, save_demos
 
     world = load_world(args.world)
-    options = {
-        k: v for k, v in (("temperature", args.temperature), ("epsilon", args.epsilon)) if v is not None
-    }
+    options = {k: v for k, v in (("temperature", args.temperature), ("epsilon", args.epsilon)) if v is not None}
     policy = expert_policy(world.mdp, world.true_reward, args.expert, **options)
     demos = sample_demos(jax.random.key(args.seed), world.mdp, policy, n=args.n, length=args.length)
     attrs = {
@@ -590,9 +572,7 @@ def evaluate_result(world, tree) -> dict:
     else:
         reward = posterior["reward"].mean(("chain", "draw")).values
     if reward.shape != (world.mdp.n_states,):
-        raise ValueError(
-            f"result reward has shape {reward.shape} but the world has {world.mdp.n_states} states"
-        )
+        raise ValueError(f"result reward has shape {reward.shape} but the world has {world.mdp.n_states} states")
     metrics = evaluate_reward(world.mdp, world.true_reward, reward)
     method = FIT_METHODS.get(tree.attrs.get("method"))
     if method is not None and method.evaluate is not None:

@@ -48,9 +48,7 @@ def expert_policy(mdp: TabularMDP, reward, expert: str = "optimal", **kwargs) ->
     return builders[expert](mdp, reward, **kwargs)
 
 
-def sample_demos(
-    key: jax.Array, mdp: TabularMDP, policy: jax.Array, *, n: int, length: int, start_dist=None
-) -> Demos:
+def sample_demos(key: jax.Array, mdp: TabularMDP, policy: jax.Array, *, n: int, length: int, start_dist=None) -> Demos:
     """Sample ``n`` demonstrations of ``length`` steps from ``policy[s, a]`` through the dynamics.
 
     Start states come from ``start_dist[s]`` (default: ``mdp.init_dist``, uniform for the built-in worlds).

@@ -108,9 +108,7 @@ def load_world(path) -> World:
     if ds.attrs.get("kind") != "psirl.world":
         raise ValueError(f"{path} is not a psirl world file (attribute kind={ds.attrs.get('kind')!r})")
     try:
-        mdp = make_mdp(
-            ds["successors"].values, ds["probs"].values, ds.attrs["discount"], ds["init_dist"].values
-        )
+        mdp = make_mdp(ds["successors"].values, ds["probs"].values, ds.attrs["discount"], ds["init_dist"].values)
         features = ds["features"].values
         if not np.all(np.isfinite(features)):
             raise ValueError("features contain NaN or inf")
@@ -220,9 +218,7 @@ def load_result(path) -> xr.DataTree:
     return tree
 
 
-def sirl_datatree(
-    result, stage, demos: Demos, *, method: str = "sirl", seed=None, extra_attrs=None
-) -> xr.DataTree:
+def sirl_datatree(result, stage, demos: Demos, *, method: str = "sirl", seed=None, extra_attrs=None) -> xr.DataTree:
     """An MCEM :class:`~psirl.irl.sirl.SIRLResult` as a DataTree.
 
     ``posterior``: draws of ``W`` from the final mixture and their rewards; ``sample_stats``: each draw's
@@ -242,9 +238,7 @@ def sirl_datatree(
             "reward": (("chain", "draw", "state"), rewards[None]),
         }
     )
-    sample_stats = xr.Dataset(
-        {"lp": (("chain", "draw"), np.asarray(log_prob(mix, jnp.asarray(draws)))[None])}
-    )
+    sample_stats = xr.Dataset({"lp": (("chain", "draw"), np.asarray(log_prob(mix, jnp.asarray(draws)))[None])})
     mixture = xr.Dataset(
         {
             "weights": (("component",), np.asarray(mix.weights)),

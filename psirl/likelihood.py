@@ -87,9 +87,7 @@ def maxent_reward_gradient(
         values.append(v)
         policies.append(pi)
     values, policies = values[::-1], policies[::-1]  # index t = 0..H-1
-    log_g = jnp.sum(empirical * reward, axis=0) - sum(
-        jnp.sum(starts[t] * values[t], axis=0) for t in range(horizon)
-    )
+    log_g = jnp.sum(empirical * reward, axis=0) - sum(jnp.sum(starts[t] * values[t], axis=0) for t in range(horizon))
     d = starts[0]
     total = d
     for t in range(1, horizon):

@@ -148,9 +148,7 @@ def make_mdp(successors, probs, discount: float, init_dist=None, *, dtype=jnp.fl
     if n_states == 0 or succ.shape[1] == 0 or succ.shape[2] == 0:
         raise ValueError(f"transition table must be non-empty, got shape {succ.shape}")
     if succ.min() < 0 or succ.max() >= n_states:
-        raise ValueError(
-            f"successor state indices must be in [0, {n_states}), got range [{succ.min()}, {succ.max()}]"
-        )
+        raise ValueError(f"successor state indices must be in [0, {n_states}), got range [{succ.min()}, {succ.max()}]")
     if not np.all(np.isfinite(p)):
         raise ValueError("transition probabilities contain NaN or inf")
     if p.min() < 0:
@@ -246,9 +244,7 @@ def dense_transitions(mdp: TabularMDP) -> np.ndarray:
     return t
 
 
-def make_demos(
-    states, actions, mask=None, *, n_states: int | None = None, n_actions: int | None = None
-) -> Demos:
+def make_demos(states, actions, mask=None, *, n_states: int | None = None, n_actions: int | None = None) -> Demos:
     """Build validated :class:`Demos` from padded arrays (``mask`` defaults to all valid).
 
     Raises
@@ -277,9 +273,7 @@ def make_demos(
         raise ValueError("each demo's mask must be a prefix (valid steps first, padding after)")
     valid_s, valid_a = st[m], ac[m]
     if valid_s.min() < 0 or (n_states is not None and valid_s.max() >= n_states):
-        raise ValueError(
-            f"demo state indices must be in [0, {n_states}), got range [{valid_s.min()}, {valid_s.max()}]"
-        )
+        raise ValueError(f"demo state indices must be in [0, {n_states}), got range [{valid_s.min()}, {valid_s.max()}]")
     if valid_a.min() < 0 or (n_actions is not None and valid_a.max() >= n_actions):
         raise ValueError(
             f"demo action indices must be in [0, {n_actions}), got range [{valid_a.min()}, {valid_a.max()}]"

@@ -64,9 +64,7 @@ def optimal_values(mdp: TabularMDP, true_reward) -> tuple[jax.Array, jax.Array]:
 @jax.jit
 def _evd_batch(mdp: TabularMDP, true_reward, reward, v_star) -> EVD:
     _, q = value_iteration(mdp, reward)
-    v_pi = jax.vmap(policy_evaluation, in_axes=(None, None, 1), out_axes=1)(
-        mdp, true_reward, greedy_policy(q)
-    )
+    v_pi = jax.vmap(policy_evaluation, in_axes=(None, None, 1), out_axes=1)(mdp, true_reward, greedy_policy(q))
     diff = v_star[:, None] - v_pi
     return EVD(diff.mean(axis=0), diff.sum(axis=0), jnp.sqrt((diff**2).sum(axis=0)))
 

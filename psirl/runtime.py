@@ -13,8 +13,7 @@ def enable_compilation_cache() -> Path | None:
     """Use JAX's persistent compilation cache so repeated runs skip XLA compilation.
 
     The folder is ``$PSIRL_CACHE_DIR`` or ``~/.cache/psirl/jax``; ``PSIRL_CACHE_DIR=""`` disables it. It holds
-    compiled XLA executables written by JAX itself (no psirl data), and only compilations slower than 0.5 s
-    are stored. Returns the folder, or ``None`` when disabled.
+    compiled XLA executables written by JAX itself (no psirl data). Returns the folder, or ``None`` when disabled.
     """
     import jax
 

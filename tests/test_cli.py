@@ -82,9 +82,7 @@ def test_same_seed_same_demos(files, tmp_path):
 
 def test_round_trip_maxent(files, capsys):
     out = files["dir"] / "maxent.nc"
-    code, stdout, stderr = run(
-        capsys, "fit", "maxent", files["world"], files["demos"], "--seed", 2, "--out", out
-    )
+    code, stdout, stderr = run(capsys, "fit", "maxent", files["world"], files["demos"], "--seed", 2, "--out", out)
     assert code == 0, stderr
     assert stdout == "" and stderr == ""  # stderr is not a terminal: no progress messages
     tree = load_result(out)

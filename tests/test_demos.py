@@ -103,9 +103,7 @@ def action_counts(demos, n_states: int, n_actions: int) -> np.ndarray:
 def transition_counts(demos, n_states: int, n_actions: int) -> np.ndarray:
     s, a = np.asarray(demos.states), np.asarray(demos.actions)
     flat = (s[:, :-1] * n_actions + a[:, :-1]) * n_states + s[:, 1:]
-    return np.bincount(flat.ravel(), minlength=n_states * n_actions * n_states).reshape(
-        n_states, n_actions, n_states
-    )
+    return np.bincount(flat.ravel(), minlength=n_states * n_actions * n_states).reshape(n_states, n_actions, n_states)
 
 
 # ---------------------------------------------------------------------------------------- sampling

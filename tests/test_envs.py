@@ -134,14 +134,10 @@ def test_discrete_features_by_hand():
     assert sirl.shape == (25, 4 * 5)  # d = 1..N
     assert levine.shape == (25, 4 * 4)  # d = 1..N-1
     # corner (4, 0): distances [5 sqrt2, 4, 2 sqrt2, 2 sqrt2]; distance-major blocks of 1[dist < d]
-    np.testing.assert_array_equal(
-        sirl[s(4, 0)], [0, 0, 0, 0, 0] + [0, 0, 0, 0, 1] + [0, 0, 1, 1, 1] + [0, 0, 1, 1, 1]
-    )
+    np.testing.assert_array_equal(sirl[s(4, 0)], [0, 0, 0, 0, 0] + [0, 0, 0, 0, 1] + [0, 0, 1, 1, 1] + [0, 0, 1, 1, 1])
     np.testing.assert_array_equal(levine[s(4, 0)], [0, 0, 0, 0] + [0, 0, 0, 0] + [0, 0, 1, 1] + [0, 0, 1, 1])
     # (0, 0) on A: distances [5 sqrt2, 0, 0, 2 sqrt2]
-    np.testing.assert_array_equal(
-        sirl[s(0, 0)], [0, 0, 0, 0, 0] + [1, 1, 1, 1, 1] + [1, 1, 1, 1, 1] + [0, 0, 1, 1, 1]
-    )
+    np.testing.assert_array_equal(sirl[s(0, 0)], [0, 0, 0, 0, 0] + [1, 1, 1, 1, 1] + [1, 1, 1, 1, 1] + [0, 0, 1, 1, 1])
     # edge (2, 0): distances [5 sqrt2, 2, 2, 2]: strict, so d = 2 is not set
     np.testing.assert_array_equal(levine[s(2, 0)], [0, 0, 0, 0] + [0, 0, 1, 1] * 3)
 

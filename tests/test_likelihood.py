@@ -311,9 +311,7 @@ def test_causal_log_density_matches_numpy_loop(worlds, name, discount):
     t = dense_transitions(mdp)
     expected = np_causal(t, np.asarray(r), demos, discount)
     model, _ = autodiff(mdp, r, demos, "causal", discount)
-    direct = float(
-        jax.jit(causal_log_likelihood, static_argnames="discount")(mdp, r, demos, discount=discount)
-    )
+    direct = float(jax.jit(causal_log_likelihood, static_argnames="discount")(mdp, r, demos, discount=discount))
     assert model == pytest.approx(direct, rel=0, abs=TOL)
     assert model == pytest.approx(expected, rel=0, abs=TOL)
     # the padding is masked: changing padded actions changes nothing

@@ -41,9 +41,7 @@ RECOVERY_FRACTION = 0.1
 @pytest.fixture(scope="module")
 def problem():
     gw = gridworld(5, goal=(4, 4), wind=0.1, discount=0.9, features="onehot")
-    demos = sample_demos(
-        jax.random.key(1), gw.mdp, optimal_policy(gw.mdp, gw.true_reward), n=N_DEMOS, length=LENGTH
-    )
+    demos = sample_demos(jax.random.key(1), gw.mdp, optimal_policy(gw.mdp, gw.true_reward), n=N_DEMOS, length=LENGTH)
     coords = gridworld(5, goal=(4, 4), wind=0.1, discount=0.9, features="coords").features
     return gw, demos, coords
 

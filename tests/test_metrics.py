@@ -158,9 +158,7 @@ def test_evd_of_a_batch_equals_per_column_evd(worlds, random_rewards, name):
     for b in range(6):
         col = evd(w.mdp, w.true_reward, rewards[:, b])
         for agg in ("mean", "sum", "l2"):
-            assert float(getattr(batch, agg)[b]) == pytest.approx(
-                float(getattr(col, agg)), rel=1e-5, abs=1e-5
-            )
+            assert float(getattr(batch, agg)[b]) == pytest.approx(float(getattr(col, agg)), rel=1e-5, abs=1e-5)
 
 
 @pytest.mark.parametrize("name", WORLDS)

@@ -206,13 +206,9 @@ def test_two_state_hard_vi_hand_derived():
     np.testing.assert_allclose(v, [1.0, 2.0], atol=1e-5)
     np.testing.assert_allclose(q, [[1.0, 0.5], [2.0, 2.0]], atol=1e-5)
     np.testing.assert_array_equal(greedy_policy(q), [0, 0])  # tie in state 1: lowest index
-    np.testing.assert_allclose(
-        policy_evaluation(mdp, jnp.array([0.0, 1.0]), jnp.array([0, 1])), [1.0, 2.0], atol=1e-6
-    )
+    np.testing.assert_allclose(policy_evaluation(mdp, jnp.array([0.0, 1.0]), jnp.array([0, 1])), [1.0, 2.0], atol=1e-6)
     # always "stay": V(0) = 0, V(1) = 2
-    np.testing.assert_allclose(
-        policy_evaluation(mdp, jnp.array([0.0, 1.0]), jnp.array([1, 1])), [0.0, 2.0], atol=1e-6
-    )
+    np.testing.assert_allclose(policy_evaluation(mdp, jnp.array([0.0, 1.0]), jnp.array([1, 1])), [0.0, 2.0], atol=1e-6)
 
 
 def test_two_state_soft_vi_hand_derived():
@@ -262,9 +258,7 @@ def test_hard_vi_random(case):
         np.testing.assert_allclose(v, q_ref.max(axis=1), atol=1e-9)  # Bellman optimality
         np.testing.assert_allclose(v, np_policy_iteration(t, r, gamma), atol=1e-8)
         greedy = np.asarray(greedy_policy(jnp.asarray(q)))
-        np.testing.assert_allclose(
-            v, np_policy_evaluation(t, r, np.eye(t.shape[1])[greedy], gamma), atol=1e-8
-        )
+        np.testing.assert_allclose(v, np_policy_evaluation(t, r, np.eye(t.shape[1])[greedy], gamma), atol=1e-8)
         np.testing.assert_allclose(pe_jit(mdp, jnp.asarray(r), jnp.asarray(greedy)), v, atol=1e-8)
 
 
@@ -335,9 +329,7 @@ def test_soft_vi_finite_random(case, horizon, discount):
         np.testing.assert_allclose(plan.policy, policy_ref, rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(np.asarray(plan.policy).sum(axis=2), 1.0, atol=1e-12)
         d = np.asarray(occ_jit(mdp, plan.policy, jnp.asarray(start), horizon=horizon))
-        np.testing.assert_allclose(
-            d, np_occupancy_finite(t, policy_ref, start, horizon), rtol=1e-11, atol=1e-12
-        )
+        np.testing.assert_allclose(d, np_occupancy_finite(t, policy_ref, start, horizon), rtol=1e-11, atol=1e-12)
         np.testing.assert_allclose(d.sum(), 2.5 * horizon, rtol=1e-12)
         # a stationary policy is the same as repeating it at every step
         stationary = np.asarray(plan.policy)[0]
@@ -360,13 +352,9 @@ def test_occupancy_random_policy(case):
     with jax.enable_x64(True):
         mdp = from_dense(t, gamma, dtype=jnp.float64)
         finite = occ_jit(mdp, jnp.asarray(pi_t), jnp.asarray(start), horizon=horizon)
-        np.testing.assert_allclose(
-            finite, np_occupancy_finite(t, pi_t, start, horizon), rtol=1e-11, atol=1e-12
-        )
+        np.testing.assert_allclose(finite, np_occupancy_finite(t, pi_t, start, horizon), rtol=1e-11, atol=1e-12)
         disc = np.asarray(occ_jit(mdp, jnp.asarray(pi_t[0]), jnp.asarray(start)))
-        np.testing.assert_allclose(
-            disc, np_occupancy_discounted(t, pi_t[0], start, gamma), rtol=1e-10, atol=1e-12
-        )
+        np.testing.assert_allclose(disc, np_occupancy_discounted(t, pi_t[0], start, gamma), rtol=1e-10, atol=1e-12)
         np.testing.assert_allclose(disc.sum(), 1 / (1 - gamma), rtol=1e-10)
         np.testing.assert_allclose(
             occ_jit(mdp, jnp.asarray(pi_t[0]), jnp.asarray(start), discount=0.2),
@@ -459,15 +447,11 @@ def test_objectworld_mdp_matches_dense():
     v_d, q_d = vi_jit(dense, r)
     np.testing.assert_allclose(v_s, v_d, rtol=1e-5, atol=1e-4)
     np.testing.assert_allclose(q_s, q_d, rtol=1e-5, atol=1e-4)
-    np.testing.assert_allclose(
-        v_s, np_policy_iteration(t, np.asarray(r, np.float64), 0.9), rtol=1e-4, atol=1e-3
-    )
+    np.testing.assert_allclose(v_s, np_policy_iteration(t, np.asarray(r, np.float64), 0.9), rtol=1e-4, atol=1e-3)
     fin_s = soft_jit(world.mdp, r, horizon=6)
     np.testing.assert_allclose(fin_s.values, soft_jit(dense, r, horizon=6).values, rtol=1e-5, atol=1e-5)
     occ = occ_jit(world.mdp, fin_s.policy, world.mdp.init_dist, horizon=6)
-    np.testing.assert_allclose(
-        occ, occ_jit(dense, fin_s.policy, dense.init_dist, horizon=6), rtol=1e-5, atol=1e-6
-    )
+    np.testing.assert_allclose(occ, occ_jit(dense, fin_s.policy, dense.init_dist, horizon=6), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(np.sum(occ), 6.0, rtol=1e-5)
 
 
@@ -576,24 +560,18 @@ def test_grad_discounted_with_n_iter():
     gamma = 0.5
     with jax.enable_x64(True):
         mdp = from_dense(t, gamma, dtype=jnp.float64)
-        grad_hard = np.asarray(
-            jax.grad(lambda r: value_iteration(mdp, r, n_iter=100)[0].sum())(jnp.asarray(r0))
-        )
+        grad_hard = np.asarray(jax.grad(lambda r: value_iteration(mdp, r, n_iter=100)[0].sum())(jnp.asarray(r0)))
         assert np.all(np.isfinite(grad_hard))
         # VI is piecewise linear in r: the gradient is the discounted occupancy of the greedy policy
         _, q = value_iteration(mdp, jnp.asarray(r0), tol=1e-13)
         greedy = np.eye(3)[np.asarray(greedy_policy(q))]
-        np.testing.assert_allclose(
-            grad_hard, np_occupancy_discounted(t, greedy, np.ones(4), gamma), rtol=1e-8
-        )
+        np.testing.assert_allclose(grad_hard, np_occupancy_discounted(t, greedy, np.ones(4), gamma), rtol=1e-8)
 
         grad_soft = jax.grad(lambda r: soft_value_iteration(mdp, r, n_iter=100).values.sum())(jnp.asarray(r0))
         pi = np.asarray(soft_value_iteration(mdp, jnp.asarray(r0), tol=1e-13).policy)
         np.testing.assert_allclose(grad_soft, np_occupancy_discounted(t, pi, np.ones(4), gamma), rtol=1e-8)
         # without n_iter the while_loop fixed point is forward-differentiable
-        _, tangent = jax.jvp(
-            lambda r: value_iteration(mdp, r, tol=1e-13)[0], (jnp.asarray(r0),), (jnp.ones(4),)
-        )
+        _, tangent = jax.jvp(lambda r: value_iteration(mdp, r, tol=1e-13)[0], (jnp.asarray(r0),), (jnp.ones(4),))
         np.testing.assert_allclose(tangent, np_policy_evaluation(t, np.ones(4), greedy, gamma), rtol=1e-8)
 
 

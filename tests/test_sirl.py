@@ -459,9 +459,7 @@ def paper_fit(paper):
     def evd_of_w(w):
         return evd(stage.reward(w[None])).mean[0]
 
-    result = model_sirl.fit(
-        jax.random.key(100), world.mdp, world.features, demos, config=FAST_CONFIG, evd_fn=evd_of_w
-    )
+    result = model_sirl.fit(jax.random.key(100), world.mdp, world.features, demos, config=FAST_CONFIG, evd_fn=evd_of_w)
     return dict(paper, result=result)
 
 
@@ -504,9 +502,7 @@ def test_dsirl_runs_small(paper):
     world, demos = paper["world"], paper["demos"]
     hidden = (8,)
     config = sirl.SIRLConfig(covariance_type="diag", n0=64, growth=1, n_max=64, max_iterations=3, n_draws=100)
-    result = model_dsirl.fit(
-        jax.random.key(7), world.mdp, world.features, demos, config=config, hidden=hidden
-    )
+    result = model_dsirl.fit(jax.random.key(7), world.mdp, world.features, demos, config=config, hidden=hidden)
     n_features = world.features.shape[1]
     n_params = n_features * 8 + 8 + 8 + 1
     mix = result.mixture

@@ -169,9 +169,7 @@ def objectworld_from_objects(
     n = check_grid_size(grid_size)
     c = _check_n_colours(n_colours)
     if features not in OBJECTWORLD_FEATURES:
-        raise ValueError(
-            f"unknown objectworld features {features!r}; valid choices are {OBJECTWORLD_FEATURES}"
-        )
+        raise ValueError(f"unknown objectworld features {features!r}; valid choices are {OBJECTWORLD_FEATURES}")
     w = check_wind(cfg["wind"] if wind is None else wind, cfg["wind_mode"])
     objs = _check_objects(objects, n, c)
 
@@ -247,9 +245,7 @@ def _preset(preset: str) -> dict:
 
 def _check_n_colours(n_colours) -> int:
     if isinstance(n_colours, bool) or not isinstance(n_colours, numbers.Integral) or n_colours < 2:
-        raise ValueError(
-            f"n_colours must be an integer >= 2 (the reward uses colours 0 and 1), got {n_colours!r}"
-        )
+        raise ValueError(f"n_colours must be an integer >= 2 (the reward uses colours 0 and 1), got {n_colours!r}")
     return int(n_colours)
 
 

@@ -236,8 +236,6 @@ def _next_pow2(n: int) -> int:
     return 1 << max(0, int(np.ceil(np.log2(max(1, n)))))
 
 
-def ascend(
-    stage: FirstStage, params, demo_weights, *, m_steps: int, learning_rate: float, chunk=DEFAULT_CHUNK
-):
+def ascend(stage: FirstStage, params, demo_weights, *, m_steps: int, learning_rate: float, chunk=DEFAULT_CHUNK):
     """One-off convenience wrapper of :class:`Ascent` (compiles on each call; loops should keep an Ascent)."""
     return Ascent(stage, m_steps=m_steps, learning_rate=learning_rate, chunk=chunk)(params, demo_weights)

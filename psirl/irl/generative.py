@@ -45,9 +45,7 @@ def solution_set(
     ``evd_fn(W[B, P]) -> EVD[B]`` evaluates a batch of candidates.
     """
     if size < 1 or max_draws < 1 or batch_size < 1:
-        raise ValueError(
-            f"size, max_draws and batch_size must be >= 1, got {size}, {max_draws}, {batch_size}"
-        )
+        raise ValueError(f"size, max_draws and batch_size must be >= 1, got {size}, {max_draws}, {batch_size}")
     if not evd_below > 0 or min_distance < 0:
         raise ValueError(f"need evd_below > 0 and min_distance >= 0, got {evd_below}, {min_distance}")
     members: list[np.ndarray] = []
