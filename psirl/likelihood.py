@@ -77,13 +77,11 @@ def maxent_reward_gradient(
     """
     horizon = starts.shape[0]
     n_states, n_actions = mdp.n_states, mdp.n_actions
-    v = jnp.zeros_like(reward)
-    values, policies = [], []
-    for t in range(horizon):
-        q = jnp.broadcast_to(reward[:, None, :], (n_states, n_actions, reward.shape[1]))
-        if t > 0:
-            q = q + discount * expected_next(mdp, v)
-        v, pi = _soft_backup(q)
+    # t = H-1: Q = r for every action, so V = r + log A and pi is uniform (no exponentials needed)
+    v = reward + jnp.log(n_actions).astype(reward.dtype)
+    values, policies = [v], [jnp.full((n_states, n_actions, reward.shape[1]), 1.0 / n_actions, reward.dtype)]
+    for _ in range(1, horizon):
+        v, pi = _soft_backup(reward[:, None, :] + discount * expected_next(mdp, v))
         values.append(v)
         policies.append(pi)
     values, policies = values[::-1], policies[::-1]  # index t = 0..H-1

@@ -74,8 +74,8 @@ def propagate(mdp: TabularMDP, mass: jax.Array) -> jax.Array:
     """
     n_states, _, n_union = mdp.union_probs.shape
     per_pair = jnp.einsum("saj,sab->sjb", mdp.union_probs, mass).reshape(n_states * n_union, -1)
-    per_pair = jnp.concatenate([per_pair, jnp.zeros((1, per_pair.shape[1]), per_pair.dtype)])
-    return per_pair[mdp.predecessors].sum(axis=1)
+    # the pad index S * J is out of range: "fill" reads it as 0 (no copy of per_pair with a zero row)
+    return per_pair.at[mdp.predecessors].get(mode="fill", fill_value=0).sum(axis=1)
 
 
 def _soft_backup(q: jax.Array) -> tuple[jax.Array, jax.Array]:

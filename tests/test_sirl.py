@@ -47,6 +47,7 @@ seeds, measured z-scores had standard deviation 0.8-0.95 and mean within 0.2 of 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import math
 
@@ -75,7 +76,7 @@ LAM, M_STEPS, EPS = 0.05, 20, 0.5
 RHO = (1.0 - LAM * CURVATURE) ** M_STEPS  # ~0.358
 K_SUB = math.ceil(EPS * N_DEMOS)  # 10
 REG = 1e-6
-N_MC = 2048  # samples per MCEM iteration in the fixed-point tests (a power of two: no EM padding)
+N_MC = 2048  # samples per MCEM iteration in the fixed-point tests (whole ascent blocks: no padding)
 
 # c_i: correlated, off-centre (so neither the means nor the off-diagonal covariance are near 0)
 _rng = np.random.default_rng(0)
@@ -153,6 +154,25 @@ def history_without_time(history: dict) -> dict:
 
 
 # ------------------------------------------------------------------------------------ first stage
+
+
+def test_subset_mean_covariance_formula():
+    """``Cov(c_O) = S_pop / k * (n - k) / (n - 1)`` for uniform subsets without replacement: exactly, by
+    enumerating every subset of a small population, and for the subsets draw_subsets makes (n = 20, k = 10)."""
+    rng = np.random.default_rng(1)
+    pop = rng.standard_normal((8, 2))
+    k = 3
+    means = np.array([pop[list(idx)].mean(axis=0) for idx in itertools.combinations(range(8), k)])
+    np.testing.assert_allclose(means.mean(axis=0), pop.mean(axis=0), atol=1e-12)
+    np.testing.assert_allclose(
+        np.cov(means.T, bias=True), np.cov(pop.T, bias=True) / k * (8 - k) / 7, rtol=1e-12, atol=1e-12
+    )
+    n_samples = 20000
+    subsets = np.asarray(sirl.draw_subsets(jax.random.key(2), N_DEMOS, n_samples, K_SUB), np.float64)
+    c_o = subsets.T @ C_NP / K_SUB
+    # the sample covariance of 20000 near-Gaussian draws: relative SE ~ sqrt(2 / 20000) = 1% on the diagonal
+    np.testing.assert_allclose(np.cov(c_o.T), COV_C_O, rtol=0.05, atol=0.05 * np.abs(COV_C_O).max())
+    np.testing.assert_allclose(c_o.mean(axis=0), C_BAR, atol=4 * np.sqrt(np.diag(COV_C_O) / n_samples).max())
 
 
 def test_numpyro_first_stage_one_step_is_the_analytic_gradient():
@@ -474,11 +494,11 @@ def test_same_seed_same_result_models_sirl(paper):
     assert not np.array_equal(a.draws, c.draws)
 
 
-# Measured (world 0, key 100, FAST_CONFIG): SIRL mixture-mean EVD 0.39 after 6 iterations (0.38 with the
-# paper's doubling 10..320); the mean EVD of 200 draws from Theta2^0 is 5.10 (10% quantile 0.70, min
-# 0.09). Worlds 1 and 2: 0.11 vs 6.96 and 0.19 vs 7.07. With the full defaults (15 iterations, N_t up to
-# 5120; not converged on any of the three, as design.md section 7 predicts): 0.38, 0.11, 0.24. The ratio
-# asked for, 0.2, leaves a factor 2.6 of room on world 0 (ratio 0.077) and more on the others.
+# Measured (key 100 + world seed): SIRL mixture-mean EVD after FAST_CONFIG's 6 iterations, worlds 0 / 1 / 2:
+# 0.394 / 0.108 / 0.191 (0.38 / 0.11 / 0.19 with the paper's doubling 10..320); with the full defaults (15
+# iterations, N_t up to 5120, not converged on any of the three, as design.md section 7 predicts): 0.381 /
+# 0.108 / 0.240. The mean EVD of 200 draws from Theta2^0: 4.64 / 4.34 / 4.71 (25% quantiles 1.02 / 0.54 /
+# 0.89). The ratio asked for, 0.2, leaves a factor 2.4 of room on world 0 (ratio 0.085) and more elsewhere.
 EVD_RATIO = 0.2
 
 

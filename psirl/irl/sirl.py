@@ -172,10 +172,9 @@ def init(key: jax.Array, *, n_params: int, config: SIRLConfig = SIRLConfig()) ->
     return MCEMState(key, mix, int(config.n0), 0, 0, False)
 
 
-def _em(x, n: int, init_mixture, config: SIRLConfig):
-    """EM on the first ``n`` rows of ``x`` (the rest carry zero weight): ``x`` arrives padded to whole ascent
-    blocks, so EM compiles once per padded size (five with the default schedule), not once per N_t."""
-    weight = jnp.asarray(np.arange(x.shape[0]) < n, dtype=x.dtype)
+def _em(x, weight, init_mixture, config: SIRLConfig):
+    """EM on the rows of ``x`` with weight 1 (the rest: padding and non-finite samples, weight 0). ``x``
+    arrives padded to whole ascent blocks, so EM compiles once per padded size, not once per N_t."""
     return gmm.fit_em(
         x,
         init_mixture,
@@ -185,6 +184,16 @@ def _em(x, n: int, init_mixture, config: SIRLConfig):
         reg_covar=config.reg_covar,
         sample_weight=weight,
     )
+
+
+@jax.jit
+def _usable(w_m, n):
+    """Rows to fit: the first ``n`` (the rest pad the block) that are finite. Non-finite rows are zeroed,
+    because a zero weight does not cancel a NaN. Returns ``(x, weight, n_nonfinite among the first n)``."""
+    valid = jnp.arange(w_m.shape[0]) < n
+    finite = jnp.all(jnp.isfinite(w_m), axis=1)
+    x = jnp.where(finite[:, None], w_m, 0.0)
+    return x, (valid & finite).astype(w_m.dtype), jnp.sum(valid & ~finite)
 
 
 @functools.partial(jax.jit, static_argnums=(2, 3, 4))
@@ -219,10 +228,9 @@ def step(
     padded = ascent.padded_size(n)  # draw whole blocks: the padding samples are real draws, never used
     w, weights = _draw(k_step, state.mixture, padded, stage.n_demos, subset_size(stage.n_demos, config.eps))
     w_m, log_g, _ = ascent(w, weights)
-    valid = jnp.arange(padded) < n
-    n_bad = int(jnp.sum(valid & ~jnp.all(jnp.isfinite(w_m), axis=1)))
-    new_mixture, em_info = _em(w_m, n, state.mixture, config)
-    change, mean_ll = _iteration_stats(new_mixture, state.mixture, log_g, valid, config.stop_on, config.delta)
+    x, weight, n_bad = _usable(w_m, n)
+    new_mixture, em_info = _em(x, weight, state.mixture, config)
+    change, mean_ll = _iteration_stats(new_mixture, state.mixture, log_g, weight > 0, config.stop_on, config.delta)
     change = float(change)
     stable = state.stable_count + 1 if change < config.eps_mcem else 0
     converged = stable >= config.n_consecutive
