@@ -16,7 +16,9 @@ compiled function serves every Monte Carlo sample size ``N_t``.
 from __future__ import annotations
 
 import functools
+import os
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, NamedTuple
 
 import jax
@@ -30,8 +32,9 @@ from psirl.mdp import Demos, TabularMDP, check_demos, check_features
 
 __all__ = ["FirstStage", "maxent_first_stage", "numpyro_first_stage", "ascend", "DEFAULT_CHUNK"]
 
-#: Samples per compiled first-stage call (the benchmark's best throughput on 2 CPU cores was near here).
-DEFAULT_CHUNK = 512
+#: Samples per compiled first-stage call. On 2 CPU cores with one thread per core, blocks of 128-256 gave
+#: the highest throughput (about 280,000 steps/s; 512: 256,000; 5120: 156,000), measured on the paper's world.
+DEFAULT_CHUNK = 256
 
 
 class FirstStage(NamedTuple):
@@ -142,14 +145,13 @@ def _ascent_fn(gradient: Callable, prepare: Callable | None, m_steps: int, learn
     def run(data, params, demo_weights):
         context = demo_weights if prepare is None else prepare(data, demo_weights)
 
-        def body(_, carry):
-            p, _ = carry
-            g, log_g = gradient(data, p, context)
-            return p + learning_rate * g, log_g
+        def body(_, p):
+            return p + learning_rate * gradient(data, p, context)[0]
 
-        init_log_g = jnp.zeros(params.shape[0], params.dtype)
-        p, log_g = jax.lax.fori_loop(0, m_steps, body, (params, init_log_g))
-        return p, log_g
+        # log g is only reported for the last step: leaving it out of the loop lets XLA drop its computation
+        p = jax.lax.fori_loop(0, m_steps - 1, body, params)
+        g, log_g = gradient(data, p, context)
+        return p + learning_rate * g, log_g
 
     return jax.jit(run)
 
@@ -185,14 +187,14 @@ class Ascent:
         if padded != n:
             params, demo_weights = _pad_samples(params, demo_weights, padded)
         place = _sample_sharding(size, jax.device_count())
-        outs = [
-            self._run(
-                self.stage.data,
-                place(_block(params, i, size, 0), 0),
-                place(_block(demo_weights, i, size, 1), 1),
-            )
-            for i in range(padded // size)
-        ]
+
+        def run_block(i):
+            args = place(_block(params, i, size, 0), 0), place(_block(demo_weights, i, size, 1), 1)
+            return jax.block_until_ready(self._run(self.stage.data, *args))
+
+        n_blocks = padded // size
+        pool = _cpu_pool() if n_blocks > 1 else None
+        outs = list(pool.map(run_block, range(n_blocks))) if pool else [run_block(i) for i in range(n_blocks)]
         p, log_g, n_bad = _join(tuple(o[0] for o in outs), tuple(o[1] for o in outs), n)
         return p, log_g, n_bad
 
@@ -215,6 +217,21 @@ def _block(x, i, size, axis):
 def _join(params, log_g, n):
     p = jnp.concatenate(params)[:n]
     return p, jnp.concatenate(log_g)[:n], jnp.sum(~jnp.all(jnp.isfinite(p), axis=1))
+
+
+@functools.cache
+def _cpu_pool() -> ThreadPoolExecutor | None:
+    """Threads that run blocks concurrently on a CPU backend, one per core.
+
+    XLA's CPU backend spreads one small op over several cores poorly: on 2 cores, running two 512-sample
+    blocks at once in two threads was 1.9x faster than one call per block (analysis/benchmark.py). The
+    blocks are independent and their results are joined in order, so the output does not depend on the
+    thread schedule. On accelerators, calls are dispatched asynchronously and no pool is used.
+    """
+    if jax.default_backend() != "cpu":
+        return None
+    workers = min(8, os.cpu_count() or 1)
+    return ThreadPoolExecutor(max_workers=workers, thread_name_prefix="psirl-first-stage") if workers > 1 else None
 
 
 def _sample_sharding(size: int, n_dev: int):
