@@ -3,8 +3,8 @@
 ``python -m analysis.compare`` (quick: 2 worlds) or ``--full`` (10 worlds). Paper setting: 10x10 objectworld,
 25 objects, 2 colours, continuous features, gamma 0.9, 20 optimal demos of length 5. For every world seed the
 four methods see the same world and demos. Baselines run twice: at the paper's budget (20 epochs, plain
-gradient ascent, rate 0.01) and to convergence (Adam); SIRL and DSIRL run with every paper default to the
-MCEM stopping rule or its iteration cap.
+gradient ascent, rate 0.01) and in a long run towards convergence (Adam); SIRL and DSIRL run with every paper
+default to the MCEM stopping rule or its iteration cap.
 
 Writes, under ``--out`` (default ``results/compare``): one netCDF DataTree per (world, method), ``summary.json``
 and ``report.md`` (EVD mean / sum / L2 as mean ± standard error and a 95% t-interval over worlds, runtimes,
@@ -75,12 +75,12 @@ def _methods(config: CompareConfig):
             "point",
             lambda k, w, d: fit_maxent(k, w.mdp, w.features, d, config=budget),
         ),
-        "maxent (converged)": ("point", lambda k, w, d: fit_maxent(k, w.mdp, w.features, d, config=conv)),
+        "maxent (long run)": ("point", lambda k, w, d: fit_maxent(k, w.mdp, w.features, d, config=conv)),
         "deepmaxent (paper budget)": (
             "point",
             lambda k, w, d: fit_deep_maxent(k, w.mdp, w.features, d, config=budget),
         ),
-        "deepmaxent (converged)": (
+        "deepmaxent (long run)": (
             "point",
             lambda k, w, d: fit_deep_maxent(k, w.mdp, w.features, d, config=deep_conv),
         ),
@@ -139,7 +139,7 @@ def run(config: CompareConfig, out: Path, *, progress: bool) -> dict:
                 }
             wall = time.perf_counter() - t0
             metrics = evaluate_reward(world.mdp, world.true_reward, reward)
-            save_result(tree, out / f"world{seed}_{name.split()[0]}{'_conv' if 'converged' in name else ''}.nc")
+            save_result(tree, out / f"world{seed}_{name.split()[0]}{'_long' if 'long run' in name else ''}.nc")
             rows.append({"seed": seed, "method": name, "wall_time": wall, **metrics, **extra})
             if progress:
                 print(
@@ -176,8 +176,8 @@ def _report(config: CompareConfig, summary: dict, rows: list[dict]) -> str:
         f"{n} random world(s) (seeds {list(config.seeds)}), the same world and demos for every method.",
         "",
         "**Fairness.** MaxEnt and Deep MaxEnt are run at the paper's budget (20 epochs of plain gradient ascent, "
-        f"rate 0.01) and to convergence (Adam, {config.converged_epochs} epochs); rows say which. SIRL and DSIRL "
-        "use every paper default and stop by the MCEM rule or after "
+        f"rate 0.01) and in a long run towards convergence (Adam, {config.converged_epochs} epochs); rows say "
+        "which. SIRL and DSIRL use every paper default and stop by the MCEM rule or after "
         f"{config.sirl_max_iterations} iterations; their EVD is that of the mixture mean (the paper's headline).",
         "",
         "**EVD aggregate.** `evd_mean` is Levine's definition (mean over states of V* - V^pi, design.md section 9); "
@@ -185,18 +185,22 @@ def _report(config: CompareConfig, summary: dict, rows: list[dict]) -> str:
         "(MaxEnt / DeepMaxEnt / SIRL / DSIRL) without naming its aggregate; their scale fits `evd_l2`. They are "
         "not the same measurement (other worlds, other code), so no row here reproduces them.",
         "",
-        "Values: mean ± standard error over worlds; 95% t-intervals in summary.json.",
+        "Values: mean ± standard error over worlds; 95% t-intervals in summary.json. `converged` counts the worlds "
+        "where the fit met its own criterion (baselines: final gradient norm per demo step below 1e-3; SIRL/DSIRL: "
+        "the MCEM rule). Deep MaxEnt's likelihood has no maximum for a flexible reward on stochastic dynamics "
+        "(it can grow without bound), so its long run is a long run, not a converged one.",
         "",
-        "| method | EVD mean | EVD sum | EVD L2 | reward corr. | mispredicted | wall s | paper |",
-        "|---|---|---|---|---|---|---|---|",
+        "| method | EVD mean | EVD sum | EVD L2 | reward corr. | mispredicted | wall s | converged | paper |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for method, s in summary.items():
+        flags = [r["converged"] for r in rows if r["method"] == method]
         paper = PAPER_EVD.get(method.split()[0])
-        paper_text = f"{paper}" if paper is not None and "converged" not in method else ""
+        paper_text = f"{paper}" if paper is not None and "long run" not in method else ""
         lines.append(
             f"| {method} | {_fmt(s['evd_mean'], 4)} | {_fmt(s['evd_sum'], 2)} | {_fmt(s['evd_l2'], 2)} | "
             f"{_fmt(s['reward_correlation'])} | {_fmt(s['misprediction'])} | {_fmt(s['wall_time'], 2)} | "
-            f"{paper_text} |"
+            f"{sum(flags)}/{len(flags)} | {paper_text} |"
         )
     lines += [
         "",
