@@ -17,8 +17,8 @@ from psirl.irl.first_stage import _flat_spec, maxent_first_stage
 from psirl.likelihood import trajectory_likelihood
 from psirl.mixture import GaussianMixture
 
-#: Hidden layer widths of the DSIRL network.
-HIDDEN = (16, 16)
+#: Hidden layer widths of the DSIRL network (the same network as Deep MaxEnt's default).
+HIDDEN = rewards.DEFAULT_HIDDEN
 
 #: DSIRL's defaults: the SIRL defaults with diagonal covariances.
 CONFIG = sirl.SIRLConfig(covariance_type="diag")

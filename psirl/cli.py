@@ -137,9 +137,9 @@ def _add_deep_maxent_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--hidden",
         type=_hidden_sizes,
-        default=(32, 32),
+        default=(16, 16),
         metavar="N[,N...]",
-        help="hidden layer widths of the sigmoid MLP reward (default: 32,32)",
+        help="hidden layer widths of the sigmoid MLP reward (default: 16,16, as DSIRL)",
     )
 
 

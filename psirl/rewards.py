@@ -16,6 +16,11 @@ import jax.numpy as jnp
 from jax.flatten_util import ravel_pytree
 
 
+#: Hidden widths of the MLP reward shared by Deep MaxEnt and DSIRL (the paper's "3-layer fully connected with
+#: sigmoid" does not give widths; one network for both keeps the comparison fair).
+DEFAULT_HIDDEN = (16, 16)
+
+
 class RewardModel(NamedTuple):
     """``init(key) -> params``; ``apply(params, features[S, D]) -> r[S]``; ``name`` for records."""
 
@@ -41,7 +46,7 @@ def linear(n_features: int, *, init_scale: float = 1.0) -> RewardModel:
 def mlp(
     n_features: int,
     *,
-    hidden: tuple[int, ...] = (32, 32),
+    hidden: tuple[int, ...] = DEFAULT_HIDDEN,
     activation: Callable[[jax.Array], jax.Array] = jax.nn.sigmoid,
     init_scale: float = 1.0,
 ) -> RewardModel:

@@ -140,7 +140,7 @@ def fit_deep_maxent(
     demos,
     *,
     config: PointFitConfig = PointFitConfig(),
-    hidden=(32, 32),
+    hidden=rewards.DEFAULT_HIDDEN,
     activation: Any = None,
 ) -> PointFitResult:
     """Deep MaxEnt IRL: the reward is an MLP of the features (sigmoid hidden layers by default)."""

@@ -1,0 +1,598 @@
+"""Diagnostics for every method's result DataTree (design.md sections 8 and 11): summaries, warnings,
+and a comparison of two reward distributions on the same world.
+
+- :func:`summary`: an ArviZ summary (``arviz_stats.summary``) of the reward weights ``posterior/W``: mean,
+  sd, credible interval, bulk/tail ESS, R-hat (and MCSE). For a point fit (one draw) sd, ESS and R-hat are
+  undefined and come out NaN; for one chain R-hat is NaN.
+- :func:`check`: a list of :class:`Warning` s ``(code, message, threshold)``. Which checks run depends on
+  what the tree holds, not on its method name alone:
+
+  ==============================  ==============================================================  ==========
+  code                            fires when                                                      applies to
+  ==============================  ==============================================================  ==========
+  ``rhat``                        rank-normalised split R-hat > :data:`RHAT_MAX` (or undefined)    MCMC
+  ``ess_bulk`` / ``ess_tail``     ESS < :data:`ESS_MIN_PER_CHAIN` x chains (or undefined)          MCMC
+  ``divergences``                 more than :data:`MAX_DIVERGENCES` divergent transitions          MCMC
+  ``few_chains``                  fewer than :data:`MIN_CHAINS` chains                             MCMC
+  ``mcem_not_converged``          MCEM stopping rule never held (``mcem`` attrs ``converged=0``)   SIRL/DSIRL
+  ``em_not_converged``            the last iteration's EM hit ``max_em_iter``                      SIRL/DSIRL
+  ``empty_component``             ``n_empty > 0`` at the last iteration, or ``alpha_k N_t`` below  SIRL/DSIRL
+                                  :data:`psirl.mixture.EMPTY_COMPONENT_THRESHOLD`
+  ``collapsed_component``         ``alpha_k`` < :data:`COMPONENT_WEIGHT_MIN`, or the smallest      SIRL/DSIRL
+                                  eigenvalue of ``Sigma_k`` < :data:`COLLAPSE_EIG_FACTOR` x
+                                  ``reg_covar``
+  ``near_singular_covariance``    condition number of ``Sigma_k`` > :data:`COND_MAX` (or not       SIRL/DSIRL
+                                  positive definite)
+  ``nonfinite_samples``           first-stage samples were non-finite (``mcem/n_nonfinite``)       SIRL/DSIRL
+  ``optimizer_not_converged``     ``optimization`` attrs ``converged=0``                           MaxEnt
+  ``nonfinite_values``            NaN/inf in posterior, mixture or optimization arrays             all
+  ==============================  ==============================================================  ==========
+
+  A result is treated as MCMC when its posterior has more than one draw and either its ``sample_stats``
+  has ``diverging`` or its ``method`` attribute is ``"birl"``. SIRL's posterior draws are i.i.d. draws
+  from the fitted mixture, so R-hat/ESS say nothing about them and are not checked.
+- :func:`diagnose`: ``{"method", "summary", "warnings"}`` as plain JSON (NaN becomes ``None``).
+- :func:`energy_distance` and :func:`compare_distributions`: distances between two reward distributions.
+
+Layouts read (:mod:`psirl.io`): ``posterior/W[chain, draw, ...]`` (any name for the weight dimension, e.g.
+``W_dim_0`` from ``arviz.from_numpyro``; extra dimensions are flattened), ``posterior/reward[chain, draw,
+state]``, ``sample_stats/diverging``, ``mixture`` and ``mcem`` groups, ``optimization`` group, root attrs
+``method`` and ``config`` (JSON).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import warnings as _warnings
+from typing import Any, NamedTuple
+
+import numpy as np
+import xarray as xr
+
+from psirl.mixture import EMPTY_COMPONENT_THRESHOLD
+
+__all__ = [
+    "Warning",
+    "RHAT_MAX",
+    "ESS_MIN_PER_CHAIN",
+    "MIN_CHAINS",
+    "MAX_DIVERGENCES",
+    "COMPONENT_WEIGHT_MIN",
+    "COLLAPSE_EIG_FACTOR",
+    "COND_MAX",
+    "DEFAULT_REG_COVAR",
+    "summary",
+    "check",
+    "diagnose",
+    "is_mcmc",
+    "weight_draws",
+    "reward_draws",
+    "mean_reward",
+    "energy_distance",
+    "compare_distributions",
+]
+
+# ------------------------------------------------------------------------------------------ thresholds
+
+#: R-hat above this flags non-convergence. Vehtari, Gelman, Simpson, Carpenter & Buerkner (2021),
+#: "Rank-normalization, folding, and localization: an improved R-hat for assessing convergence of MCMC",
+#: Bayesian Analysis 16(2), 667-718, Section 4: use the sample only if R-hat < 1.01.
+RHAT_MAX = 1.01
+
+#: Bulk and tail ESS must each be at least this many per chain (400 in total with the recommended four
+#: chains). Vehtari et al. (2021), Section 4: "ESS > 400" with four chains, i.e. 100 per chain, so that
+#: R-hat and the MCSE estimates themselves are reliable.
+ESS_MIN_PER_CHAIN = 100
+
+#: Fewer chains than this flags the run: R-hat needs several chains started apart to detect
+#: non-mixing. Vehtari et al. (2021), Section 4: "we recommend running at least four chains".
+MIN_CHAINS = 4
+
+#: Any divergent transition flags the run: HMC divergences mean the sampler could not follow the
+#: posterior's geometry and estimates may be biased. Betancourt (2017), "A conceptual introduction to
+#: Hamiltonian Monte Carlo", arXiv:1701.02434, Section 6.2; Stan's default diagnostics warn on any.
+MAX_DIVERGENCES = 0
+
+#: A mixture component with less mass than this is *collapsed*: it is expected to supply fewer than one
+#: of the 1000 posterior draws SIRL saves by default (``SIRLConfig.n_draws``), so it no longer describes
+#: the reward distribution. (Not from the paper; a psirl choice.)
+COMPONENT_WEIGHT_MIN = 1e-3
+
+#: A component whose covariance has an eigenvalue below this multiple of ``reg_covar`` has collapsed onto
+#: a point or a subspace: EM's M step adds ``reg_covar * I`` to every covariance (psirl.mixture, as
+#: scikit-learn), so the smallest possible eigenvalue is ``reg_covar`` itself. (A psirl choice.)
+COLLAPSE_EIG_FACTOR = 10.0
+
+#: Covariances with a condition number above this are near-singular *in float32*, the precision the
+#: mixtures are fitted and stored in: a Cholesky solve's relative error is about ``cond * u``
+#: (Higham 2002, "Accuracy and Stability of Numerical Algorithms", Section 10.1), and float32's
+#: ``u = 2**-24 ~ 6e-8``, so at ``cond ~ 1e7`` no correct digit is left in densities and draws.
+COND_MAX = 1e7
+
+#: ``reg_covar`` assumed when a result's config does not record one (SIRLConfig's default, design.md
+#: section 7).
+DEFAULT_REG_COVAR = 1e-6
+
+_SAMPLE_DIMS = ("chain", "draw")
+
+
+class Warning(NamedTuple):  # the name the issue asks for; shadows the builtin in this module only
+    """One diagnostic finding: a stable ``code`` (see the module table), a human ``message``, and the
+    ``threshold`` it was judged against (``None`` where there is none)."""
+
+    code: str
+    message: str
+    threshold: float | None
+
+    def as_dict(self) -> dict:
+        return {"code": self.code, "message": self.message, "threshold": _json_number(self.threshold)}
+
+
+# ------------------------------------------------------------------------------------------- accessors
+
+
+def _config(tree: xr.DataTree) -> dict:
+    text = tree.attrs.get("config")
+    if not text:
+        return {}
+    try:
+        config = json.loads(text) if isinstance(text, str) else dict(text)
+    except (ValueError, TypeError):
+        return {}
+    return config if isinstance(config, dict) else {}
+
+
+def _method(tree: xr.DataTree) -> str:
+    return str(tree.attrs.get("method", "unknown"))
+
+
+def _group(tree: xr.DataTree, name: str) -> xr.Dataset | None:
+    return tree[name].to_dataset() if name in tree.children else None
+
+
+def _per_draw(da: xr.DataArray, what: str) -> np.ndarray:
+    """``da`` as ``[chain, draw, n]``: the sample dims first, every other dim flattened into the last."""
+    missing = [d for d in _SAMPLE_DIMS if d not in da.dims]
+    if missing:
+        raise ValueError(f"{what} lacks the sample dimension(s) {missing}; dims are {da.dims}")
+    other = [d for d in da.dims if d not in _SAMPLE_DIMS]
+    values = da.transpose(*_SAMPLE_DIMS, *other).values
+    return values.reshape(values.shape[0], values.shape[1], -1)
+
+
+def _posterior(tree: xr.DataTree) -> xr.Dataset:
+    post = _group(tree, "posterior")
+    if post is None:
+        raise ValueError("result has no posterior group")
+    return post
+
+
+def weight_draws(tree: xr.DataTree) -> np.ndarray:
+    """The reward-weight draws ``posterior/W`` as ``[chain, draw, weight]``."""
+    post = _posterior(tree)
+    if "W" not in post.data_vars:
+        raise ValueError("result has no posterior weights (variable posterior/W)")
+    return _per_draw(post["W"], "posterior/W")
+
+
+def reward_draws(tree: xr.DataTree) -> np.ndarray:
+    """The reward-map draws ``posterior/reward`` as ``[chain, draw, state]``."""
+    post = _posterior(tree)
+    if "reward" not in post.data_vars:
+        raise ValueError("result has no posterior reward (variable posterior/reward)")
+    return _per_draw(post["reward"], "posterior/reward")
+
+
+def mean_reward(tree: xr.DataTree) -> np.ndarray:
+    """``E[r]``: the mean of the reward-map draws over all chains and draws (``[state]``).
+
+    (For SIRL this is the mean of the saved draws' rewards, not the reward of the mixture mean that
+    ``psirl evaluate`` reports; for linear rewards they agree up to Monte Carlo error.)
+    """
+    draws = reward_draws(tree)
+    return draws.reshape(-1, draws.shape[-1]).mean(axis=0)
+
+
+def is_mcmc(tree: xr.DataTree) -> bool:
+    """Whether the posterior holds MCMC chains: several draws and ``sample_stats/diverging``, or method
+    ``"birl"``."""
+    post = _posterior(tree)
+    n_draws = int(post.sizes.get("chain", 1)) * int(post.sizes.get("draw", 1))
+    stats = _group(tree, "sample_stats")
+    has_diverging = stats is not None and "diverging" in stats.data_vars
+    return n_draws > 1 and (has_diverging or _method(tree) == "birl")
+
+
+# --------------------------------------------------------------------------------------------- summary
+
+
+def summary(tree: xr.DataTree, *, ci_prob: float | None = None, var_name: str = "W"):
+    """ArviZ summary of the reward weights: a ``pandas.DataFrame``, one row per weight (``W[0]``, ...),
+    columns ``mean, sd, eti{ci}_lb, eti{ci}_ub, ess_bulk, ess_tail, r_hat, mcse_mean, mcse_sd`` (the
+    interval is ArviZ's default, an 89% equal-tailed interval, unless ``ci_prob`` is given). Values are
+    not rounded. Undefined statistics (sd/ESS/R-hat of a single draw, R-hat of one chain) are NaN.
+    """
+    from arviz_stats import summary as az_summary
+
+    post = _posterior(tree)
+    if var_name not in post.data_vars:
+        raise ValueError(f"result has no posterior variable {var_name!r}")
+    data = xr.DataTree.from_dict({"posterior": post[[var_name]]})
+    with _warnings.catch_warnings():
+        # constant or single draws: ArviZ computes 0/0 and returns NaN, which is the documented answer
+        _warnings.simplefilter("ignore", RuntimeWarning)
+        return az_summary(data, var_names=[var_name], ci_prob=ci_prob, round_to="none")
+
+
+# ----------------------------------------------------------------------------------------------- check
+
+
+def _fmt(value) -> str:
+    return "undefined" if value is None or not np.isfinite(value) else f"{value:.4g}"
+
+
+def _worst(labels, values, *, largest: bool) -> str:
+    """``"<value> at <label>"`` for the worst value (NaN counts as worst)."""
+    values = np.asarray(values, dtype=float)
+    key = np.where(np.isnan(values), np.inf if largest else -np.inf, values)
+    i = int(np.argmax(key) if largest else np.argmin(key))
+    return f"{_fmt(values[i])} at {labels[i]}"
+
+
+def _check_mcmc(tree: xr.DataTree) -> list[Warning]:
+    out: list[Warning] = []
+    post = _posterior(tree)
+    n_chains = int(post.sizes.get("chain", 1))
+    if n_chains < MIN_CHAINS:
+        out.append(
+            Warning(
+                "few_chains",
+                f"{n_chains} chain(s); at least {MIN_CHAINS} are recommended to assess convergence "
+                "(Vehtari et al. 2021)",
+                MIN_CHAINS,
+            )
+        )
+    table = summary(tree)
+    labels = list(table.index)
+    n_weights = len(labels)
+    if n_chains >= 2:  # R-hat is undefined for one chain (reported as few_chains above)
+        rhat = table["r_hat"].to_numpy(dtype=float)
+        bad = ~(rhat <= RHAT_MAX)  # NaN (e.g. every chain constant) counts as failing
+        if bad.any():
+            out.append(
+                Warning(
+                    "rhat",
+                    f"R-hat above {RHAT_MAX} for {int(bad.sum())} of {n_weights} weights "
+                    f"(largest {_worst(labels, rhat, largest=True)}): the chains have not mixed",
+                    RHAT_MAX,
+                )
+            )
+    floor = ESS_MIN_PER_CHAIN * n_chains
+    for column, kind in (("ess_bulk", "bulk"), ("ess_tail", "tail")):
+        ess = table[column].to_numpy(dtype=float)
+        bad = ~(ess >= floor)
+        if bad.any():
+            out.append(
+                Warning(
+                    column,
+                    f"{kind} ESS below {floor} ({ESS_MIN_PER_CHAIN} per chain x {n_chains}) for "
+                    f"{int(bad.sum())} of {n_weights} weights (smallest {_worst(labels, ess, largest=False)})",
+                    float(floor),
+                )
+            )
+    stats = _group(tree, "sample_stats")
+    if stats is not None and "diverging" in stats.data_vars:
+        diverging = np.asarray(stats["diverging"].values)
+        n_div = int(np.sum(diverging.astype(bool)))
+        if n_div > MAX_DIVERGENCES:
+            out.append(
+                Warning(
+                    "divergences",
+                    f"{n_div} divergent transition(s) of {diverging.size}: estimates may be biased "
+                    "(reparameterise or raise target_accept_prob)",
+                    MAX_DIVERGENCES,
+                )
+            )
+    return out
+
+
+def _last(ds: xr.Dataset, name: str):
+    if name not in ds.data_vars or ds[name].size == 0:
+        return None
+    return np.asarray(ds[name].values).reshape(-1)[-1]
+
+
+def _check_mcem(tree: xr.DataTree, config: dict) -> list[Warning]:
+    mcem = _group(tree, "mcem")
+    out: list[Warning] = []
+    if mcem is None:
+        return out
+    eps_mcem = config.get("eps_mcem")
+    converged = mcem.attrs.get("converged", tree.attrs.get("converged"))
+    if converged is not None and not int(converged):
+        n_iter = mcem.attrs.get("n_iterations", mcem.sizes.get("iteration", "?"))
+        change = _last(mcem, "relative_change")
+        out.append(
+            Warning(
+                "mcem_not_converged",
+                f"MCEM stopped after {n_iter} iterations without meeting its stopping rule "
+                f"(relative change {_fmt(change)} at the last iteration, threshold eps_mcem={_fmt(eps_mcem)}, "
+                f"needed {config.get('n_consecutive', '?')} times in a row)",
+                None if eps_mcem is None else float(eps_mcem),
+            )
+        )
+    em_converged = _last(mcem, "em_converged")
+    if em_converged is not None and not bool(em_converged):
+        max_em = config.get("max_em_iter")
+        out.append(
+            Warning(
+                "em_not_converged",
+                f"the last iteration's EM stopped at {_last(mcem, 'em_iterations')} iterations without "
+                f"converging (tolerance {_fmt(config.get('em_tol'))})",
+                None if max_em is None else float(max_em),
+            )
+        )
+    n_nonfinite = np.asarray(mcem["n_nonfinite"].values) if "n_nonfinite" in mcem.data_vars else np.zeros(0)
+    if np.sum(n_nonfinite) > 0:
+        iters = np.flatnonzero(n_nonfinite > 0) + 1
+        out.append(
+            Warning(
+                "nonfinite_samples",
+                f"{int(np.sum(n_nonfinite))} non-finite first-stage sample(s) were dropped from EM "
+                f"(iterations {', '.join(map(str, iters[:10]))}{' ...' if len(iters) > 10 else ''}): "
+                "lower the learning rate",
+                0.0,
+            )
+        )
+    return out
+
+
+def _check_mixture(tree: xr.DataTree, config: dict) -> list[Warning]:
+    mix = _group(tree, "mixture")
+    out: list[Warning] = []
+    if mix is None or not {"weights", "covariances"} <= set(mix.data_vars):
+        return out
+    weights = np.asarray(mix["weights"].values, dtype=np.float64)
+    cov = np.asarray(mix["covariances"].values, dtype=np.float64)
+    mcem = _group(tree, "mcem")
+    n_empty_last = _last(mcem, "n_empty") if mcem is not None else None
+    n_last = _last(mcem, "n_samples") if mcem is not None else None
+    reg_covar = float(config.get("reg_covar", DEFAULT_REG_COVAR))
+
+    empty = set()
+    if n_last is not None:
+        empty = set(np.flatnonzero(weights * float(n_last) < EMPTY_COMPONENT_THRESHOLD).tolist())
+    if (n_empty_last is not None and int(n_empty_last) > 0) or empty:
+        which = f" (components {sorted(empty)})" if empty else ""
+        count = max(len(empty), int(n_empty_last or 0))
+        out.append(
+            Warning(
+                "empty_component",
+                f"{count} empty mixture component(s){which}: effective sample count below "
+                f"{EMPTY_COMPONENT_THRESHOLD} at the last EM step (their mean and covariance are stale); "
+                "consider fewer components",
+                EMPTY_COMPONENT_THRESHOLD,
+            )
+        )
+
+    light = np.flatnonzero(weights < COMPONENT_WEIGHT_MIN)
+    if light.size:
+        out.append(
+            Warning(
+                "collapsed_component",
+                f"component(s) {light.tolist()} have weight below {COMPONENT_WEIGHT_MIN} "
+                f"(smallest {_fmt(weights.min())}): they carry almost no mass",
+                COMPONENT_WEIGHT_MIN,
+            )
+        )
+    finite = np.all(np.isfinite(cov.reshape(cov.shape[0], -1)), axis=1)
+    eig = np.full(cov.shape[:2], np.nan)
+    if finite.any():
+        eig[finite] = np.linalg.eigvalsh(0.5 * (cov[finite] + np.swapaxes(cov[finite], -1, -2)))
+    smallest, largest = eig.min(axis=1), eig.max(axis=1)
+    floor = COLLAPSE_EIG_FACTOR * reg_covar
+    thin = np.flatnonzero(finite & (smallest < floor))
+    if thin.size:
+        out.append(
+            Warning(
+                "collapsed_component",
+                f"component(s) {thin.tolist()} have a covariance eigenvalue below {COLLAPSE_EIG_FACTOR:g} x "
+                f"reg_covar = {floor:.3g} (smallest {_fmt(smallest[thin].min())}): collapsed onto a point or "
+                "subspace",
+                floor,
+            )
+        )
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cond = np.where(smallest > 0, largest / smallest, np.inf)
+    singular = np.flatnonzero(finite & (cond > COND_MAX))
+    if singular.size:
+        not_pd = [int(k) for k in singular if not smallest[k] > 0]
+        extra = f"; not positive definite: {not_pd}" if not_pd else ""
+        out.append(
+            Warning(
+                "near_singular_covariance",
+                f"component(s) {singular.tolist()} have a covariance condition number above {COND_MAX:.0e} "
+                f"(largest {_fmt(cond[singular].max())}){extra}: float32 densities and draws are unreliable",
+                COND_MAX,
+            )
+        )
+    return out
+
+
+def _check_optimization(tree: xr.DataTree, config: dict) -> list[Warning]:
+    opt = _group(tree, "optimization")
+    if opt is None or "converged" not in opt.attrs or int(opt.attrs["converged"]):
+        return []
+    grad = _last(opt, "grad_norm")
+    tol = config.get("grad_tol")
+    return [
+        Warning(
+            "optimizer_not_converged",
+            f"the optimiser stopped after {opt.sizes.get('epoch', '?')} epochs with gradient norm "
+            f"{_fmt(grad)} per demo step, above grad_tol={_fmt(tol)}: more epochs or a larger rate",
+            None if tol is None else float(tol),
+        )
+    ]
+
+
+def _check_finite(tree: xr.DataTree) -> list[Warning]:
+    bad = []
+    for group in ("posterior", "mixture", "optimization"):
+        ds = _group(tree, group)
+        if ds is None:
+            continue
+        for name, da in ds.data_vars.items():
+            if np.issubdtype(da.dtype, np.number) and not np.all(np.isfinite(da.values)):
+                bad.append(f"{group}/{name} ({int(np.sum(~np.isfinite(da.values)))} of {da.size})")
+    if not bad:
+        return []
+    return [Warning("nonfinite_values", f"NaN or infinite values in {', '.join(bad)}", None)]
+
+
+def check(tree: xr.DataTree) -> list[Warning]:
+    """Every diagnostic that applies to ``tree`` (see the module docstring); an empty list when healthy."""
+    config = _config(tree)
+    out = _check_finite(tree)
+    if is_mcmc(tree):
+        out += _check_mcmc(tree)
+    out += _check_mcem(tree, config)
+    out += _check_mixture(tree, config)
+    out += _check_optimization(tree, config)
+    return out
+
+
+# -------------------------------------------------------------------------------------------- diagnose
+
+
+def _json_number(value):
+    if value is None:
+        return None
+    if hasattr(value, "item"):
+        value = value.item()
+    if isinstance(value, bool | int):
+        return int(value)
+    value = float(value)
+    return value if math.isfinite(value) else None
+
+
+#: The summary statistics :func:`diagnose` reports per weight (plus the credible interval's bounds).
+DIAGNOSE_STATS = ("mean", "sd", "ess_bulk", "ess_tail", "r_hat")
+
+
+def diagnose(tree: xr.DataTree) -> dict:
+    """``{"method", "summary", "warnings"}`` as plain JSON (``json.dumps(..., allow_nan=False)`` works).
+
+    ``summary`` maps each weight label (``"W[0]"``, ...) to its ``mean, sd, ess_bulk, ess_tail, r_hat`` and
+    the credible interval bounds ``ci_lb, ci_ub`` (``None`` where undefined); ``warnings`` is
+    ``[{"code", "message", "threshold"}, ...]``.
+    """
+    table = summary(tree)
+    lb = next((c for c in table.columns if c.endswith("_lb")), None)
+    ub = next((c for c in table.columns if c.endswith("_ub")), None)
+    rows = {}
+    for label, row in table.iterrows():
+        entry = {stat: _json_number(row[stat]) for stat in DIAGNOSE_STATS if stat in row}
+        if lb and ub:
+            entry["ci_lb"], entry["ci_ub"] = _json_number(row[lb]), _json_number(row[ub])
+        rows[str(label)] = entry
+    return {
+        "method": _method(tree),
+        "summary": rows,
+        "warnings": [w.as_dict() for w in check(tree)],
+    }
+
+
+# ------------------------------------------------------------------------------------- distributions
+
+
+def _mean_pairwise_distance(x: np.ndarray, y: np.ndarray, block: int = 1024) -> float:
+    """``mean_{i,j} ||x_i - y_j||_2`` in float64, in row blocks (memory ``block * len(y)``)."""
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    y_sq = np.sum(y * y, axis=1)
+    total = 0.0
+    for start in range(0, len(x), block):
+        xb = x[start : start + block]
+        d2 = np.sum(xb * xb, axis=1)[:, None] + y_sq[None, :] - 2.0 * (xb @ y.T)
+        total += float(np.sum(np.sqrt(np.maximum(d2, 0.0))))
+    return total / (len(x) * len(y))
+
+
+def energy_distance(x, y) -> float:
+    """Energy distance between the empirical distributions of ``x[n, d]`` and ``y[m, d]`` (1-D arrays are
+    one feature): ``sqrt(2 E||X - Y|| - E||X - X'|| - E||Y - Y'||)`` with Euclidean norms and all pairs
+    (the V-statistic, i = j included) — Szekely & Rizzo (2013), "Energy statistics: a class of statistics
+    based on distances", J. Stat. Plan. Inference 143(8). In 1-D it equals ``scipy.stats.energy_distance``
+    (``sqrt(2) * ||F_x - F_y||_2``). It is 0 exactly when the two empirical distributions are equal and
+    is a metric on distributions; it is not scale-free (same units as the samples).
+    """
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    x = x[:, None] if x.ndim == 1 else x
+    y = y[:, None] if y.ndim == 1 else y
+    if x.ndim != 2 or y.ndim != 2 or x.shape[1] != y.shape[1]:
+        raise ValueError(f"samples must be [n, d] with the same d, got {x.shape} and {y.shape}")
+    if len(x) == 0 or len(y) == 0:
+        raise ValueError("energy distance needs at least one sample on each side")
+    value = 2.0 * _mean_pairwise_distance(x, y) - _mean_pairwise_distance(x, x) - _mean_pairwise_distance(y, y)
+    return math.sqrt(max(value, 0.0))
+
+
+def _flat_draws(draws: np.ndarray, index: np.ndarray | None) -> np.ndarray:
+    flat = draws.reshape(-1, draws.shape[-1])
+    return flat if index is None else flat[index]
+
+
+def _subsample_index(key, total: int, n: int | None) -> np.ndarray | None:
+    """Sorted indices of ``n`` of ``total`` draws without replacement (``None``: keep all)."""
+    if n is None or total <= n:
+        return None
+    import jax
+
+    return np.sort(np.asarray(jax.random.choice(key, total, (int(n),), replace=False)))
+
+
+def compare_distributions(tree_a: xr.DataTree, tree_b: xr.DataTree, *, key: Any, n: int | None = 1000) -> dict:
+    """Compare two reward distributions on the same world (e.g. a SIRL mixture and a BIRL posterior).
+
+    Parameters
+    ----------
+    tree_a, tree_b : DataTree
+        Results with ``posterior/W`` and ``posterior/reward``.
+    key : jax.Array
+        Picks the random subsample of draws when a result has more than ``n``.
+    n : int or None
+        At most this many draws per result enter the energy distances (cost ``O(n^2 d)``); ``None``: all.
+
+    Returns
+    -------
+    dict
+        ``energy_W``: :func:`energy_distance` between the ``W`` draws in weight space (``None`` when the
+        two have different numbers of weights, e.g. linear vs MLP rewards); ``energy_reward``: between the
+        reward-map draws (in reward units, Euclidean over states); ``mean_reward_l2``: ``||E_a[r] -
+        E_b[r]||_2`` over all draws (:func:`mean_reward`); ``n_a``, ``n_b``: draws used for the energy
+        distances; ``statistic``: a description.
+    """
+    import jax
+
+    k_a, k_b = jax.random.split(key)
+    w_a, w_b = weight_draws(tree_a), weight_draws(tree_b)
+    r_a, r_b = reward_draws(tree_a), reward_draws(tree_b)
+    if r_a.shape[-1] != r_b.shape[-1]:
+        raise ValueError(f"reward maps have {r_a.shape[-1]} and {r_b.shape[-1]} states: not the same world")
+    # the same draws (chain, draw) enter the weight-space and the reward-space distances
+    idx_a = _subsample_index(k_a, r_a.shape[0] * r_a.shape[1], n)
+    idx_b = _subsample_index(k_b, r_b.shape[0] * r_b.shape[1], n)
+    sub_ra, sub_rb = _flat_draws(r_a, idx_a), _flat_draws(r_b, idx_b)
+    energy_w = None
+    if w_a.shape[-1] == w_b.shape[-1]:
+        energy_w = energy_distance(_flat_draws(w_a, idx_a), _flat_draws(w_b, idx_b))
+    return {
+        "energy_W": energy_w,
+        "energy_reward": energy_distance(sub_ra, sub_rb),
+        "mean_reward_l2": float(np.linalg.norm(mean_reward(tree_a) - mean_reward(tree_b))),
+        "n_a": int(len(sub_ra)),
+        "n_b": int(len(sub_rb)),
+        "statistic": "energy distance sqrt(2E|X-Y| - E|X-X'| - E|Y-Y'|), Euclidean, V-statistic",
+    }
