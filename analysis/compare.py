@@ -131,11 +131,17 @@ def run(config: CompareConfig, out: Path, *, progress: bool) -> dict:
                 tree = sirl_datatree(result, stage, demos, method=name, seed=seed)
                 reward = tree["mixture"]["mean_reward"].values
                 draws = tree["posterior"]["reward"].values[0].T
+                heaviest = int(np.argmax(np.asarray(result.mixture.weights)))
+                top = evd_of(tree["mixture"]["component_reward"].values[heaviest][:, None])
+                over_draws = evd_of(draws)
                 extra = {
                     "converged": bool(result.converged),
                     "iterations": int(result.state.iteration),
                     "final_n": int(result.history["n_samples"][-1]),
-                    "evd_draws_mean": float(np.mean(evd_of(draws).mean)),
+                    "evd_mean_heaviest_component": float(top.mean[0]),
+                    "evd_l2_heaviest_component": float(top.l2[0]),
+                    "evd_mean_draws": float(np.mean(over_draws.mean)),
+                    "evd_l2_draws": float(np.mean(over_draws.l2)),
                 }
             wall = time.perf_counter() - t0
             metrics = evaluate_reward(world.mdp, world.true_reward, reward)
@@ -202,6 +208,23 @@ def _report(config: CompareConfig, summary: dict, rows: list[dict]) -> str:
             f"{_fmt(s['reward_correlation'])} | {_fmt(s['misprediction'])} | {_fmt(s['wall_time'], 2)} | "
             f"{sum(flags)}/{len(flags)} | {paper_text} |"
         )
+    lines += [
+        "",
+        "## Distributional methods: mixture mean, heaviest component, draws",
+        "",
+        "The mixture mean averages parameters across components; for DSIRL these are network weights, whose average "
+        "need not be a good network, so the heaviest component's mean and the EVD over draws are shown too.",
+        "",
+        "| method | EVD mean: mixture mean | heaviest comp. | over draws | EVD L2: mixture mean | heaviest | draws |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    keys = ("evd_mean", "evd_mean_heaviest_component", "evd_mean_draws", "evd_l2", "evd_l2_heaviest_component")
+    for method in summary:
+        sub = [r for r in rows if r["method"] == method and "iterations" in r]
+        if sub:
+            cols = [mean_se([r[k] for r in sub]) for k in (*keys, "evd_l2_draws")]
+            digits = [4, 4, 4, 2, 2, 2]
+            lines.append(f"| {method} | " + " | ".join(_fmt(c, k) for c, k in zip(cols, digits, strict=True)) + " |")
     lines += [
         "",
         "## MCEM convergence",

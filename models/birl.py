@@ -10,7 +10,7 @@ temperature ``beta``). Padded steps (``mask == False``) are masked out of the li
 optimal (hard-max) action value of ``r_W`` from the planning core, :func:`psirl.planning.value_iteration`,
 run for a **fixed** number of backups ``n_iter = K`` so that the log density is reverse-differentiable
 (``fori_loop`` with a static bound; NUTS needs the gradient). ``K`` defaults to
-:func:`planning_iterations`: the smallest ``K`` with ``gamma^K <= tol`` (``tol = 1e-6``), i.e.
+:func:`psirl.irl.birl.planning_iterations`: the smallest ``K`` with ``gamma^K <= tol`` (``tol = 1e-6``), i.e.
 ``K = ceil(log(tol) / log(gamma))`` — 132 backups at ``gamma = 0.9``. Starting from ``V_0 = 0`` the
 truncation error is ``|Q_K - Q*| <= gamma^(K+1) ||r||_inf / (1 - gamma)`` entrywise, so the logits are off
 by at most ``2 beta tol ||r||_inf / (1 - gamma)``.
@@ -23,12 +23,11 @@ NUTS or by PolicyWalk; ``numpyro.infer.util.log_density`` evaluates it).
 
 from __future__ import annotations
 
-import math
-
 import jax.numpy as jnp
 import numpyro
 import numpyro.distributions as dist
 
+from psirl.irl.birl import PLANNING_TOL, planning_iterations
 from psirl.mdp import Demos, TabularMDP
 from psirl.planning import value_iteration
 
@@ -36,21 +35,6 @@ __all__ = ["PRIORS", "PLANNING_TOL", "planning_iterations", "weight_prior", "act
 
 #: Prior families over each reward weight.
 PRIORS = ("normal", "laplace")
-
-#: Default ``gamma^K`` bound that fixes the number of value-iteration backups ``K``.
-PLANNING_TOL = 1e-6
-
-
-def planning_iterations(discount: float, tol: float = PLANNING_TOL) -> int:
-    """``K = ceil(log(tol) / log(gamma))``: backups after which ``gamma^K <= tol`` (1 when ``gamma = 0``)."""
-    gamma = float(discount)
-    if not 0.0 <= gamma < 1.0:
-        raise ValueError(f"discount must be in [0, 1), got {gamma}")
-    if not 0.0 < tol < 1.0:
-        raise ValueError(f"tol must be in (0, 1), got {tol}")
-    if gamma == 0.0:
-        return 1
-    return max(1, math.ceil(math.log(tol) / math.log(gamma) - 1e-9))
 
 
 def weight_prior(n_features: int, *, prior: str = "normal", scale: float = 1.0) -> dist.Distribution:

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import sys
 import time
 from functools import partial
@@ -58,6 +59,8 @@ from psirl.mdp import Demos, TabularMDP, check_demos, check_features
 
 __all__ = [
     "SAMPLERS",
+    "PLANNING_TOL",
+    "planning_iterations",
     "CHAIN_METHODS",
     "CHAIN_METHOD",
     "PolicyWalkState",
@@ -76,6 +79,21 @@ CHAIN_METHODS = ("vectorized", "sequential", "parallel")
 
 #: Default chain method. Measured on 2 CPU cores, 4 chains, paper's world: see the module docstring.
 CHAIN_METHOD = "vectorized"
+
+#: Default ``gamma^K`` bound that fixes the number of value-iteration backups ``K`` per potential evaluation.
+PLANNING_TOL = 1e-6
+
+
+def planning_iterations(discount: float, tol: float = PLANNING_TOL) -> int:
+    """``K = ceil(log(tol) / log(gamma))``: backups after which ``gamma^K <= tol`` (1 when ``gamma = 0``)."""
+    gamma = float(discount)
+    if not 0.0 <= gamma < 1.0:
+        raise ValueError(f"discount must be in [0, 1), got {gamma}")
+    if not 0.0 < tol < 1.0:
+        raise ValueError(f"tol must be in (0, 1), got {tol}")
+    if gamma == 0.0:
+        return 1
+    return max(1, math.ceil(math.log(tol) / math.log(gamma) - 1e-9))
 
 
 # ------------------------------------------------------------------------------------------ PolicyWalk
@@ -282,7 +300,7 @@ class BIRLConfig:
     beta: float = 1.0
     prior: str = "normal"
     prior_scale: float = 1.0
-    planning_tol: float = 1e-6
+    planning_tol: float = PLANNING_TOL
     target_accept_prob: float = 0.8
     max_tree_depth: int = 10
     dense_mass: bool = False
@@ -393,7 +411,6 @@ def fit_birl(
     )
     if model is None:
         from models.birl import model
-    from models.birl import planning_iterations
 
     demos = check_demos(demos, mdp)
     features = jnp.asarray(check_features(features, mdp.n_states), dtype=mdp.probs.dtype)
