@@ -7,6 +7,7 @@
     psirl demos world.nc --n 20 --length 5 --expert optimal --seed 1 --out demos.nc
     psirl fit maxent world.nc demos.nc --seed 2 --out maxent.nc
     psirl evaluate world.nc maxent.nc --json
+    psirl diagnose maxent.nc --plots figures/ --world world.nc
 
 Every command that draws takes ``--seed`` (default 0) and builds ``jax.random.key(seed)``; the seed is
 recorded in the files it writes. Errors are one line on stderr, ``psirl: error: ...``, with exit status 2
@@ -202,6 +203,13 @@ def _add_sirl_arguments(parser: argparse.ArgumentParser, *, covariance: str = "f
     )
     add("--init-scale", type=float, default=1.0, help="s0 of the initial mixture (default: 1.0)")
     add("--draws", type=pos, default=1000, help="posterior draws saved from the final mixture (default: 1000)")
+    add(
+        "--checkpoint",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="write the MCEM state here after every iteration; if FILE exists, resume from it",
+    )
 
 
 def _add_dsirl_arguments(parser: argparse.ArgumentParser) -> None:
@@ -256,6 +264,7 @@ def _run_mcem(args, world, demos, *, hidden=None):
         config=config,
         evd_fn=lambda w: evd_of(stage.reward(w[None]))[0][0],
         progress=not args.quiet and sys.stderr.isatty(),
+        checkpoint=args.checkpoint,
     )
     extra = {"reward_model": "linear" if hidden is None else "mlp", "hidden": json.dumps(list(hidden or []))}
     return sirl_datatree(result, stage, demos, method=args.method, seed=args.seed, extra_attrs=extra)
@@ -448,6 +457,34 @@ def build_parser() -> argparse.ArgumentParser:
     _add_seed(solutions)
     _add_out(solutions, "solution set")
     solutions.set_defaults(command=_cmd_solutions)
+
+    diagnose = commands.add_parser(
+        "diagnose",
+        parents=[quiet],
+        help="diagnostics of a result: summary of W, warnings, plots",
+        description="Print an ArviZ summary of a result's reward weights W and the diagnostics' warnings "
+        "(R-hat, ESS, divergences, chains; MCEM convergence, empty/collapsed/near-singular components; "
+        "optimiser convergence; non-finite values). See psirl.diagnostics.",
+    )
+    diagnose.add_argument("result", type=Path, help="result file (from psirl fit)")
+    diagnose.add_argument(
+        "--json", action="store_true", help="print one JSON object with keys method, summary, warnings"
+    )
+    diagnose.add_argument(
+        "--plots",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="write the method's PNGs into DIR (trace, mcem, mixture, optimization, reward)",
+    )
+    diagnose.add_argument(
+        "--world",
+        type=Path,
+        default=None,
+        metavar="WORLD.nc",
+        help="world file: grid size and true reward for the reward heat map of --plots",
+    )
+    diagnose.set_defaults(command=_cmd_diagnose)
     return parser
 
 
@@ -663,6 +700,34 @@ def _cmd_solutions(args: argparse.Namespace) -> int:
         f"{len(result.members)}/{args.n} members after {result.n_drawn} draws "
         f"({result.n_below_threshold} below EVD {args.evd_below}, {result.n_rejected_separation} too close)"
     )
+    return 0
+
+
+def _cmd_diagnose(args: argparse.Namespace) -> int:
+    from psirl import diagnostics
+    from psirl.io import load_result, load_world
+
+    tree = load_result(args.result)
+    world = load_world(args.world) if args.world is not None else None
+    if args.json:
+        print(json.dumps(diagnostics.diagnose(tree), allow_nan=False))
+    else:
+        table = diagnostics.summary(tree)
+        shown = [c for c in table.columns if not c.startswith("mcse_")]
+        print(f"method: {tree.attrs.get('method', 'unknown')}")
+        print(table[shown].to_string(float_format=lambda v: f"{v:.4g}"))
+        found = diagnostics.check(tree)
+        print(f"warnings: {len(found)}" if found else "warnings: none")
+        for warning in found:
+            print(f"  [{warning.code}] {warning.message}")
+    if args.plots is not None:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        from psirl.plots import write_plots
+
+        for path in write_plots(tree, args.plots, world=world):
+            _log(args, f"wrote {path}")
     return 0
 
 

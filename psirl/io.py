@@ -263,3 +263,57 @@ def sirl_datatree(result, stage, demos: Demos, *, method: str = "sirl", seed=Non
             "observed_data": demos_dataset(demos),
         }
     )
+
+
+def save_checkpoint(path, state, rows: list[dict], config: dict) -> Path:
+    """Write an MCEM state (its key included) and the history so far, atomically."""
+    import jax
+
+    mix = state.mixture
+    ds = xr.Dataset(
+        {
+            "key_data": (("key_word",), np.asarray(jax.random.key_data(state.key))),
+            "weights": (("component",), np.asarray(mix.weights)),
+            "means": (("component", "weight"), np.asarray(mix.means)),
+            "covariances": (("component", "weight", "weight_bis"), np.asarray(mix.covariances)),
+            **{k: (("iteration",), np.asarray([r[k] for r in rows])) for k in (rows[0] if rows else {})},
+        },
+        attrs={
+            "kind": "psirl.mcem_checkpoint",
+            "n_samples": int(state.n_samples),
+            "iteration": int(state.iteration),
+            "stable_count": int(state.stable_count),
+            "converged": int(state.converged),
+            "key_impl": str(jax.random.key_impl(state.key)),
+            "config": json.dumps(config),
+            "psirl_version": psirl_version(),
+        },
+    )
+    return atomic_write(path, lambda tmp: ds.to_netcdf(tmp, engine=ENGINE))
+
+
+def load_checkpoint(path):
+    """Read a checkpoint: ``(MCEMState, history rows, config dict)``."""
+    import jax
+
+    from psirl.irl.sirl import MCEMInfo, MCEMState
+    from psirl.mixture import GaussianMixture
+
+    ds = _open(path, "checkpoint")
+    if ds.attrs.get("kind") != "psirl.mcem_checkpoint":
+        raise ValueError(f"{path} is not a psirl MCEM checkpoint")
+    key = jax.random.wrap_key_data(jnp.asarray(ds["key_data"].values), impl=ds.attrs["key_impl"])
+    mixture = GaussianMixture(*(jnp.asarray(ds[k].values) for k in ("weights", "means", "covariances")))
+    state = MCEMState(
+        key,
+        mixture,
+        int(ds.attrs["n_samples"]),
+        int(ds.attrs["iteration"]),
+        int(ds.attrs["stable_count"]),
+        bool(ds.attrs["converged"]),
+    )
+    names = [*MCEMInfo._fields, "evd_mixture_mean", "stable_count"]
+    columns = {k: ds[k].values for k in names if k in ds}
+    n_rows = int(ds.sizes.get("iteration", 0))
+    rows = [{k: v[i].item() for k, v in columns.items()} for i in range(n_rows)]
+    return state, rows, json.loads(ds.attrs["config"])

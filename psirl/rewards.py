@@ -15,7 +15,6 @@ import jax
 import jax.numpy as jnp
 from jax.flatten_util import ravel_pytree
 
-
 #: Hidden widths of the MLP reward shared by Deep MaxEnt and DSIRL (the paper's "3-layer fully connected with
 #: sigmoid" does not give widths; one network for both keeps the comparison fair).
 DEFAULT_HIDDEN = (16, 16)

@@ -26,6 +26,7 @@ import functools
 import math
 import sys
 import time
+from pathlib import Path
 from typing import Any, NamedTuple
 
 import jax
@@ -273,6 +274,7 @@ def fit(
     progress: bool | None = None,
     state: MCEMState | None = None,
     callback: Any = None,
+    checkpoint: Any = None,
 ) -> SIRLResult:
     """Run MCEM to the stopping rule or ``max_iterations``.
 
@@ -288,17 +290,27 @@ def fit(
     progress : bool, optional
         Print one line per iteration to stderr (default: only when stderr is a TTY).
     state : MCEMState, optional
-        Resume from this state (e.g. a checkpoint) instead of initialising from ``key``.
+        Start from this state instead of initialising from ``key``.
     callback : callable, optional
-        ``callback(state, info)`` after each iteration (checkpointing).
+        ``callback(state, info)`` after each iteration.
+    checkpoint : path, optional
+        A netCDF file written atomically after every iteration (state, key and history). If it exists when
+        ``fit`` starts, the run resumes from it; with the same ``key`` and config, a resumed run gives the same
+        result as an uninterrupted one.
     """
-    if state is None:
-        key, k_init = jax.random.split(key)
+    from psirl.io import load_checkpoint, save_checkpoint
+
+    k_init, k_draws = jax.random.split(key)
+    config_dict = dataclasses.asdict(config)
+    rows: list[dict] = []
+    if checkpoint is not None and Path(checkpoint).exists():
+        state, rows, saved = load_checkpoint(checkpoint)
+        if saved != config_dict:
+            raise ValueError(f"checkpoint {checkpoint} was written with a different config: {saved}")
+    elif state is None:
         state = init(k_init, n_params=stage.n_params, config=config)
-    key, k_draws = jax.random.split(key)
     ascent = Ascent(stage, m_steps=config.m_steps, learning_rate=config.learning_rate)
     show = _progress(progress)
-    rows: list[dict] = []
     while not state.converged and state.iteration < config.max_iterations:
         state, info = step(state, stage, config=config, ascent=ascent)
         row = info._asdict()
@@ -307,11 +319,13 @@ def fit(
         rows.append(row)
         extra = f"  EVD={row['evd_mixture_mean']:.4g}" if evd_fn is not None else ""
         show(state.iteration, info, extra)
+        if checkpoint is not None:
+            save_checkpoint(checkpoint, state, rows, config_dict)
         if callback is not None:
             callback(state, info)
     history = {k: np.asarray([r[k] for r in rows]) for k in rows[0]} if rows else {}
     draws = gmm.sample(k_draws, state.mixture, config.n_draws)
-    return SIRLResult(state.mixture, bool(state.converged), history, draws, state, dataclasses.asdict(config))
+    return SIRLResult(state.mixture, bool(state.converged), history, draws, state, config_dict)
 
 
 def mixture_mean(mixture: gmm.GaussianMixture) -> jax.Array:

@@ -1,0 +1,294 @@
+"""Figures for result DataTrees (matplotlib; PNG files).
+
+Every function returns the ``matplotlib.figure.Figure`` and, given ``path``, writes it there as PNG. Figures
+are built with ``matplotlib.figure.Figure`` (no pyplot state, any backend; saving uses Agg), except the
+trace plot, which ArviZ draws through pyplot: that figure is closed in pyplot after drawing so that repeated
+calls do not accumulate open figures (the returned object stays usable).
+
+- :func:`plot_trace`: MCMC chains of the reward weights (``arviz_plots.plot_trace_dist``: marginal densities
+  per chain and traces, divergences marked).
+- :func:`plot_mcem`: the MCEM history per iteration: relative change of Theta with the ``eps_mcem`` line
+  (log scale), mean first-stage log-likelihood, ``N_t``, and the mixture-mean EVD when it was recorded.
+- :func:`plot_optimization`: a point fit's log-likelihood and gradient norm per epoch.
+- :func:`plot_mixture`: component means with +-1 sd bars per weight, and each component's covariance as a
+  heat map.
+- :func:`plot_reward`: a reward map on the N x N grid (state ``s = x + N y`` is drawn at column ``x``, row
+  ``y``, origin lower-left so ``y`` grows upward), optionally the true reward beside it (each panel with
+  its own colour scale).
+- :func:`write_plots`: the PNGs that apply to a result, into a folder (``psirl diagnose --plots DIR``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import xarray as xr
+from matplotlib.figure import Figure
+
+from psirl.diagnostics import weight_draws
+
+__all__ = [
+    "plot_trace",
+    "plot_mcem",
+    "plot_optimization",
+    "plot_mixture",
+    "plot_reward",
+    "grid_image",
+    "result_reward",
+    "write_plots",
+]
+
+#: Trace plots show at most this many weights (the first ones): a DSIRL network has hundreds.
+MAX_TRACE_WEIGHTS = 12
+#: Mixture plots show at most this many weights.
+MAX_MIXTURE_WEIGHTS = 40
+
+
+def _save(fig: Figure, path) -> Figure:
+    if path is not None:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(path, format="png", dpi=100)
+    return fig
+
+
+def _group(tree: xr.DataTree, name: str) -> xr.Dataset:
+    if name not in tree.children:
+        raise ValueError(f"result has no {name} group")
+    return tree[name].to_dataset()
+
+
+def _config(tree: xr.DataTree) -> dict:
+    try:
+        return json.loads(tree.attrs.get("config", "{}"))
+    except (TypeError, ValueError):
+        return {}
+
+
+# ------------------------------------------------------------------------------------------------ trace
+
+
+def plot_trace(tree: xr.DataTree, path=None, *, max_weights: int = MAX_TRACE_WEIGHTS) -> Figure:
+    """Per-weight density (one line per chain) and trace of ``posterior/W`` via ArviZ; divergent draws
+    (``sample_stats/diverging``) are marked. Only the first ``max_weights`` weights are drawn."""
+    import arviz_plots as azp
+    import matplotlib.pyplot as plt
+
+    w = weight_draws(tree)[:, :, :max_weights]
+    n_chains, n_draws, n_weights = w.shape
+    if n_draws < 2:
+        raise ValueError("a trace plot needs more than one draw per chain (point fits have one)")
+    coords = {"chain": np.arange(n_chains), "draw": np.arange(n_draws)}
+    groups = {
+        "posterior": xr.Dataset(
+            {"W": (("chain", "draw", "weight"), w)}, coords={**coords, "weight": np.arange(n_weights)}
+        )
+    }
+    if "sample_stats" in tree.children and "diverging" in tree["sample_stats"].data_vars:
+        diverging = tree["sample_stats"]["diverging"].transpose("chain", "draw").values.astype(bool)
+        groups["sample_stats"] = xr.Dataset({"diverging": (("chain", "draw"), diverging)}, coords=coords)
+    pc = azp.plot_trace_dist(xr.DataTree.from_dict(groups), var_names=["W"], compact=False, backend="matplotlib")
+    fig = pc.get_viz("figure")
+    fig.suptitle(f"{tree.attrs.get('method', '')}: traces of W ({n_chains} chains x {n_draws} draws)")
+    plt.close(fig)
+    return _save(fig, path)
+
+
+# ------------------------------------------------------------------------------------------------- MCEM
+
+
+def plot_mcem(tree: xr.DataTree, path=None) -> Figure:
+    """MCEM convergence per iteration (four panels; the EVD panel says so when no EVD was recorded)."""
+    mcem = _group(tree, "mcem")
+    config = _config(tree)
+    t = np.arange(1, mcem.sizes["iteration"] + 1)
+    fig = Figure(figsize=(10, 7), layout="constrained")
+    axes = fig.subplots(2, 2, sharex=True)
+
+    ax = axes[0, 0]
+    change = np.asarray(mcem["relative_change"].values, dtype=float)
+    positive = np.where(change > 0, change, np.nan)
+    ax.semilogy(t, positive, "o-", label="max relative change of Theta")
+    eps = config.get("eps_mcem")
+    if eps is not None:
+        ax.axhline(eps, color="C3", linestyle="--", label=f"eps_mcem = {eps:g}")
+    ax.set_ylabel("relative change (log)")
+    ax.set_title("stopping statistic")
+    ax.legend(loc="best", fontsize="small")
+
+    ax = axes[0, 1]
+    ax.plot(t, mcem["mean_log_likelihood"].values, "o-")
+    ax.set_ylabel("mean log g(O_i | W_i^m)")
+    ax.set_title("first-stage log-likelihood")
+
+    ax = axes[1, 0]
+    ax.plot(t, mcem["n_samples"].values, "o-")
+    ax.set_yscale("log", base=2)
+    ax.set_ylabel("N_t")
+    ax.set_title("Monte Carlo sample size")
+
+    ax = axes[1, 1]
+    evd = np.asarray(mcem["evd_mixture_mean"].values, dtype=float) if "evd_mixture_mean" in mcem else None
+    if evd is not None and np.any(np.isfinite(evd)):
+        ax.plot(t, evd, "o-")
+        ax.set_ylabel("EVD")
+    else:
+        ax.text(0.5, 0.5, "no EVD recorded\n(no true reward)", ha="center", va="center", transform=ax.transAxes)
+    ax.set_title("EVD of the mixture mean")
+    for ax in axes[1]:
+        ax.set_xlabel("MCEM iteration")
+    state = "converged" if int(mcem.attrs.get("converged", 0)) else "not converged"
+    fig.suptitle(f"{tree.attrs.get('method', 'sirl')}: MCEM, {len(t)} iterations, {state}")
+    return _save(fig, path)
+
+
+def plot_optimization(tree: xr.DataTree, path=None) -> Figure:
+    """A point fit's log-likelihood and gradient norm (per demo step, log scale) per epoch."""
+    opt = _group(tree, "optimization")
+    epochs = np.arange(1, opt.sizes["epoch"] + 1)
+    fig = Figure(figsize=(10, 3.8), layout="constrained")
+    ax_ll, ax_g = fig.subplots(1, 2)
+    ax_ll.plot(epochs, opt["log_likelihood"].values)
+    ax_ll.set_xlabel("epoch")
+    ax_ll.set_ylabel("log-likelihood")
+    ax_g.semilogy(epochs, opt["grad_norm"].values)
+    tol = _config(tree).get("grad_tol")
+    if tol is not None:
+        ax_g.axhline(tol, color="C3", linestyle="--", label=f"grad_tol = {tol:g}")
+        ax_g.legend(loc="best", fontsize="small")
+    ax_g.set_xlabel("epoch")
+    ax_g.set_ylabel("gradient norm per demo step")
+    state = "converged" if int(opt.attrs.get("converged", 0)) else "not converged"
+    fig.suptitle(f"{tree.attrs.get('method', '')}: optimisation, {state}")
+    return _save(fig, path)
+
+
+# ---------------------------------------------------------------------------------------------- mixture
+
+
+def plot_mixture(tree: xr.DataTree, path=None, *, max_weights: int = MAX_MIXTURE_WEIGHTS) -> Figure:
+    """Top: each component's mean with +-1 sd (the square root of its covariance diagonal) per weight,
+    labelled with its weight alpha_k. Bottom: each component's covariance matrix (symmetric colour scale)."""
+    mix = _group(tree, "mixture")
+    alpha = np.asarray(mix["weights"].values)
+    means = np.asarray(mix["means"].values)[:, :max_weights]
+    cov = np.asarray(mix["covariances"].values)[:, :max_weights, :max_weights]
+    n_comp, n_w = means.shape
+    sd = np.sqrt(np.clip(np.diagonal(cov, axis1=-2, axis2=-1), 0, None))
+
+    fig = Figure(figsize=(max(8, 3.2 * n_comp), 7.5), layout="constrained")
+    grid = fig.add_gridspec(2, n_comp, height_ratios=[1, 1.1])
+    ax = fig.add_subplot(grid[0, :])
+    offsets = (np.arange(n_comp) - (n_comp - 1) / 2) * (0.6 / max(n_comp, 1))
+    for k in range(n_comp):
+        ax.errorbar(
+            np.arange(n_w) + offsets[k], means[k], yerr=sd[k], fmt="o", capsize=3, label=f"k={k}, alpha={alpha[k]:.3g}"
+        )
+    ax.axhline(0, color="0.7", linewidth=0.8)
+    ax.set_xticks(np.arange(n_w))
+    ax.set_xlabel("weight index")
+    ax.set_ylabel("mu_k +- sd")
+    ax.set_title("component means")
+    ax.legend(loc="best", fontsize="small")
+    for k in range(n_comp):
+        ax_k = fig.add_subplot(grid[1, k])
+        vmax = float(np.max(np.abs(cov[k]))) or 1.0
+        image = ax_k.imshow(cov[k], cmap="RdBu_r", vmin=-vmax, vmax=vmax, interpolation="nearest")
+        ax_k.set_title(f"Sigma_{k}")
+        ax_k.set_xlabel("weight")
+        ax_k.set_ylabel("weight")
+        fig.colorbar(image, ax=ax_k, shrink=0.8)
+    shown = "" if n_w == mix.sizes.get("weight", n_w) else f" (first {n_w} weights)"
+    fig.suptitle(f"{tree.attrs.get('method', 'sirl')}: mixture, K={n_comp}{shown}")
+    return _save(fig, path)
+
+
+# ----------------------------------------------------------------------------------------------- reward
+
+
+def grid_image(reward, grid_size: int | None = None) -> np.ndarray:
+    """``reward[s]`` as an ``[N, N]`` image with ``image[y, x] = reward[x + N y]`` (row y, column x)."""
+    reward = np.asarray(reward, dtype=float).reshape(-1)
+    if grid_size is None:
+        grid_size = math.isqrt(reward.size)
+    if grid_size * grid_size != reward.size:
+        raise ValueError(f"{reward.size} states do not fill a {grid_size}x{grid_size} grid")
+    return reward.reshape(grid_size, grid_size)
+
+
+def result_reward(tree: xr.DataTree) -> tuple[np.ndarray, str]:
+    """The reward map to show for a result and its label: the reward of the mixture mean for SIRL/DSIRL
+    (the paper's headline, as ``psirl evaluate``), else the posterior mean of ``posterior/reward``."""
+    if "mixture" in tree.children and "mean_reward" in tree["mixture"].data_vars:
+        return np.asarray(tree["mixture"]["mean_reward"].values), "reward of the mixture mean"
+    reward = tree["posterior"]["reward"]
+    return np.asarray(reward.mean(("chain", "draw")).values).reshape(-1), "posterior mean reward"
+
+
+def plot_reward(
+    reward, path=None, *, grid_size: int | None = None, true_reward=None, title: str = "recovered reward"
+) -> Figure:
+    """Heat map of ``reward[s]`` on the grid (column x, row y, origin lower so y grows upward; colourbar).
+
+    With ``true_reward``, a second panel shows it, with its own colour scale (IRL rewards are identified
+    only up to shift and scale). ``grid_size`` defaults to the
+    square root of the number of states. The first image of ``fig.axes[0]`` holds :func:`grid_image`.
+    """
+    panels = [(grid_image(reward, grid_size), title)]
+    if true_reward is not None:
+        panels.append((grid_image(true_reward, grid_size), "true reward"))
+    fig = Figure(figsize=(4.8 * len(panels), 4.2), layout="constrained")
+    axes = fig.subplots(1, len(panels), squeeze=False)[0]
+    for ax, (img, label) in zip(axes, panels, strict=True):
+        image = ax.imshow(img, origin="lower", cmap="viridis", interpolation="nearest")
+        ax.set_title(label)
+        ax.set_xlabel("x")
+        ax.set_ylabel("y")
+        fig.colorbar(image, ax=ax, shrink=0.85, label="reward")
+    return _save(fig, path)
+
+
+# -------------------------------------------------------------------------------------------- per method
+
+
+def write_plots(tree: xr.DataTree, directory, *, world=None) -> list[Path]:
+    """Write the PNGs that apply to ``tree`` into ``directory`` and return their paths:
+
+    ``trace.png`` (MCMC results, :func:`psirl.diagnostics.is_mcmc`), ``mcem.png`` (an ``mcem`` group),
+    ``mixture.png`` (a ``mixture`` group), ``optimization.png`` (an ``optimization`` group) and
+    ``reward.png`` (:func:`result_reward` on the grid; with ``world``, its grid size and the true reward
+    beside; without, only when the number of states is a perfect square).
+    """
+    from psirl.diagnostics import is_mcmc
+
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    written = []
+
+    def emit(name, fig_fn):
+        path = directory / name
+        fig_fn(path)
+        written.append(path)
+
+    if is_mcmc(tree):
+        emit("trace.png", lambda p: plot_trace(tree, p))
+    if "mcem" in tree.children:
+        emit("mcem.png", lambda p: plot_mcem(tree, p))
+    if "mixture" in tree.children:
+        emit("mixture.png", lambda p: plot_mixture(tree, p))
+    if "optimization" in tree.children:
+        emit("optimization.png", lambda p: plot_optimization(tree, p))
+    if "reward" in tree["posterior"].data_vars:
+        reward, label = result_reward(tree)
+        if world is not None:
+            if reward.size != world.mdp.n_states:
+                raise ValueError(f"result reward has {reward.size} states but the world has {world.mdp.n_states}")
+            true, size = np.asarray(world.true_reward), int(world.grid_size)
+        else:
+            true, size = None, math.isqrt(reward.size)
+        if size * size == reward.size:
+            emit("reward.png", lambda p: plot_reward(reward, p, grid_size=size, true_reward=true, title=label))
+    return written
