@@ -117,7 +117,7 @@ def bench_sirl(repeats: int) -> None:
     world, demos = _paper_world_and_demos()
     print("\n## Full MCEM fits on the paper's setting, paper defaults (N_0=10 doubling to 5120, m=20, K=3)")
     header = f"{'method':<6} {'cold s':>8} {'warm s':>8} {'iters':>6} {'final N':>8} {'conv':>5} "
-    print(header + f"{'steps':>10} {'steps/s (warm, whole fit)':>26}")
+    print(header + f"{'steps':>10} {'steps/s whole fit':>18} {'steps/s first stage':>20}")
     for name, module in (("SIRL", linear_sirl), ("DSIRL", deep_sirl)):
         walls = []
         for r in range(1 + repeats):
@@ -127,10 +127,12 @@ def bench_sirl(repeats: int) -> None:
         warm = statistics.median(walls[1:])
         n_samples = np.asarray(result.history["n_samples"])
         steps = int(n_samples.sum()) * result.config["m_steps"]
+        stage_time = float(np.sum(result.history["first_stage_time"]))
         print(
             f"{name:<6} {walls[0]:>8.2f} {warm:>8.2f} {len(n_samples):>6} {int(n_samples[-1]):>8} "
-            f"{str(result.converged):>5} {steps:>10,} {steps / warm:>26,.0f}"
+            f"{str(result.converged):>5} {steps:>10,} {steps / warm:>18,.0f} {steps / stage_time:>20,.0f}"
         )
+    print("(cold: first fit in the process, compilation included; warm: median of later fits, new seeds)")
 
 
 BENCHES = {

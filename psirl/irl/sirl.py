@@ -125,6 +125,7 @@ class MCEMInfo(NamedTuple):
     n_empty: int
     n_nonfinite: int
     wall_time: float
+    first_stage_time: float  # seconds in the m-step ascent (part of wall_time)
 
 
 class SIRLResult(NamedTuple):
@@ -228,7 +229,9 @@ def step(
     n = state.n_samples
     padded = ascent.padded_size(n)  # draw whole blocks: the padding samples are real draws, never used
     w, weights = _draw(k_step, state.mixture, padded, stage.n_demos, subset_size(stage.n_demos, config.eps))
-    w_m, log_g, _ = ascent(w, weights)
+    t_stage = time.perf_counter()
+    w_m, log_g, _ = jax.block_until_ready(ascent(w, weights))
+    first_stage_time = time.perf_counter() - t_stage
     x, weight, n_bad = _usable(w_m, n)
     new_mixture, em_info = _em(x, weight, state.mixture, config)
     change, mean_ll = _iteration_stats(new_mixture, state.mixture, log_g, weight > 0, config.stop_on, config.delta)
@@ -244,6 +247,7 @@ def step(
         n_empty=int(em_info.n_empty),
         n_nonfinite=int(n_bad) + int(em_info.n_nonfinite),
         wall_time=time.perf_counter() - t0,
+        first_stage_time=first_stage_time,
     )
     n_next = min(n * config.growth, config.n_max)
     return MCEMState(key, new_mixture, n_next, state.iteration + 1, stable, converged), info
