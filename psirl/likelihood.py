@@ -24,7 +24,7 @@ import numpyro
 import numpyro.distributions as dist
 
 from psirl.mdp import Demos, TabularMDP
-from psirl.planning import _soft_backup, expected_next, propagate, soft_value_iteration
+from psirl.planning import expected_next, finite_horizon_backups, propagate, soft_value_iteration
 
 __all__ = [
     "DemoCounts",
@@ -76,15 +76,7 @@ def maxent_reward_gradient(
     Returns ``(grad[S, B], log_g[B])``.
     """
     horizon = starts.shape[0]
-    n_states, n_actions = mdp.n_states, mdp.n_actions
-    # t = H-1: Q = r for every action, so V = r + log A and pi is uniform (no exponentials needed)
-    v = reward + jnp.log(n_actions).astype(reward.dtype)
-    values, policies = [v], [jnp.full((n_states, n_actions, reward.shape[1]), 1.0 / n_actions, reward.dtype)]
-    for _ in range(1, horizon):
-        v, pi = _soft_backup(reward[:, None, :] + discount * expected_next(mdp, v))
-        values.append(v)
-        policies.append(pi)
-    values, policies = values[::-1], policies[::-1]  # index t = 0..H-1
+    values, policies = finite_horizon_backups(mdp, reward, horizon, discount)  # index t = 0..H-1
     log_g = jnp.sum(empirical * reward, axis=0) - sum(jnp.sum(starts[t] * values[t], axis=0) for t in range(horizon))
     d = starts[0]
     total = d

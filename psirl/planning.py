@@ -26,6 +26,7 @@ from psirl.mdp import TabularMDP
 __all__ = [
     "SoftPlan",
     "expected_next",
+    "finite_horizon_backups",
     "propagate",
     "value_iteration",
     "soft_value_iteration",
@@ -147,18 +148,10 @@ def soft_value_iteration(
         if int(horizon) < 1:
             raise ValueError(f"horizon must be >= 1, got {horizon}")
         gamma = 1.0 if discount is None else discount
-        v = jnp.zeros_like(r)
-        values, policies = [v], []
-        for t in range(int(horizon)):
-            # Q_{H-1} = r exactly (V_H = 0), which saves one backup
-            q = jnp.broadcast_to(r[:, None, :], (r.shape[0], mdp.n_actions, r.shape[1]))
-            if t > 0:
-                q = q + gamma * expected_next(mdp, v)
-            v, pi = _soft_backup(q)
-            values.append(v)
-            policies.append(pi)
-        values = jnp.stack(values[::-1])
-        policy = jnp.stack(policies[::-1])
+        values, policies = finite_horizon_backups(mdp, r, int(horizon), gamma)
+        values, policies = [*values, jnp.zeros_like(r)], policies
+        values = jnp.stack(values)
+        policy = jnp.stack(policies)
         if squeeze:
             return SoftPlan(values[..., 0], policy[..., 0])
         return SoftPlan(values, policy)
@@ -171,6 +164,27 @@ def soft_value_iteration(
     v = _fixed_point(backup, jnp.zeros_like(r), tol=tol, max_iter=max_iter, n_iter=n_iter)
     v, pi = _soft_backup(r[:, None, :] + gamma * expected_next(mdp, v))
     return SoftPlan(v[:, 0], pi[:, :, 0]) if squeeze else SoftPlan(v, pi)
+
+
+def finite_horizon_backups(
+    mdp: TabularMDP, reward: jax.Array, horizon: int, discount: float = 1.0
+) -> tuple[list[jax.Array], list[jax.Array]]:
+    """The finite-horizon soft backups behind :func:`soft_value_iteration`, for a batch ``reward[S, B]``.
+
+    Returns Python lists ``values[t]`` (``V_t[S, B]``) and ``policies[t]`` (``pi_t[S, A, B]``) for
+    t = 0..H-1 (``V_H = 0`` is not included), so hot loops (the maxent gradient) can use them unstacked.
+    The last step is closed-form: ``Q_{H-1} = r`` for every action, so ``V_{H-1} = r + log A`` and
+    ``pi_{H-1}`` is uniform (no exponentials).
+    """
+    n_states, n_actions = mdp.n_states, mdp.n_actions
+    v = reward + jnp.log(n_actions).astype(reward.dtype)
+    values = [v]
+    policies = [jnp.full((n_states, n_actions, reward.shape[1]), 1.0 / n_actions, reward.dtype)]
+    for _ in range(1, horizon):
+        v, pi = _soft_backup(reward[:, None, :] + discount * expected_next(mdp, v))
+        values.append(v)
+        policies.append(pi)
+    return values[::-1], policies[::-1]
 
 
 def greedy_policy(q: jax.Array) -> jax.Array:
