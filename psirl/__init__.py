@@ -1,0 +1,14 @@
+"""psirl: stochastic inverse reinforcement learning (SIRL) by Monte Carlo EM on tabular MDPs.
+
+Modules: :mod:`psirl.mdp` (core types), :mod:`psirl.envs` (objectworld, gridworld), :mod:`psirl.planning`
+(the planning core), :mod:`psirl.likelihood` (the trajectory likelihood), :mod:`psirl.rewards`,
+:mod:`psirl.mixture` (Gaussian-mixture EM), :mod:`psirl.demos`, :mod:`psirl.metrics`, :mod:`psirl.io`,
+:mod:`psirl.irl` (MaxEnt, Deep MaxEnt, SIRL/DSIRL by MCEM, solution sets), :mod:`psirl.cli`.
+"""
+
+from importlib.metadata import PackageNotFoundError, version
+
+try:
+    __version__ = version("psirl")
+except PackageNotFoundError:  # a source tree that is not installed
+    __version__ = "0+unknown"
