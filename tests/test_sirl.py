@@ -150,7 +150,7 @@ SMALL_N = dict(n0=10, growth=2, n_max=40)
 
 
 def history_without_time(history: dict) -> dict:
-    return {k: v for k, v in history.items() if k != "wall_time"}
+    return {k: v for k, v in history.items() if k not in ("wall_time", "first_stage_time")}
 
 
 # ------------------------------------------------------------------------------------ first stage
