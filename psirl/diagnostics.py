@@ -398,8 +398,8 @@ def _check_mixture(tree: xr.DataTree, config: dict) -> list[Warning]:
             Warning(
                 "collapsed_component",
                 f"component(s) {thin.tolist()} have a covariance eigenvalue below {COLLAPSE_EIG_FACTOR:g} x "
-                f"reg_covar = {floor:.3g} (smallest {_fmt(smallest[thin].min())}): collapsed onto a point or "
-                "subspace",
+                f"reg_covar = {floor:.3g} (smallest {_fmt(smallest[thin].min())}): the first-stage samples it "
+                "holds have (almost) no spread along some direction of W, so it has collapsed onto a subspace",
                 floor,
             )
         )
