@@ -319,6 +319,70 @@ def _run_dsirl(args, world, demos):
     return _run_mcem(args, world, demos, hidden=args.hidden)
 
 
+# BIRL's argparse choices; psirl.irl.birl.SAMPLERS / CHAIN_METHODS and models.birl.PRIORS are the source of
+# truth (tests/test_birl.py checks they agree).
+BIRL_SAMPLER_CHOICES = ("nuts", "policywalk")
+BIRL_CHAIN_METHOD_CHOICES = ("mapped", "sequential", "vectorized", "parallel")
+BIRL_PRIOR_CHOICES = ("normal", "laplace")
+
+
+def _add_birl_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of :func:`psirl.irl.birl.fit_birl` (defaults: :class:`psirl.irl.birl.BIRLConfig`)."""
+    pos = _int_at_least(1)
+    add = parser.add_argument
+    add("--sampler", choices=BIRL_SAMPLER_CHOICES, default="nuts", help="MCMC sampler (default: nuts)")
+    add("--chains", type=pos, default=4, help="number of chains (default: 4)")
+    add("--draws", type=pos, default=1000, help="draws kept per chain, after thinning (default: 1000)")
+    add("--warmup", type=_int_at_least(0), default=500, help="warm-up (NUTS) / burn-in steps per chain (default: 500)")
+    add("--thin", type=pos, default=1, help="keep every THIN-th step: DRAWS * THIN steps per chain (default: 1)")
+    add(
+        "--chain-method",
+        choices=BIRL_CHAIN_METHOD_CHOICES,
+        default="mapped",
+        help="how chains run (default: mapped, one after the other in one compiled program; no progress bar)",
+    )
+    add("--beta", type=float, default=1.0, help="Boltzmann inverse temperature of the expert (default: 1.0)")
+    add("--prior", choices=BIRL_PRIOR_CHOICES, default="normal", help="prior over each weight (default: normal)")
+    add("--prior-scale", type=float, default=1.0, help="prior standard deviation / Laplace scale (default: 1.0)")
+    add("--step-size", type=float, default=0.1, help="PolicyWalk grid step delta (default: 0.1)")
+    add("--bound", type=float, default=None, help="PolicyWalk box |W_d| <= BOUND (default: unbounded)")
+    add("--target-accept", type=float, default=0.8, help="NUTS target acceptance probability (default: 0.8)")
+
+
+def _run_birl(args, world, demos):
+    import jax
+
+    from psirl.irl.birl import birl_datatree, fit_birl
+
+    result = fit_birl(
+        jax.random.key(args.seed),
+        world.mdp,
+        world.features,
+        demos,
+        sampler=args.sampler,
+        num_chains=args.chains,
+        num_warmup=args.warmup,
+        num_samples=args.draws * args.thin,
+        thinning=args.thin,
+        chain_method=args.chain_method,
+        beta=args.beta,
+        prior=args.prior,
+        prior_scale=args.prior_scale,
+        step_size=args.step_size,
+        bound=args.bound,
+        target_accept_prob=args.target_accept,
+        progress=not args.quiet and sys.stderr.isatty(),
+    )
+    return birl_datatree(result, demos, world.features, seed=args.seed)
+
+
+def _evaluate_birl(world, tree) -> dict:
+    """EVD over the posterior draws (``evd_draws``) and MCMC diagnostics (``mcmc``) of a BIRL result."""
+    from psirl.irl.birl import evaluate_tree
+
+    return evaluate_tree(world.mdp, world.true_reward, tree)
+
+
 #: ``psirl fit`` methods by name; add an entry to add a method.
 FIT_METHODS: dict[str, FitMethod] = {
     "maxent": FitMethod("MaxEnt IRL (linear reward)", _add_point_fit_arguments, _run_maxent),
@@ -336,6 +400,12 @@ FIT_METHODS: dict[str, FitMethod] = {
         _add_dsirl_arguments,
         _run_dsirl,
         _evaluate_distribution,
+    ),
+    "birl": FitMethod(
+        "Bayesian IRL by MCMC (linear reward; NUTS or PolicyWalk)",
+        _add_birl_arguments,
+        _run_birl,
+        _evaluate_birl,
     ),
 }
 

@@ -5,8 +5,8 @@ Laplace prior times the Boltzmann-rational likelihood ``P(a | s) ∝ exp(beta Q_
 step). Both samplers run through :class:`numpyro.infer.MCMC`, so chains, warm-up, thinning, progress bars
 and the conversion to ArviZ (:func:`arviz.from_numpyro`) are NumPyro's.
 
-PolicyWalk (Ramachandran & Amir 2007, Fig. 3)
---------------------------------------------
+PolicyWalk (Ramachandran & Amir 2007)
+-------------------------------------
 A random walk on the grid ``delta * Z^P`` of (unconstrained) parameter values, optionally restricted to the
 box ``[-R, R]^P``. One step:
 
@@ -26,13 +26,38 @@ The original algorithm re-uses the previous policy to speed up policy iteration;
 evaluates the model's potential (``-log p``) once with the planning core (the current state's potential is
 carried in the state), which is the same chain.
 
+Starts and multimodality
+------------------------
+Both samplers start each chain from NumPyro's ``init_to_uniform`` (weights uniform in ``[-2, 2]``;
+PolicyWalk snaps the start to its grid). The BIRL posterior with a hard-max ``Q`` can have several modes:
+on the paper's world (beta 1, Normal(0, 1) prior) a minor mode has a mean log density of about -153.5
+against -145 at the main one. A NUTS chain started in its basin stays there (R-hat 1.48 in
+``analysis/benchmark.py``; the result's ``converged`` attr is 0); PolicyWalk chains of 10,000 steps left
+it. Check R-hat (``psirl evaluate`` reports it) before trusting a posterior.
+
 Chain method
 ------------
-``chain_method="vectorized"`` (default) runs the chains in lock step inside one compiled loop; measured on
-2 CPU cores, 4 chains, on the paper's 10x10 objectworld (tests/../analysis/benchmark.py ``bench_birl``):
-see :data:`CHAIN_METHOD` for the figures. ``"parallel"`` needs one JAX device per chain (on CPU that means
-setting ``XLA_FLAGS=--xla_force_host_platform_device_count`` before JAX starts, which psirl never does
-for you); ``"sequential"`` runs the chains one after the other.
+``chain_method="mapped"`` (default, :data:`CHAIN_METHOD`) runs the chains one after the other inside one
+compiled program (``jax.lax.map`` over the chains, passed to :class:`numpyro.infer.MCMC` as its callable
+``chain_method``): compiled once, and no ``vmap`` over the planning core. NumPyro shows no progress bar
+in this mode with several chains. Measured on 2 CPU cores, 4 chains, wall times including compilation:
+
+=====================================================  ==========  ==========  ==========
+run                                                      mapped    sequential  vectorized
+=====================================================  ==========  ==========  ==========
+paper's world, NUTS, 100 warm-up + 200 draws / chain      14.1 s      22.1 s    > 16 min
+paper's world, PolicyWalk, 1000 + 2000 steps / chain       5.2 s       9.7 s      22.9 s
+3x3 gridworld (gamma 0.5), NUTS, 300 + 1000 / chain        3.8 s      13.3 s       6.8 s
+=====================================================  ==========  ==========  ==========
+
+(the paper's world: 10x10 objectworld, 20 demos x 5 steps, K = 132 backups; the vectorized NUTS run was
+stopped after 16 minutes.) ``"sequential"`` compiles once per chain. ``"vectorized"`` batches the planning
+core under ``vmap``, which hits a slow path on XLA:CPU: one 132-backup value iteration takes 0.27 ms for
+one reward but 6-7 ms for a batch of 2 or 4 (1.5 ms for 16); vectorized NUTS also waits for the longest
+trajectory of the batch at every draw. On a GPU ``"vectorized"`` may win: measure. ``"parallel"`` needs
+one JAX device per chain (on CPU, ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` set before JAX
+starts, which psirl never does for you). The chain method can change NUTS draws at round-off level (the
+chains are chaotic), so it is recorded in the result's config.
 """
 
 from __future__ import annotations
@@ -72,13 +97,21 @@ __all__ = [
     "birl_datatree",
     "draws_evd",
     "mcmc_diagnostics",
+    "evaluate_tree",
+    "config_from_tree",
 ]
 
 SAMPLERS = ("nuts", "policywalk")
-CHAIN_METHODS = ("vectorized", "sequential", "parallel")
+CHAIN_METHODS = ("mapped", "sequential", "vectorized", "parallel")
 
-#: Default chain method. Measured on 2 CPU cores, 4 chains, paper's world: see the module docstring.
-CHAIN_METHOD = "vectorized"
+#: Default chain method (measured on 2 CPU cores, 4 chains, the paper's world: see the module docstring).
+CHAIN_METHOD = "mapped"
+
+
+def _mapped(run_one_chain):
+    """NumPyro ``chain_method`` callable: the chains one after the other in one program (``lax.map``)."""
+    return lambda per_chain_inputs: jax.lax.map(run_one_chain, per_chain_inputs)
+
 
 #: Default ``gamma^K`` bound that fixes the number of value-iteration backups ``K`` per potential evaluation.
 PLANNING_TOL = 1e-6
@@ -149,7 +182,7 @@ class PolicyWalk(MCMCKernel):
     sample_field = "z"
 
     def __init__(
-        self, model=None, potential_fn=None, *, step_size: float = 0.05, bound=None, init_strategy=init_to_uniform
+        self, model=None, potential_fn=None, *, step_size: float = 0.1, bound=None, init_strategy=init_to_uniform
     ):
         if (model is None) == (potential_fn is None):
             raise ValueError("give exactly one of model and potential_fn")
@@ -288,7 +321,10 @@ class BIRLConfig:
     ``beta``, ``prior``, ``prior_scale`` define the posterior (:func:`models.birl.model`); ``planning_tol``
     fixes the number of value-iteration backups ``K = ceil(log(tol) / log(gamma))``. NUTS: ``target_accept_prob``,
     ``max_tree_depth``, ``dense_mass``. PolicyWalk: ``step_size`` (the grid step delta) and ``bound`` (R).
-    ``num_warmup`` is NUTS's adaptation phase, PolicyWalk's burn-in.
+    ``num_warmup`` is NUTS's adaptation phase, PolicyWalk's burn-in (no adaptation: choose ``step_size``
+    near the posterior's per-weight standard deviation; an acceptance rate of 0.2-0.6 is a good range, and
+    ``thinning`` saves memory on long walks). The default 0.1 suits the paper's world (posterior standard
+    deviations 0.1-0.2 at beta = 1, acceptance about 0.6).
     """
 
     sampler: str = "nuts"
@@ -304,7 +340,7 @@ class BIRLConfig:
     target_accept_prob: float = 0.8
     max_tree_depth: int = 10
     dense_mass: bool = False
-    step_size: float = 0.05
+    step_size: float = 0.1
     bound: float | None = None
 
     def __post_init__(self):
@@ -363,7 +399,7 @@ def fit_birl(
     target_accept_prob: float = 0.8,
     max_tree_depth: int = 10,
     dense_mass: bool = False,
-    step_size: float = 0.05,
+    step_size: float = 0.1,
     bound: float | None = None,
     model=None,
     progress: bool | None = None,
@@ -378,7 +414,9 @@ def fit_birl(
         The world and the demonstrations (validated here).
     sampler : {"nuts", "policywalk"}
     num_chains, num_warmup, num_samples, thinning, chain_method
-        As in :class:`numpyro.infer.MCMC` (``chain_method`` default: :data:`CHAIN_METHOD`).
+        As in :class:`numpyro.infer.MCMC`: ``num_samples`` steps per chain after warm-up, of which every
+        ``thinning``-th is kept (``num_samples // thinning`` draws); ``chain_method`` default
+        :data:`CHAIN_METHOD`, plus ``"mapped"`` (see the module docstring).
     beta, prior, prior_scale, planning_tol
         The posterior (see :mod:`models.birl`).
     target_accept_prob, max_tree_depth, dense_mass
@@ -427,20 +465,34 @@ def fit_birl(
     else:
         kernel = PolicyWalk(model, step_size=config.step_size, bound=config.bound)
         extra_fields = ("potential_energy", "accept_prob", "accepted", "diverging")
+    progress = sys.stderr.isatty() if progress is None else bool(progress)
+    mapped = config.chain_method == "mapped"
     mcmc = MCMC(
         kernel,
         num_warmup=config.num_warmup,
         num_samples=config.num_samples,
         num_chains=config.num_chains,
         thinning=config.thinning,
-        chain_method=config.chain_method,
-        progress_bar=sys.stderr.isatty() if progress is None else bool(progress),
+        chain_method=_mapped if mapped else config.chain_method,
+        # NumPyro has no progress bar for a callable chain method with several chains
+        progress_bar=progress and not (mapped and config.num_chains > 1),
     )
     t0 = time.perf_counter()
     mcmc.run(key, mdp, features, demos, extra_fields=extra_fields, **model_kwargs)
     samples = mcmc.get_samples(group_by_chain=True)
     w = np.asarray(jax.block_until_ready(samples["W"]))
     return BIRLResult(mcmc, w, dataclasses.asdict(config), n_iter, time.perf_counter() - t0)
+
+
+def _bind_numpyro_initialization() -> None:
+    """Work around an import-order bug: arviz-base 1.3 reads ``numpyro.infer.initialization`` as an attribute,
+    which is unbound when arviz was imported before numpyro (arviz's lazy loader stands in for numpyro while
+    numpyro.infer loads its submodules)."""
+    import numpyro.infer
+    import numpyro.infer.initialization as initialization
+
+    if not hasattr(numpyro.infer, "initialization"):
+        numpyro.infer.initialization = initialization
 
 
 def birl_datatree(
@@ -452,12 +504,16 @@ def birl_datatree(
     ``sample_stats``: NumPyro's per-draw statistics in ArviZ names (``lp``, ``acceptance_rate``,
     ``diverging``; NUTS: ``n_steps``, ``tree_depth``; PolicyWalk: ``accepted``); ``log_likelihood`` (only
     with ``log_likelihood=True``): ``actions[chain, draw, demo, step]`` (0 at padded steps);
-    ``observed_data``: the demos; root attrs: method ``"birl"``, the sampler, config JSON, seed, version.
+    ``observed_data``: the demos; root attrs: method ``"birl"``, the sampler, config JSON, seed, version,
+    ``n_iter``, ``wall_time``, ``n_divergent``, ``rhat_max``, ``ess_bulk_min`` (over the weights) and
+    ``converged`` (1 when R-hat < 1.01 and bulk ESS >= 400 for every weight, the thresholds of Vehtari et
+    al. 2021; a chain stuck in a minor mode of the posterior shows up here).
     """
     import arviz as az
 
     from psirl.io import _root_attrs, demos_dataset
 
+    _bind_numpyro_initialization()
     tree = az.from_numpyro(
         result.mcmc, log_likelihood=log_likelihood, dims={"W": ["weight"], "actions": ["demo", "step"]}
     )
@@ -483,8 +539,19 @@ def birl_datatree(
         "observed_data": demos_dataset(demos),
     }
     if log_likelihood:
-        groups["log_likelihood"] = tree["log_likelihood"].to_dataset()
-    return xr.DataTree.from_dict(groups)
+        ll = tree["log_likelihood"].to_dataset()
+        # NumPyro's log_likelihood ignores the mask handler: zero the padded steps explicitly
+        ll["actions"] = ll["actions"].where(np.asarray(demos.mask)[None, None], 0.0)
+        groups["log_likelihood"] = ll
+    out = xr.DataTree.from_dict(groups)
+    diagnostics = mcmc_diagnostics(out)
+    rhat, ess = diagnostics["rhat_max"], diagnostics["ess_bulk_min"]
+    out.attrs.update(
+        rhat_max=np.nan if rhat is None else rhat,
+        ess_bulk_min=np.nan if ess is None else ess,
+        converged=int(rhat is not None and ess is not None and rhat < 1.01 and ess >= 400),
+    )
+    return out
 
 
 # ------------------------------------------------------------------------------------------- evaluation
