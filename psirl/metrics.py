@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from psirl.mdp import TabularMDP
-from psirl.planning import greedy_policy, policy_evaluation, value_iteration
+from psirl.planning import expected_next, greedy_policy, policy_evaluation, value_iteration
 
 __all__ = [
     "EVD",
@@ -41,6 +41,11 @@ class EVD(NamedTuple):
     l2: jax.Array
 
 
+def _q_values(mdp: TabularMDP, reward, v) -> jax.Array:
+    """``Q[s, a] = r[s] + gamma E[V(s') | s, a]`` for one value vector (the planning core's backup)."""
+    return reward[:, None] + mdp.discount * expected_next(mdp, v[:, None])[..., 0]
+
+
 def optimal_values(mdp: TabularMDP, true_reward) -> tuple[jax.Array, jax.Array]:
     """Exact ``V*`` and an optimal policy: value iteration, then policy iteration to an exact fixed point.
 
@@ -51,7 +56,7 @@ def optimal_values(mdp: TabularMDP, true_reward) -> tuple[jax.Array, jax.Array]:
     actions = greedy_policy(q)
     for _ in range(100):
         v = _policy_evaluation(mdp, true_reward, actions)
-        q = true_reward[:, None] + mdp.discount * jnp.einsum("sak,sak->sa", mdp.probs, v[mdp.successors])
+        q = _q_values(mdp, true_reward, v)
         best = q.max(axis=1)
         # keep the current action unless another is strictly better (avoids cycling on ties)
         improve = best > q[jnp.arange(mdp.n_states), actions] + 1e-6 * (1 + jnp.abs(best))
@@ -107,10 +112,8 @@ def misprediction(mdp: TabularMDP, true_reward, reward) -> float:
     An action counts as optimal if its true ``Q*`` is within a tolerance of the best (ties are not errors).
     """
     v_star, _ = optimal_values(mdp, jnp.asarray(true_reward))
-    q_star = jnp.asarray(true_reward)[:, None] + mdp.discount * jnp.einsum(
-        "sak,sak->sa", mdp.probs, v_star[mdp.successors]
-    )
-    _, q = value_iteration(mdp, jnp.asarray(reward))
+    q_star = _q_values(mdp, jnp.asarray(true_reward), v_star)
+    _, q = _value_iteration(mdp, jnp.asarray(reward))
     chosen = q_star[jnp.arange(mdp.n_states), greedy_policy(q)]
     best = q_star.max(axis=1)
     return float(jnp.mean(chosen < best - 1e-6 * (1 + jnp.abs(best))))
