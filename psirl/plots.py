@@ -36,6 +36,9 @@ __all__ = [
     "plot_optimization",
     "plot_mixture",
     "plot_reward",
+    "plot_reward_panels",
+    "plot_policy",
+    "plot_recovery",
     "grid_image",
     "result_reward",
     "write_plots",
@@ -248,6 +251,87 @@ def plot_reward(
         ax.set_xlabel("x")
         ax.set_ylabel("y")
         fig.colorbar(image, ax=ax, shrink=0.85, label="reward")
+    return _save(fig, path)
+
+
+def _heat(fig: Figure, ax, img: np.ndarray, title: str, label: str):
+    image = ax.imshow(img, origin="lower", cmap="viridis", interpolation="nearest")
+    ax.set_title(title, fontsize=9)
+    ax.set_xticks([])
+    ax.set_yticks([])
+    fig.colorbar(image, ax=ax, shrink=0.8, label=label)
+    return image
+
+
+def plot_reward_panels(
+    panels: list[tuple], path=None, *, grid_size: int | None = None, ncols: int = 4, label: str = "reward"
+) -> Figure:
+    """Several reward maps ``[(reward[S], title), ...]`` as heat maps (each with its own colour scale), in
+    rows of ``ncols``; cell placement as :func:`plot_reward`. ``fig.axes`` holds the panels first, in order."""
+    if not panels:
+        raise ValueError("no panels to plot")
+    ncols = max(1, min(ncols, len(panels)))
+    nrows = math.ceil(len(panels) / ncols)
+    fig = Figure(figsize=(3.3 * ncols, 2.9 * nrows), layout="constrained")
+    axes = fig.subplots(nrows, ncols, squeeze=False).reshape(-1)
+    for ax, (reward, title) in zip(axes, panels, strict=False):
+        _heat(fig, ax, grid_image(reward, grid_size), title, label)
+    for ax in axes[len(panels) :]:
+        ax.set_visible(False)
+    return _save(fig, path)
+
+
+def plot_policy(ax, policy, grid_size: int | None = None, *, background=None) -> None:
+    """Arrows of a deterministic policy ``policy[s]`` (grid action index: right, up, left, down, stay) at each
+    cell ``(x, y)``; "stay" is a dot. ``background`` (a reward or value map) is drawn faintly beneath."""
+    from psirl.envs.gridworld import ACTIONS
+
+    policy = np.asarray(policy).reshape(-1).astype(int)
+    n = math.isqrt(policy.size) if grid_size is None else int(grid_size)
+    if n * n != policy.size:
+        raise ValueError(f"{policy.size} states do not fill a {n}x{n} grid")
+    if policy.min() < 0 or policy.max() >= len(ACTIONS):
+        raise ValueError(f"policy actions must be in 0..{len(ACTIONS) - 1}")
+    s = np.arange(policy.size)
+    x, y = s % n, s // n
+    if background is not None:
+        ax.imshow(grid_image(background, n), origin="lower", cmap="Greys", alpha=0.35, interpolation="nearest")
+    dx, dy = ACTIONS[policy, 0].astype(float), ACTIONS[policy, 1].astype(float)
+    moving = (dx != 0) | (dy != 0)
+    ax.quiver(
+        x[moving],
+        y[moving],
+        dx[moving],
+        dy[moving],
+        angles="xy",
+        scale_units="xy",
+        scale=1.6,
+        pivot="mid",
+        width=0.012,
+        color="#b2182b",
+    )
+    ax.plot(x[~moving], y[~moving], "o", color="#b2182b", markersize=3)
+    ax.set_xlim(-0.5, n - 0.5)
+    ax.set_ylim(-0.5, n - 0.5)
+    ax.set_aspect("equal")
+    ax.set_xticks([])
+    ax.set_yticks([])
+
+
+def plot_recovery(rows: list[dict], path=None, *, grid_size: int | None = None) -> Figure:
+    """The paper's Fig. 1 layout: one row per entry of ``rows`` (dicts with ``label``, ``reward[S]``,
+    ``value[S]``, ``policy[S]``; usually the true reward first, then each method), columns: the reward, the
+    optimal value of that reward, and its optimal policy as arrows. Axes run row-major in ``fig.axes`` order
+    (colourbars are extra axes at the end)."""
+    if not rows:
+        raise ValueError("no rows to plot")
+    fig = Figure(figsize=(10.5, 3.0 * len(rows)), layout="constrained")
+    axes = fig.subplots(len(rows), 3, squeeze=False)
+    for (ax_r, ax_v, ax_p), row in zip(axes, rows, strict=True):
+        _heat(fig, ax_r, grid_image(row["reward"], grid_size), f"{row['label']}: reward", "reward")
+        _heat(fig, ax_v, grid_image(row["value"], grid_size), "optimal value V*", "value")
+        plot_policy(ax_p, row["policy"], grid_size, background=row["value"])
+        ax_p.set_title("optimal policy", fontsize=9)
     return _save(fig, path)
 
 

@@ -1,0 +1,530 @@
+"""What every experiment shares: the paper's setting, the methods at their budgets, per-fit metrics, statistics.
+
+- :class:`Setting`: the world and the demonstrations (defaults: the paper's, design.md section 10).
+- :class:`Budget`: how long each method runs. Baselines have two budgets, the paper's (``maxent``,
+  ``deepmaxent``: 20 epochs of plain gradient ascent at rate 0.01) and a long run towards convergence
+  (``maxent_long``, ``deepmaxent_long``: Adam); SIRL and DSIRL run every paper default to the MCEM rule or
+  ``sirl_max_iterations``; BIRL samples by NUTS.
+- :func:`fit_method`: one method on one world; returns a :class:`MethodFit` with the result DataTree, the
+  headline reward, functions that map *new* features to rewards (for transfer) and a row of metrics.
+- :func:`trial_key`: seeds derive from the config and the trial's position, never from execution order.
+- :func:`mean_se`: mean, standard error and a 95% t-interval.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import time
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+#: The paper's reported EVDs (Fig. 1) for MaxEnt, DeepMaxEnt, SIRL, DSIRL. Their aggregate is not stated.
+PAPER_EVD = {"maxent": 48.9, "deepmaxent": 31.1, "sirl": 33.7, "dsirl": 11.3}
+
+#: Every method, in report order, with its label.
+METHOD_LABELS = {
+    "maxent": "MaxEnt (paper budget)",
+    "maxent_long": "MaxEnt (long run)",
+    "deepmaxent": "Deep MaxEnt (paper budget)",
+    "deepmaxent_long": "Deep MaxEnt (long run)",
+    "sirl": "SIRL (mixture mean)",
+    "dsirl": "DSIRL (mixture mean)",
+    "birl": "BIRL (posterior mean)",
+}
+ALL_METHODS = tuple(METHOD_LABELS)
+#: Methods whose result is a distribution over W (EVD over draws, covariance magnitudes).
+DISTRIBUTIONAL = ("sirl", "dsirl", "birl")
+
+#: The per-fit metrics that are aggregated over trials.
+METRICS = ("evd_mean", "evd_sum", "evd_l2", "reward_correlation", "misprediction", "wall_time")
+
+
+@dataclasses.dataclass(frozen=True)
+class Setting:
+    """World and demonstrations. Defaults: the paper's setting (10x10 objectworld, 25 objects, 2 colours,
+    continuous features, gamma 0.9 (the preset's), 20 optimal demos of length 5)."""
+
+    grid_size: int = 10
+    n_objects: int = 25
+    n_colours: int = 2
+    features: str = "continuous"
+    n_demos: int = 20
+    demo_length: int = 5
+
+
+@dataclasses.dataclass(frozen=True)
+class Budget:
+    """How long each method runs (see the module docstring). ``eps`` is SIRL/DSIRL's subset portion."""
+
+    long_epochs: int = 2000
+    long_lr: float = 0.05
+    deep_long_lr: float = 0.005
+    sirl_max_iterations: int = 15
+    sirl_n_max: int = 5120
+    eps: float = 0.95
+    birl_sampler: str = "nuts"
+    birl_chains: int = 4
+    birl_warmup: int = 500
+    birl_draws: int = 1000
+    #: EVD over draws uses at most this many draws (evenly spaced) per fit.
+    evd_draws: int = 1000
+
+
+class MethodFit(NamedTuple):
+    """One method's fit on one world.
+
+    ``reward_on(features[S', D]) -> r[S']`` and ``draws_on(features) -> r[n, S']`` (distributional methods
+    only, else ``None``) apply the learned reward to new features; they are closures, so they stay inside
+    the process that fitted (an executor returns only ``tree``, ``reward`` and ``row``).
+    """
+
+    tree: Any
+    reward: np.ndarray
+    reward_on: Callable
+    draws_on: Callable | None
+    row: dict
+
+
+def trial_key(seed: int, *path: int) -> jax.Array:
+    """The key of a trial: ``seed`` folded with each index of ``path`` (e.g. ``(trial,)`` or
+    ``(point, trial)``); the same config gives the same keys under any executor and order."""
+    key = jax.random.key(int(seed))
+    for i in path:
+        key = jax.random.fold_in(key, int(i))
+    return key
+
+
+def make_world(key: jax.Array, setting: Setting):
+    """An objectworld of ``setting`` from ``key``."""
+    from psirl.envs import objectworld
+
+    return objectworld(
+        key,
+        grid_size=setting.grid_size,
+        n_objects=setting.n_objects,
+        n_colours=setting.n_colours,
+        features=setting.features,
+    )
+
+
+def make_trial(key: jax.Array, setting: Setting):
+    """``(world, demos)``: a random world and optimal demonstrations in it (keys split from ``key``)."""
+    from psirl.demos import optimal_policy, sample_demos
+
+    k_world, k_demos = jax.random.split(key)
+    world = make_world(k_world, setting)
+    policy = optimal_policy(world.mdp, world.true_reward)
+    demos = sample_demos(k_demos, world.mdp, policy, n=setting.n_demos, length=setting.demo_length)
+    return world, demos
+
+
+def _point(name: str, key, world, demos, budget: Budget) -> MethodFit:
+    from psirl import rewards
+    from psirl.io import point_fit_datatree
+    from psirl.irl.maxent import PointFitConfig, fit_deep_maxent, fit_maxent
+
+    deep = name.startswith("deep")
+    if name.endswith("_long"):
+        lr = budget.deep_long_lr if deep else budget.long_lr
+        config = PointFitConfig(epochs=budget.long_epochs, optimizer="adam", learning_rate=lr)
+    else:
+        config = PointFitConfig()
+    result = (fit_deep_maxent if deep else fit_maxent)(key, world.mdp, world.features, demos, config=config)
+    n_features = world.features.shape[1]
+    model = (
+        rewards.mlp(n_features, init_scale=config.init_scale)
+        if deep
+        else rewards.linear(n_features, init_scale=config.init_scale)
+    )
+    unravel = rewards.unraveler(model)
+    params = result.params
+
+    def reward_on(features):
+        return np.asarray(model.apply(unravel(params), jnp.asarray(features)))
+
+    return MethodFit(
+        point_fit_datatree(result, demos),
+        np.asarray(result.reward),
+        reward_on,
+        None,
+        {"converged": bool(result.converged)},
+    )
+
+
+def _spaced(n_total: int, n: int) -> np.ndarray:
+    return np.unique(np.linspace(0, n_total - 1, min(n, n_total)).astype(int))
+
+
+def _mcem(name: str, key, world, demos, budget: Budget) -> MethodFit:
+    import models.dsirl as deep_sirl
+    import models.sirl as linear_sirl
+    from psirl.io import sirl_datatree
+    from psirl.irl.sirl import mixture_mean
+    from psirl.metrics import evd_function
+
+    module = deep_sirl if name == "dsirl" else linear_sirl
+    config = dataclasses.replace(
+        module.CONFIG, max_iterations=budget.sirl_max_iterations, n_max=budget.sirl_n_max, eps=budget.eps
+    )
+    stage = module.first_stage(world.mdp, world.features, demos)
+    evd_of = evd_function(world.mdp, world.true_reward)
+    result = module.fit(
+        key,
+        world.mdp,
+        world.features,
+        demos,
+        config=config,
+        evd_fn=lambda w: evd_of(stage.reward(w[None])).mean[0],
+        progress=False,
+    )
+    tree = sirl_datatree(result, stage, demos, method=name)
+    mean_w = np.asarray(mixture_mean(result.mixture))
+    draws = np.asarray(result.draws)[_spaced(len(result.draws), budget.evd_draws)]
+    heaviest = int(np.argmax(np.asarray(result.mixture.weights)))
+    top = evd_of(jnp.asarray(tree["mixture"]["component_reward"].values[heaviest])[:, None])
+    cov = np.asarray(result.mixture.covariances)
+    diag = np.diagonal(cov, axis1=1, axis2=2)
+
+    def reward_on(features):
+        return np.asarray(stage.reward_fn((None, jnp.asarray(features), None), jnp.asarray(mean_w[None])))[:, 0]
+
+    def draws_on(features):
+        return np.asarray(stage.reward_fn((None, jnp.asarray(features), None), jnp.asarray(draws))).T
+
+    row = {
+        "converged": bool(result.converged),
+        "iterations": int(result.state.iteration),
+        "final_n": int(result.history["n_samples"][-1]),
+        "last_relative_change": float(result.history["relative_change"][-1]),
+        "evd_mean_heaviest_component": float(top.mean[0]),
+        # the paper's "covariances ... limited up to 5.53 and 1.36 on each coordinate": the largest diagonal
+        # entry of any component's covariance; also the weight-averaged mean diagonal entry
+        "cov_diag_max": float(diag.max()),
+        "cov_diag_mean": float(np.sum(np.asarray(result.mixture.weights)[:, None] * diag) / diag.shape[1]),
+    }
+    return MethodFit(tree, np.asarray(tree["mixture"]["mean_reward"].values), reward_on, draws_on, row)
+
+
+def _birl(key, world, demos, budget: Budget) -> MethodFit:
+    from psirl.irl.birl import birl_datatree, fit_birl, mcmc_diagnostics
+
+    result = fit_birl(
+        key,
+        world.mdp,
+        world.features,
+        demos,
+        sampler=budget.birl_sampler,
+        num_chains=budget.birl_chains,
+        num_warmup=budget.birl_warmup,
+        num_samples=budget.birl_draws,
+        progress=False,
+    )
+    tree = birl_datatree(result, demos, world.features)
+    w = np.asarray(result.W).reshape(-1, np.asarray(result.W).shape[-1])
+    mean_w = w.mean(axis=0)
+    draws = w[_spaced(len(w), budget.evd_draws)]
+    var = w.var(axis=0, ddof=1) if len(w) > 1 else np.zeros_like(mean_w)
+    row = {
+        **mcmc_diagnostics(tree),
+        "converged": bool(tree.attrs.get("converged", 0)),
+        "cov_diag_max": float(var.max()),
+        "cov_diag_mean": float(var.mean()),
+    }
+    return MethodFit(
+        tree,
+        np.asarray(world.features) @ mean_w,
+        lambda features: np.asarray(features) @ mean_w,
+        lambda features: draws @ np.asarray(features).T,
+        row,
+    )
+
+
+def fit_method(name: str, key: jax.Array, world, demos, budget: Budget) -> MethodFit:
+    """Fit method ``name`` (one of :data:`ALL_METHODS`) and evaluate it on ``world``'s true reward.
+
+    The row holds :func:`psirl.metrics.evaluate_reward` of the headline reward (mixture mean for SIRL/DSIRL,
+    posterior mean for BIRL), ``wall_time`` (seconds, compilation included), ``converged``, and for
+    distributional methods ``evd_mean_draws`` / ``evd_l2_draws`` (EVD averaged over draws) and
+    ``cov_diag_max`` / ``cov_diag_mean``; the diagnostics' warning codes are under ``warnings``.
+    """
+    from psirl.diagnostics import check
+    from psirl.irl.birl import draws_evd
+    from psirl.metrics import evaluate_reward, evd_function
+
+    if name not in METHOD_LABELS:
+        raise ValueError(f"unknown method {name!r}; choose from {', '.join(ALL_METHODS)}")
+    t0 = time.perf_counter()
+    if name in ("sirl", "dsirl"):
+        fit = _mcem(name, key, world, demos, budget)
+    elif name == "birl":
+        fit = _birl(key, world, demos, budget)
+    else:
+        fit = _point(name, key, world, demos, budget)
+    wall = time.perf_counter() - t0
+    row = {"method": name, "wall_time": wall, **evaluate_reward(world.mdp, world.true_reward, fit.reward), **fit.row}
+    if fit.draws_on is not None:
+        rewards = fit.draws_on(world.features)
+        row["evd_mean_draws"] = float(np.mean(draws_evd(world.mdp, world.true_reward, rewards)))
+        l2 = evd_function(world.mdp, world.true_reward)(jnp.asarray(rewards[: min(len(rewards), 256)].T)).l2
+        row["evd_l2_draws"] = float(np.mean(np.asarray(l2)))
+    row["warnings"] = sorted({w.code for w in check(fit.tree)})
+    return fit._replace(row=row)
+
+
+def policy_and_value(mdp, reward) -> tuple[np.ndarray, np.ndarray]:
+    """An optimal policy ``pi[s]`` (action index) and the optimal value ``V*[s]`` of ``reward`` (exact)."""
+    from psirl.metrics import optimal_values
+
+    v, actions = optimal_values(mdp, jnp.asarray(reward, dtype=mdp.probs.dtype))
+    return np.asarray(actions), np.asarray(v)
+
+
+# ------------------------------------------------------------------------------------------- statistics
+
+
+def mean_se(values) -> dict:
+    """Mean, standard error (sd / sqrt(n), ddof=1) and a 95% t-interval; s.e. and interval are NaN for one
+    value. Non-finite inputs raise (a NaN must not vanish into an average)."""
+    from scipy import stats
+
+    x = np.asarray(values, dtype=float)
+    if x.size == 0:
+        raise ValueError("mean_se of no values")
+    if not np.all(np.isfinite(x)):
+        raise ValueError(f"mean_se got non-finite values: {x.tolist()}")
+    n = len(x)
+    mean = float(x.mean())
+    if n < 2:
+        return {"mean": mean, "se": float("nan"), "lo": float("nan"), "hi": float("nan"), "n": n}
+    se = float(x.std(ddof=1) / math.sqrt(n))
+    half = float(stats.t.ppf(0.975, n - 1)) * se
+    return {"mean": mean, "se": se, "lo": mean - half, "hi": mean + half, "n": n}
+
+
+def fmt(stat: dict, digits: int = 3) -> str:
+    """``mean ± se`` (just the mean when there is one value)."""
+    if math.isnan(stat["se"]):
+        return f"{stat['mean']:.{digits}f}"
+    return f"{stat['mean']:.{digits}f} ± {stat['se']:.{digits}f}"
+
+
+def fmt_ci(stat: dict, digits: int = 3) -> str:
+    """``[lo, hi]`` of the 95% interval, or an en dash when there is one value."""
+    if math.isnan(stat["se"]):
+        return "–"
+    return f"[{stat['lo']:.{digits}f}, {stat['hi']:.{digits}f}]"
+
+
+def summarise(rows: list[dict], keys=METRICS, by: str = "method") -> dict:
+    """``{group: {key: mean_se}}`` over rows grouped by ``by`` (first-seen order); keys a group lacks are
+    skipped."""
+    groups = list(dict.fromkeys(r[by] for r in rows))
+    out = {}
+    for g in groups:
+        sub = [r for r in rows if r[by] == g]
+        out[g] = {k: mean_se([r[k] for r in sub]) for k in keys if all(k in r for r in sub)}
+    return out
+
+
+def progress_printer(enabled: bool, prefix: str):
+    """A ``print``-like function writing ``[prefix] ...`` lines to stderr, or doing nothing."""
+
+    def say(message: str) -> None:
+        if enabled:
+            print(f"[{prefix}] {message}", file=sys.stderr, flush=True)
+
+    return say
+
+
+def fairness_text(budget: Budget) -> list[str]:
+    """The fairness statement and the EVD-aggregate statement every report carries."""
+    return [
+        "**Fairness.** Every method sees the same worlds and the same demonstrations. MaxEnt and Deep MaxEnt "
+        "are run twice: at the paper's budget (20 epochs of plain gradient ascent, rate 0.01; rows labelled "
+        f"'paper budget') and in a long run towards convergence (Adam, {budget.long_epochs} epochs, rate "
+        f"{budget.long_lr} / {budget.deep_long_lr}; rows labelled 'long run'). SIRL and DSIRL use every paper "
+        f"default and stop by the MCEM rule or after {budget.sirl_max_iterations} iterations (N_t capped at "
+        f"{budget.sirl_n_max}); their headline EVD is that of the mixture mean, as in the paper. BIRL draws "
+        f"{budget.birl_chains} chains x {budget.birl_draws} by {budget.birl_sampler.upper()} after "
+        f"{budget.birl_warmup} warm-up steps; its headline is the posterior-mean reward. Deep MaxEnt's "
+        "likelihood has no maximum for a flexible reward on stochastic dynamics, so its long run is a long "
+        "run, not a converged one.",
+        "**EVD aggregate.** `EVD mean` is Levine's definition (mean over states of V* - V^pi under the true "
+        "reward, design.md section 9), `EVD sum` the sum over states, `EVD L2` the Euclidean norm. The paper "
+        "reports 48.9 / 31.1 / 33.7 / 11.3 (MaxEnt / DeepMaxEnt / SIRL / DSIRL) without naming its aggregate; "
+        "their scale fits `EVD L2`. They come from other worlds and other code, so they are printed beside "
+        "ours for orientation only: no number here is a reproduction of them.",
+    ]
+
+
+# ---------------------------------------------------------------------------------------------- outputs
+
+
+def save_figure(fig, path) -> None:
+    """Write a matplotlib figure as PNG atomically (a crash never leaves a truncated figure)."""
+    from psirl.io import atomic_write
+
+    atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=100))
+
+
+def write_json(path, payload) -> None:
+    """Write JSON atomically; NaN becomes null (JSON has no NaN)."""
+    import json
+    from pathlib import Path
+
+    from psirl.io import atomic_write
+
+    def clean(x):
+        if isinstance(x, float) and not math.isfinite(x):
+            return None
+        if isinstance(x, dict):
+            return {k: clean(v) for k, v in x.items()}
+        if isinstance(x, list | tuple):
+            return [clean(v) for v in x]
+        return x
+
+    atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(clean(payload), indent=1, allow_nan=False)))
+
+
+def evd_table(summary: dict, methods, *, caption: str, paper: bool = True) -> dict:
+    """A report table: per method, EVD mean / sum / L2 as mean ± s.e. and the 95% interval of EVD mean,
+    reward correlation, misprediction, and (``paper``) the paper's reported figure."""
+    columns = ["method", "EVD mean", "95% CI", "EVD sum", "EVD L2", "reward corr.", "mispredicted", "n"]
+    if paper:
+        columns.append("paper (aggregate unstated)")
+    rows = []
+    for m in methods:
+        if m not in summary:
+            continue
+        s = summary[m]
+        row = [
+            METHOD_LABELS.get(m, m),
+            fmt(s["evd_mean"], 4),
+            fmt_ci(s["evd_mean"], 4),
+            fmt(s["evd_sum"], 2),
+            fmt(s["evd_l2"], 3),
+            fmt(s["reward_correlation"]),
+            fmt(s["misprediction"]),
+            str(s["evd_mean"]["n"]),
+        ]
+        if paper:
+            row.append(str(PAPER_EVD[m]) if m in PAPER_EVD else "")
+        rows.append(row)
+    return {"type": "table", "caption": caption, "columns": columns, "rows": rows}
+
+
+def runtime_table(summary: dict, methods) -> dict:
+    rows = [
+        [METHOD_LABELS.get(m, m), fmt(summary[m]["wall_time"], 2), fmt_ci(summary[m]["wall_time"], 2)]
+        for m in methods
+        if m in summary
+    ]
+    return {
+        "type": "table",
+        "caption": "Wall time per fit, seconds (compilation included; mean ± s.e.)",
+        "columns": ["method", "wall s", "95% CI"],
+        "rows": rows,
+    }
+
+
+def diagnostics_tables(rows: list[dict], *, key: str = "trial", per_fit: bool = True) -> list[dict]:
+    """BIRL's R-hat / ESS / divergences and SIRL/DSIRL's MCEM convergence, one line per fit (``per_fit``)
+    or one line per method, plus the diagnostics' warning codes per method."""
+
+    def num(x, digits=3):
+        return "–" if x is None else f"{x:.{digits}f}"
+
+    blocks = []
+    birl = [r for r in rows if r["method"] == "birl"]
+    if birl:
+        blocks.append(
+            {
+                "type": "table",
+                "caption": "BIRL MCMC diagnostics (R-hat: rank-normalised split; ESS: worst weight)",
+                "columns": [key, "R-hat max", "bulk ESS min", "tail ESS min", "divergences", "accept rate"],
+                "rows": [
+                    [
+                        str(r[key]),
+                        num(r["rhat_max"]),
+                        num(r["ess_bulk_min"], 0),
+                        num(r["ess_tail_min"], 0),
+                        str(r["divergences"]),
+                        num(r["acceptance_rate"]),
+                    ]
+                    for r in birl
+                ],
+            }
+        )
+    mcem = [r for r in rows if "iterations" in r]
+    if mcem and not per_fit:
+        grouped = {}
+        for r in mcem:
+            grouped.setdefault(r["method"], []).append(r)
+        blocks.append(
+            {
+                "type": "table",
+                "caption": "MCEM convergence per method (rule: relative change < eps_mcem = 1e-2, 3 consecutive times)",
+                "columns": ["method", "converged / fits", "iterations (median)", "final N_t (max)"],
+                "rows": [
+                    [
+                        METHOD_LABELS.get(m, m),
+                        f"{sum(r['converged'] for r in g)}/{len(g)}",
+                        f"{np.median([r['iterations'] for r in g]):g}",
+                        str(max(r["final_n"] for r in g)),
+                    ]
+                    for m, g in grouped.items()
+                ],
+            }
+        )
+    elif mcem:
+        blocks.append(
+            {
+                "type": "table",
+                "caption": "MCEM convergence (rule: relative change < eps_mcem = 1e-2, 3 consecutive times)",
+                "columns": [key, "method", "converged", "iterations", "final N_t", "last relative change"],
+                "rows": [
+                    [
+                        str(r[key]),
+                        METHOD_LABELS.get(r["method"], r["method"]),
+                        "yes" if r["converged"] else "no",
+                        str(r["iterations"]),
+                        str(r["final_n"]),
+                        f"{r['last_relative_change']:.3g}",
+                    ]
+                    for r in mcem
+                ],
+            }
+        )
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    counts = []
+    for m in methods:
+        codes: dict[str, int] = {}
+        for r in rows:
+            if r["method"] == m:
+                for c in r.get("warnings", []):
+                    codes[c] = codes.get(c, 0) + 1
+        n = sum(r["method"] == m for r in rows)
+        counts.append(
+            [METHOD_LABELS.get(m, m), ", ".join(f"{c} ({k}/{n})" for c, k in sorted(codes.items())) or "none"]
+        )
+    blocks.append(
+        {
+            "type": "table",
+            "caption": "psirl.diagnostics warnings (code, fits raising it / fits)",
+            "columns": ["method", "warnings"],
+            "rows": counts,
+        }
+    )
+    return blocks
+
+
+def config_block(config) -> dict:
+    import json
+
+    return {"type": "code", "text": json.dumps(dataclasses.asdict(config), indent=1)}

@@ -1,0 +1,283 @@
+"""Hyperparameter experiment (paper Figs. 3-5): EVD against the number of demos, the demo length and eps.
+
+Each sweep varies one quantity, the others stay at the paper's setting (20 demos of length 5, eps 0.95):
+
+- ``n_demos`` in {40, 80, 160, 320, 640, 1280, 2560} (Fig. 3),
+- ``demo_length`` in {1, 2, 4, 8, 16, 32, 64} (Fig. 4),
+- ``eps`` (SIRL/DSIRL's subset portion) in {0.65, 0.70, ..., 0.95} (Fig. 5).
+
+SIRL and DSIRL run at every grid point; MaxEnt and Deep MaxEnt (paper budget) are the reference lines (they
+do not use eps, so in the eps sweep they are fitted once per trial and drawn flat). Trial ``t`` uses the same
+world at every grid point (common random numbers: the curves differ by the swept quantity, not by the world);
+the demos are drawn anew per grid point. EVD is ``EVD mean`` (Levine's); mean ± standard error over trials.
+
+Outputs under ``out``: ``figures/sweep_{name}.png`` (line plots with shaded ±1 s.e. bands), ``summary.json``
+(every fit's row, per-point statistics), ``report.*``. Fits are not saved one by one (a full sweep has
+hundreds); their metrics and diagnostics are in the rows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import sys
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+from analysis.common import (
+    METHOD_LABELS,
+    Budget,
+    Setting,
+    config_block,
+    diagnostics_tables,
+    fairness_text,
+    fit_method,
+    fmt,
+    make_world,
+    progress_printer,
+    save_figure,
+    summarise,
+    trial_key,
+    write_json,
+)
+from analysis.executor import Executor, InProcess, add_executor_arguments, executor_from_args
+
+SWEEPS = ("n_demos", "demo_length", "eps")
+AXIS_LABELS = {"n_demos": "number of demonstrations", "demo_length": "demonstration length", "eps": "eps"}
+
+
+@dataclasses.dataclass(frozen=True)
+class HyperparameterConfig:
+    """The hyperparameter sweeps. Defaults (= :data:`FULL`): the paper's grids, 10 trials."""
+
+    setting: Setting = Setting()
+    budget: Budget = Budget()
+    n_demos: tuple[int, ...] = (40, 80, 160, 320, 640, 1280, 2560)
+    demo_length: tuple[int, ...] = (1, 2, 4, 8, 16, 32, 64)
+    eps: tuple[float, ...] = (0.65, 0.70, 0.75, 0.80, 0.85, 0.90, 0.95)
+    methods: tuple[str, ...] = ("sirl", "dsirl")
+    reference: tuple[str, ...] = ("maxent", "deepmaxent")
+    sweeps: tuple[str, ...] = SWEEPS
+    n_trials: int = 10
+    seed: int = 0
+
+
+FULL = HyperparameterConfig()
+#: A first look: three points per sweep, 2 trials, MCEM capped at 8 iterations (N_t up to 1280).
+QUICK = HyperparameterConfig(
+    n_demos=(40, 160, 640),
+    demo_length=(1, 4, 16),
+    eps=(0.65, 0.80, 0.95),
+    n_trials=2,
+    budget=Budget(sirl_max_iterations=8),
+)
+
+
+class Task(NamedTuple):
+    config: HyperparameterConfig
+    sweep: str
+    point: int
+    trial: int
+    progress: bool
+
+
+def _point_setting(config: HyperparameterConfig, sweep: str, value) -> tuple[Setting, Budget]:
+    if sweep == "eps":
+        return config.setting, dataclasses.replace(config.budget, eps=float(value))
+    return dataclasses.replace(config.setting, **{sweep: int(value)}), config.budget
+
+
+def run_point(task: Task) -> list[dict]:
+    """Fit the methods at one grid point of one sweep for one trial; returns their rows."""
+    from psirl.demos import optimal_policy, sample_demos
+
+    config = task.config
+    say = progress_printer(task.progress, "hyperparameter")
+    value = getattr(config, task.sweep)[task.point]
+    setting, budget = _point_setting(config, task.sweep, value)
+    world = make_world(trial_key(config.seed, task.trial), setting)
+    s = SWEEPS.index(task.sweep)
+    demos = sample_demos(
+        trial_key(config.seed, task.trial, 1 + s, task.point),
+        world.mdp,
+        optimal_policy(world.mdp, world.true_reward),
+        n=setting.n_demos,
+        length=setting.demo_length,
+    )
+    names = list(config.methods)
+    if task.sweep != "eps" or task.point == 0:  # the references do not use eps: once per trial there
+        names += list(config.reference)
+    rows = []
+    for name in names:
+        k = list(METHOD_LABELS).index(name)
+        fit = fit_method(name, trial_key(config.seed, task.trial, 10 + s, task.point, k), world, demos, budget)
+        row = {"sweep": task.sweep, "point": task.point, "value": value, "trial": task.trial, **fit.row}
+        row["key"] = f"{task.sweep}={value}"
+        rows.append(row)
+        say(
+            f"{task.sweep}={value} trial {task.trial} {name:<11} EVD mean {row['evd_mean']:.4f} "
+            f"({row['wall_time']:.1f}s)"
+        )
+    return rows
+
+
+def run(config: HyperparameterConfig, out, *, executor: Executor | None = None, progress: bool = False) -> dict:
+    from psirl.report import save_manifest, write_report
+
+    if config.n_trials < 1:
+        raise ValueError(f"n_trials must be >= 1, got {config.n_trials}")
+    for sweep in config.sweeps:
+        if sweep not in SWEEPS:
+            raise ValueError(f"unknown sweep {sweep!r}; choose from {', '.join(SWEEPS)}")
+        if not getattr(config, sweep):
+            raise ValueError(f"sweep {sweep} has no grid points")
+    out = Path(out)
+    executor = executor or InProcess()
+    say = progress_printer(progress, "hyperparameter")
+    tasks = [
+        Task(config, sweep, p, t, progress and executor.name == "inprocess")
+        for sweep in config.sweeps
+        for p in range(len(getattr(config, sweep)))
+        for t in range(config.n_trials)
+    ]
+    results = executor.map(run_point, tasks, on_done=lambda i, r: say(f"task {i + 1}/{len(tasks)} done"))
+    rows = [r for res in results for r in res]
+    stats = {}
+    for sweep in config.sweeps:
+        sub = [r for r in rows if r["sweep"] == sweep]
+        stats[sweep] = {}
+        for m in (*config.methods, *config.reference):
+            if sweep == "eps" and m in config.reference:  # one fit per trial, drawn flat
+                groups = [(None, [r for r in sub if r["method"] == m])]
+            else:
+                grid = getattr(config, sweep)
+                groups = [(v, [r for r in sub if r["method"] == m and r["point"] == p]) for p, v in enumerate(grid)]
+            keys = ("evd_mean", "evd_l2", "wall_time")
+            stats[sweep][m] = [{"value": v, **summarise(g, keys=keys)[m]} for v, g in groups if g]
+    figures = []
+    for sweep in config.sweeps:
+        rel = f"figures/sweep_{sweep}.png"
+        save_figure(plot_sweep(stats[sweep], sweep, config), out / rel)
+        figures.append((sweep, rel))
+    payload = {"experiment": "hyperparameter", "config": dataclasses.asdict(config), "rows": rows, "stats": stats}
+    write_json(out / "summary.json", payload)
+    save_manifest(out, "Hyperparameters (paper Figs. 3-5)", _blocks(config, stats, rows, figures))
+    write_report(out)
+    return payload
+
+
+def plot_sweep(stats: dict, sweep: str, config: HyperparameterConfig):
+    """EVD mean ± 1 s.e. (shaded) against the swept value: SIRL/DSIRL solid, references dashed."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6.4, 4.2), layout="constrained")
+    ax = fig.subplots()
+    values = np.asarray(getattr(config, sweep), dtype=float)
+    for m in (*config.methods, *config.reference):
+        points = stats[m]
+        if not points:
+            continue
+        mean = np.array([p["evd_mean"]["mean"] for p in points])
+        se = np.array([0.0 if math.isnan(p["evd_mean"]["se"]) else p["evd_mean"]["se"] for p in points])
+        style = "-" if m in config.methods else "--"
+        if points[0]["value"] is None:  # fitted once per trial (eps references): a flat line over the grid
+            x, mean, se = values, np.repeat(mean, len(values)), np.repeat(se, len(values))
+        else:
+            x = np.array([p["value"] for p in points], dtype=float)
+        (line,) = ax.plot(x, mean, style, marker="o" if style == "-" else None, label=METHOD_LABELS[m])
+        ax.fill_between(x, mean - se, mean + se, color=line.get_color(), alpha=0.2)
+    if sweep != "eps":
+        ax.set_xscale("log", base=2)
+        ax.set_xticks(values, [f"{v:g}" for v in values])
+    ax.set_xlabel(AXIS_LABELS[sweep])
+    ax.set_ylabel("EVD mean (mean ± s.e. over trials)")
+    ax.set_title(f"EVD vs {AXIS_LABELS[sweep]} ({config.n_trials} trials)")
+    ax.legend(fontsize=8)
+    return fig
+
+
+def _blocks(config, stats, rows, figures) -> list[dict]:
+    blocks = [
+        {
+            "type": "text",
+            "text": f"Paper setting ({config.setting.grid_size}x{config.setting.grid_size} objectworld, "
+            f"{config.setting.n_objects} objects; {config.setting.n_demos} demos of length "
+            f"{config.setting.demo_length}, eps {config.budget.eps} unless swept); {config.n_trials} trials "
+            "(random worlds), the same world at every grid point of a trial. SIRL/DSIRL at every point; MaxEnt "
+            "and Deep MaxEnt at the paper's budget as reference lines (fitted once per trial in the eps sweep, "
+            "which they do not use). SIRL/DSIRL stop by the MCEM rule or after "
+            f"{config.budget.sirl_max_iterations} iterations.",
+        },
+        *[{"type": "text", "text": t} for t in fairness_text(config.budget)[1:]],
+    ]
+    for sweep, rel in figures:
+        methods = [m for m in (*config.methods, *config.reference) if stats[sweep][m]]
+        table_rows = []
+        for value in getattr(config, sweep):
+            cells = [f"{value:g}"]
+            for m in methods:
+                pts = stats[sweep][m]
+                point = pts[0] if pts[0]["value"] is None else next((q for q in pts if q["value"] == value), None)
+                cells.append(fmt(point["evd_mean"], 4) if point else "–")
+            table_rows.append(cells)
+        blocks += [
+            {"type": "heading", "text": f"EVD vs {AXIS_LABELS[sweep]}", "level": 2},
+            {"type": "figure", "path": rel, "caption": f"EVD mean against {AXIS_LABELS[sweep]}; bands: ±1 s.e."},
+            {
+                "type": "table",
+                "caption": f"EVD mean (mean ± s.e. over {config.n_trials} trials)",
+                "columns": [sweep, *[METHOD_LABELS[m] for m in methods]],
+                "rows": table_rows,
+            },
+        ]
+    runtime = summarise(rows, keys=("wall_time",))
+    blocks += [
+        {"type": "heading", "text": "Runtimes and diagnostics", "level": 2},
+        {
+            "type": "table",
+            "caption": "Wall time per fit over all grid points, seconds (mean ± s.e.)",
+            "columns": ["method", "wall s", "fits"],
+            "rows": [[METHOD_LABELS[m], fmt(s["wall_time"], 2), str(s["wall_time"]["n"])] for m, s in runtime.items()],
+        },
+        *diagnostics_tables(rows, key="key", per_fit=False),
+        {"type": "heading", "text": "Configuration", "level": 2},
+        config_block(config),
+    ]
+    return blocks
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--full", action="store_true", help="the paper's grids, 10 trials")
+    parser.add_argument("--trials", type=int, default=None)
+    parser.add_argument("--sweeps", default=None, help=f"comma-separated subset of {','.join(SWEEPS)}")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=Path("results/hyperparameter"))
+    parser.add_argument("--quiet", action="store_true")
+    add_executor_arguments(parser)
+
+
+def main_from_args(args) -> int:
+    from psirl.runtime import enable_compilation_cache
+
+    enable_compilation_cache()
+    config = dataclasses.replace(FULL if args.full else QUICK, seed=args.seed)
+    if args.trials is not None:
+        config = dataclasses.replace(config, n_trials=args.trials)
+    if args.sweeps:
+        config = dataclasses.replace(config, sweeps=tuple(s.strip() for s in args.sweeps.split(",")))
+    run(config, args.out, executor=executor_from_args(args), progress=not args.quiet and sys.stderr.isatty())
+    print((args.out / "report.md").read_text())
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    return main_from_args(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,253 @@
+"""Recovery experiment (paper Fig. 1): every method on the same random worlds and demonstrations.
+
+For each trial (a random world and its optimal demos; seeds from :attr:`RecoveryConfig.seed` and the trial
+index), MaxEnt and Deep MaxEnt (paper budget and long run), SIRL, DSIRL and BIRL are fitted and evaluated
+against the true reward. Outputs under ``out``:
+
+- ``worlds/trial{t}.nc``, ``worlds/demos{t}.nc``: the worlds and demos; ``fits/trial{t}_{method}.nc``: every
+  result DataTree (psirl.io layout);
+- ``figures/recovery.png``: for the first trial, one row per method (true reward first): the reward, its
+  optimal value and its optimal policy (arrows);
+- ``summary.json``: the config, one row of metrics per fit, mean ± s.e. and 95% t-intervals per method;
+- ``report.json`` → ``report.md`` and ``report.html`` (:mod:`psirl.report`).
+
+``python -m analysis.recovery`` runs :data:`QUICK`; ``--full`` runs :data:`FULL` (the paper's setting, 10
+worlds); ``psirl compare`` is this experiment.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+from analysis.common import (
+    ALL_METHODS,
+    DISTRIBUTIONAL,
+    METHOD_LABELS,
+    Budget,
+    Setting,
+    config_block,
+    diagnostics_tables,
+    evd_table,
+    fairness_text,
+    fit_method,
+    fmt,
+    make_trial,
+    policy_and_value,
+    progress_printer,
+    runtime_table,
+    save_figure,
+    summarise,
+    trial_key,
+    write_json,
+)
+from analysis.executor import Executor, InProcess, add_executor_arguments, executor_from_args
+
+
+@dataclasses.dataclass(frozen=True)
+class RecoveryConfig:
+    """The recovery experiment. Defaults (= :data:`FULL`): the paper's setting, every method, 10 worlds."""
+
+    setting: Setting = Setting()
+    budget: Budget = Budget()
+    methods: tuple[str, ...] = ALL_METHODS
+    n_trials: int = 10
+    seed: int = 0
+
+
+#: The paper's scale.
+FULL = RecoveryConfig()
+#: A first look: 2 worlds, BIRL with 4 chains x 300 draws after 300 warm-up steps.
+QUICK = RecoveryConfig(n_trials=2, budget=Budget(birl_warmup=300, birl_draws=300))
+
+
+class Task(NamedTuple):
+    config: RecoveryConfig
+    trial: int
+    progress: bool
+
+
+def run_trial(task: Task) -> dict:
+    """Fit every method on trial ``task.trial``; returns rows, result trees and the Fig. 1 maps."""
+    config = task.config
+    say = progress_printer(task.progress, "recovery")
+    key = trial_key(config.seed, task.trial)
+    world, demos = make_trial(key, config.setting)
+    policy, value = policy_and_value(world.mdp, world.true_reward)
+    maps = [{"label": "true", "reward": np.asarray(world.true_reward), "value": value, "policy": policy}]
+    rows, trees = [], {}
+    for i, name in enumerate(config.methods):
+        fit = fit_method(name, trial_key(config.seed, task.trial, 1 + i), world, demos, config.budget)
+        row = {"trial": task.trial, **fit.row}
+        rows.append(row)
+        trees[name] = fit.tree
+        policy, value = policy_and_value(world.mdp, fit.reward)
+        maps.append({"label": METHOD_LABELS[name], "reward": fit.reward, "value": value, "policy": policy})
+        say(f"trial {task.trial} {name:<16} EVD mean {row['evd_mean']:.4f}  ({row['wall_time']:.1f}s)")
+    return {"trial": task.trial, "rows": rows, "trees": trees, "maps": maps, "world": world, "demos": demos}
+
+
+def run(config: RecoveryConfig, out, *, executor: Executor | None = None, progress: bool = False) -> dict:
+    """Run the experiment, write every output under ``out`` and return the summary payload."""
+    from psirl.io import save_demos, save_result, save_world
+    from psirl.plots import plot_recovery
+    from psirl.report import save_manifest, write_report
+
+    if config.n_trials < 1:
+        raise ValueError(f"n_trials must be >= 1, got {config.n_trials}")
+    for name in config.methods:
+        if name not in METHOD_LABELS:
+            raise ValueError(f"unknown method {name!r}; choose from {', '.join(ALL_METHODS)}")
+    out = Path(out)
+    executor = executor or InProcess()
+    say = progress_printer(progress, "recovery")
+    tasks = [Task(config, t, progress and executor.name == "inprocess") for t in range(config.n_trials)]
+    results = executor.map(run_trial, tasks, on_done=lambda i, r: say(f"trial {i + 1}/{len(tasks)} done"))
+
+    rows = []
+    for res in results:
+        t = res["trial"]
+        save_world(res["world"], out / "worlds" / f"trial{t}.nc")
+        save_demos(res["demos"], out / "worlds" / f"demos{t}.nc")
+        for name, tree in res["trees"].items():
+            save_result(tree, out / "fits" / f"trial{t}_{name}.nc")
+        rows += res["rows"]
+    grid = config.setting.grid_size
+    save_figure(plot_recovery(results[0]["maps"], grid_size=grid), out / "figures" / "recovery.png")
+
+    summary = summarise(rows)
+    extra_keys = ("evd_mean_draws", "evd_l2_draws", "evd_mean_heaviest_component", "cov_diag_max", "cov_diag_mean")
+    distributional = summarise([r for r in rows if r["method"] in DISTRIBUTIONAL], keys=extra_keys)
+    payload = {
+        "experiment": "recovery",
+        "config": dataclasses.asdict(config),
+        "rows": rows,
+        "summary": summary,
+        "distributional": distributional,
+    }
+    write_json(out / "summary.json", payload)
+    save_manifest(out, "Recovery (paper Fig. 1)", _blocks(config, summary, distributional, rows))
+    write_report(out)
+    return payload
+
+
+def _blocks(config: RecoveryConfig, summary: dict, distributional: dict, rows: list[dict]) -> list[dict]:
+    s = config.setting
+    methods = [m for m in config.methods if m in summary]
+    dist_rows = []
+    for m in methods:
+        if m not in distributional:
+            continue
+        d = distributional[m]
+        dist_rows.append(
+            [
+                METHOD_LABELS[m],
+                fmt(summary[m]["evd_mean"], 4),
+                fmt(d["evd_mean_heaviest_component"], 4) if "evd_mean_heaviest_component" in d else "–",
+                fmt(d["evd_mean_draws"], 4),
+                fmt(d["evd_l2_draws"], 3),
+                fmt(d["cov_diag_max"], 3),
+                fmt(d["cov_diag_mean"], 3),
+            ]
+        )
+    return [
+        {
+            "type": "text",
+            "text": f"{s.grid_size}x{s.grid_size} objectworld, {s.n_objects} objects, {s.n_colours} colours, "
+            f"{s.features} features, gamma 0.9, {s.n_demos} optimal demos of length {s.demo_length}; "
+            f"{config.n_trials} random world(s) (seed {config.seed}, trials 0..{config.n_trials - 1}); every "
+            "method sees the same world and demos in each trial.",
+        },
+        *[{"type": "text", "text": t} for t in fairness_text(config.budget)],
+        {"type": "heading", "text": "Expected value difference", "level": 2},
+        evd_table(summary, methods, caption="EVD of the headline reward: mean ± s.e. over worlds, 95% t-interval"),
+        {"type": "heading", "text": "Distributional methods", "level": 2},
+        {
+            "type": "text",
+            "text": "The mixture mean averages parameters across components; for DSIRL these are network "
+            "weights, whose average need not be a good network, so the heaviest component's mean and the EVD "
+            "averaged over draws are shown too. `Σ diag max` is the largest diagonal entry of any component's "
+            "covariance (BIRL: of the posterior covariance), the paper's 'covariance on each coordinate'.",
+        },
+        {
+            "type": "table",
+            "caption": "Distributional methods (mean ± s.e. over worlds)",
+            "columns": [
+                "method",
+                "EVD mean: headline",
+                "heaviest component",
+                "over draws",
+                "EVD L2 over draws",
+                "Σ diag max",
+                "Σ diag mean",
+            ],
+            "rows": dist_rows,
+        },
+        {"type": "heading", "text": "Runtimes", "level": 2},
+        runtime_table(summary, methods),
+        {"type": "heading", "text": "Diagnostics", "level": 2},
+        *diagnostics_tables(rows),
+        {
+            "type": "text",
+            "text": "MCEM 'not converged' means the 3-consecutive relative-change rule did not trigger before the "
+            "iteration cap: the covariances keep shrinking slowly (design.md section 7). That is the algorithm.",
+        },
+        {"type": "heading", "text": "Figures", "level": 2},
+        {
+            "type": "figure",
+            "path": "figures/recovery.png",
+            "caption": "Trial 0: true and recovered rewards (rows), their optimal values and optimal policies. "
+            "Each panel has its own colour scale (IRL rewards are identified up to shift and scale).",
+        },
+        {"type": "heading", "text": "Configuration", "level": 2},
+        config_block(config),
+    ]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--full", action="store_true", help="the paper's scale (10 worlds, full BIRL budget)")
+    parser.add_argument("--trials", type=int, default=None, help="number of random worlds")
+    parser.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
+    parser.add_argument("--methods", default=None, help=f"comma-separated subset of {','.join(ALL_METHODS)}")
+    parser.add_argument("--out", type=Path, default=Path("results/recovery"), help="output folder")
+    parser.add_argument("--quiet", action="store_true", help="no progress lines")
+    add_executor_arguments(parser)
+
+
+def config_from_args(args) -> RecoveryConfig:
+    config = FULL if args.full else QUICK
+    changes: dict = {"seed": args.seed}
+    if args.trials is not None:
+        if args.trials < 1:
+            raise ValueError("--trials must be >= 1")
+        changes["n_trials"] = args.trials
+    if args.methods:
+        changes["methods"] = tuple(m.strip() for m in args.methods.split(",") if m.strip())
+    return dataclasses.replace(config, **changes)
+
+
+def main_from_args(args) -> int:
+    from psirl.runtime import enable_compilation_cache
+
+    enable_compilation_cache()
+    config = config_from_args(args)
+    progress = not args.quiet and sys.stderr.isatty()
+    run(config, args.out, executor=executor_from_args(args), progress=progress)
+    print((args.out / "report.md").read_text())
+    print(f"results written to {args.out}/ (report.html, report.md, summary.json, fits/, figures/)")
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    return main_from_args(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,300 @@
+"""Robustness experiment (paper Fig. 2): the generative algorithm's robust solution set.
+
+For each trial world, SIRL and DSIRL are fitted (paper defaults), then Algorithm 2
+(:func:`psirl.irl.generative.solution_set`) draws candidate weights from the fitted mixture and keeps those
+with ``EVD < eps`` that lie farther than ``delta`` from every member already kept. Thresholds: given in the
+config, or (``None``) derived from the fit and recorded: ``eps`` = the :attr:`RobustnessConfig.evd_quantile`
+quantile of EVD over 1024 draws, ``delta`` = :attr:`RobustnessConfig.distance_scale` times the median
+distance of a draw from the mixture mean.
+
+Outputs under ``out``: ``fits/trial{t}_{method}.nc`` (the fit) and ``fits/trial{t}_{method}_solutions.nc``
+(members, EVDs, acceptance statistics as attrs), ``figures/solutions_trial{t}_{method}.png`` (heat maps: true
+reward, the mixture mean's reward, each member with its EVD), ``summary.json``, ``report.*``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from analysis.common import (
+    METHOD_LABELS,
+    Budget,
+    Setting,
+    config_block,
+    fairness_text,
+    fit_method,
+    make_trial,
+    progress_printer,
+    save_figure,
+    trial_key,
+    write_json,
+)
+from analysis.executor import Executor, InProcess, add_executor_arguments, executor_from_args
+
+
+@dataclasses.dataclass(frozen=True)
+class RobustnessConfig:
+    """The robustness experiment. Defaults (= :data:`FULL`): the paper's setting, SIRL and DSIRL, 3 worlds."""
+
+    setting: Setting = Setting()
+    budget: Budget = Budget()
+    methods: tuple[str, ...] = ("sirl", "dsirl")
+    size: int = 6
+    evd_below: float | None = None
+    evd_quantile: float = 0.5
+    min_distance: float | None = None
+    distance_scale: float = 0.5
+    max_draws: int = 10_000
+    n_trials: int = 3
+    seed: int = 0
+
+
+FULL = RobustnessConfig()
+QUICK = RobustnessConfig(n_trials=1, size=4, max_draws=2048)
+
+
+#: Draws used to set the data-driven thresholds.
+PROBE_DRAWS = 1024
+
+
+class Task(NamedTuple):
+    config: RobustnessConfig
+    trial: int
+    progress: bool
+
+
+def _mixture(tree):
+    from psirl.mixture import GaussianMixture
+
+    mix = tree["mixture"]
+    return GaussianMixture(
+        jnp.asarray(mix["weights"].values), jnp.asarray(mix["means"].values), jnp.asarray(mix["covariances"].values)
+    )
+
+
+def run_trial(task: Task) -> dict:
+    import models.dsirl as deep_sirl
+    import models.sirl as linear_sirl
+    from psirl.irl.generative import solution_set
+    from psirl.metrics import evd_function
+    from psirl.mixture import sample
+
+    config = task.config
+    say = progress_printer(task.progress, "robustness")
+    world, demos = make_trial(trial_key(config.seed, task.trial), config.setting)
+    evd_of = evd_function(world.mdp, world.true_reward)
+    rows, trees, panels = [], {}, {}
+    for i, name in enumerate(config.methods):
+        if name not in ("sirl", "dsirl"):
+            raise ValueError(f"robustness needs a mixture: method {name!r} is not sirl or dsirl")
+        fit = fit_method(name, trial_key(config.seed, task.trial, 1 + i), world, demos, config.budget)
+        stage = (deep_sirl if name == "dsirl" else linear_sirl).first_stage(world.mdp, world.features, demos)
+        mixture = _mixture(fit.tree)
+        mean_w = np.asarray(fit.tree["mixture"]["mean_W"].values)
+
+        def evd_fn(w, stage=stage):
+            return evd_of(stage.reward(w)).mean
+
+        k_probe, k_set = jax.random.split(trial_key(config.seed, task.trial, 100 + i))
+        probe = np.asarray(sample(k_probe, mixture, PROBE_DRAWS))  # chunks of 256: solution_set's batch shape
+        probe_evd = np.concatenate(
+            [np.asarray(evd_fn(jnp.asarray(probe[j : j + 256]))) for j in range(0, PROBE_DRAWS, 256)]
+        )
+        eps = config.evd_below if config.evd_below is not None else float(np.quantile(probe_evd, config.evd_quantile))
+        eps = max(eps, 1e-9)
+        delta = (
+            config.min_distance
+            if config.min_distance is not None
+            else config.distance_scale * float(np.median(np.linalg.norm(probe - mean_w, axis=1)))
+        )
+        found = solution_set(
+            k_set, mixture, evd_fn, size=config.size, evd_below=eps, min_distance=delta, max_draws=config.max_draws
+        )
+        member_rewards = (
+            np.asarray(stage.reward(jnp.asarray(found.members))).T if len(found.members) else np.zeros((0, 1))
+        )
+        gaps = [float(np.linalg.norm(a - b)) for j, a in enumerate(found.members) for b in found.members[j + 1 :]]
+        row = {
+            "trial": task.trial,
+            "method": name,
+            "evd_below": eps,
+            "min_distance": delta,
+            "n_members": int(len(found.members)),
+            "n_drawn": int(found.n_drawn),
+            "n_below_threshold": int(found.n_below_threshold),
+            "n_rejected_separation": int(found.n_rejected_separation),
+            "complete": bool(found.complete),
+            "member_evds": [float(e) for e in found.evds],
+            "min_member_gap": min(gaps) if gaps else None,
+            "evd_mixture_mean": fit.row["evd_mean"],
+        }
+        rows.append(row)
+        trees[name] = fit.tree
+        trees[f"{name}_solutions"] = _solutions_tree(found, member_rewards, row)
+        panels[name] = [
+            (np.asarray(world.true_reward), "true reward"),
+            (fit.reward, f"mixture mean, EVD {row['evd_mixture_mean']:.3f}"),
+        ]
+        panels[name] += [
+            (r, f"member {j}, EVD {e:.3f}") for j, (r, e) in enumerate(zip(member_rewards, found.evds, strict=True))
+        ]
+        say(
+            f"trial {task.trial} {name}: {row['n_members']}/{config.size} members from {row['n_drawn']} draws "
+            f"(eps {eps:.4f}, delta {delta:.3f})"
+        )
+    return {"trial": task.trial, "rows": rows, "trees": trees, "panels": panels}
+
+
+def _solutions_tree(found, member_rewards, row):
+    import xarray as xr
+
+    ds = xr.Dataset(
+        {
+            "W": (("member", "weight"), np.asarray(found.members)),
+            "evd": (("member",), np.asarray(found.evds)),
+            "reward": (("member", "state"), member_rewards if len(found.members) else np.zeros((0, 0))),
+        },
+        attrs={k: v for k, v in row.items() if isinstance(v, int | float | str) and not isinstance(v, bool)}
+        | {"complete": int(row["complete"])},
+    )
+    return xr.DataTree.from_dict({"/": xr.Dataset(attrs={"method": "solution_set"}), "solutions": ds})
+
+
+def run(config: RobustnessConfig, out, *, executor: Executor | None = None, progress: bool = False) -> dict:
+    from psirl.io import save_result
+    from psirl.plots import plot_reward_panels
+    from psirl.report import save_manifest, write_report
+
+    if config.n_trials < 1 or config.size < 1:
+        raise ValueError("n_trials and size must be >= 1")
+    out = Path(out)
+    executor = executor or InProcess()
+    say = progress_printer(progress, "robustness")
+    tasks = [Task(config, t, progress and executor.name == "inprocess") for t in range(config.n_trials)]
+    results = executor.map(run_trial, tasks, on_done=lambda i, r: say(f"trial {i + 1}/{len(tasks)} done"))
+    rows, figures = [], []
+    for res in results:
+        t = res["trial"]
+        for name, tree in res["trees"].items():
+            save_result(tree, out / "fits" / f"trial{t}_{name}.nc")
+        for name, panels in res["panels"].items():
+            rel = f"figures/solutions_trial{t}_{name}.png"
+            save_figure(plot_reward_panels(panels, grid_size=config.setting.grid_size, ncols=4), out / rel)
+            figures.append((t, name, rel))
+        rows += res["rows"]
+    payload = {"experiment": "robustness", "config": dataclasses.asdict(config), "rows": rows}
+    write_json(out / "summary.json", payload)
+    save_manifest(out, "Robustness: the robust solution set (paper Fig. 2)", _blocks(config, rows, figures))
+    write_report(out)
+    return payload
+
+
+def _blocks(config, rows, figures) -> list[dict]:
+    table = [
+        [
+            str(r["trial"]),
+            METHOD_LABELS[r["method"]],
+            f"{r['evd_mixture_mean']:.4f}",
+            f"{r['evd_below']:.4f}",
+            f"{r['min_distance']:.3f}",
+            str(r["n_drawn"]),
+            str(r["n_below_threshold"]),
+            str(r["n_rejected_separation"]),
+            f"{r['n_members']}/{config.size}",
+            f"{r['n_members'] / r['n_drawn']:.4f}",
+            "–" if r["min_member_gap"] is None else f"{r['min_member_gap']:.3f}",
+            ", ".join(f"{e:.3f}" for e in r["member_evds"]),
+        ]
+        for r in rows
+    ]
+    eps_rule = (
+        f"eps = {config.evd_below}"
+        if config.evd_below is not None
+        else f"eps = the {config.evd_quantile:.0%} quantile of EVD over 1024 draws of the fitted mixture"
+    )
+    delta_rule = (
+        f"delta = {config.min_distance}"
+        if config.min_distance is not None
+        else f"delta = {config.distance_scale} x the median distance of a draw from the mixture mean"
+    )
+    return [
+        {
+            "type": "text",
+            "text": f"Algorithm 2 on {config.n_trials} world(s) of the paper's setting "
+            f"({config.setting.grid_size}x{config.setting.grid_size}, {config.setting.n_objects} objects, "
+            f"{config.setting.n_demos} demos of length {config.setting.demo_length}). A candidate W drawn from "
+            "the fitted mixture joins the set when EVD(W) < eps and ||W - W'|| > delta for every member W' "
+            f"(design.md's correction of the paper's test against a single member). {eps_rule}; {delta_rule}; "
+            f"at most {config.max_draws} draws for {config.size} members. EVD is `EVD mean` (Levine's).",
+        },
+        *[{"type": "text", "text": t} for t in fairness_text(config.budget)[1:]],
+        {
+            "type": "table",
+            "caption": "Acceptance statistics (min gap: smallest distance between two members, always > delta)",
+            "columns": [
+                "trial",
+                "method",
+                "EVD mixture mean",
+                "eps",
+                "delta",
+                "drawn",
+                "EVD < eps",
+                "rejected: too close",
+                "members",
+                "accepted / drawn",
+                "min gap",
+                "member EVDs",
+            ],
+            "rows": table,
+        },
+        *[
+            {
+                "type": "figure",
+                "path": rel,
+                "caption": f"Trial {t}, {METHOD_LABELS[name]}: the true reward, the mixture mean's reward and the "
+                "members of the solution set with their EVDs (each panel on its own colour scale).",
+            }
+            for t, name, rel in figures
+        ],
+        {"type": "heading", "text": "Configuration", "level": 2},
+        config_block(config),
+    ]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--full", action="store_true", help="the full configuration (3 worlds, 6 members)")
+    parser.add_argument("--trials", type=int, default=None, help="number of random worlds")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=Path("results/robustness"))
+    parser.add_argument("--quiet", action="store_true")
+    add_executor_arguments(parser)
+
+
+def main_from_args(args) -> int:
+    from psirl.runtime import enable_compilation_cache
+
+    enable_compilation_cache()
+    config = dataclasses.replace(FULL if args.full else QUICK, seed=args.seed)
+    if args.trials is not None:
+        config = dataclasses.replace(config, n_trials=args.trials)
+    run(config, args.out, executor=executor_from_args(args), progress=not args.quiet and sys.stderr.isatty())
+    print((args.out / "report.md").read_text())
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    return main_from_args(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,283 @@
+"""Transfer experiment (not in the paper, which claims transferability without testing it).
+
+Each trial learns every method's reward on one world (the paper's setting) and applies it, through the
+features, to ``n_test`` fresh worlds with new object layouts (same size, object count and colours): the
+learned function of the features is evaluated on the new world's features and its greedy policy is scored by
+EVD against that world's true reward. Distributional methods are scored at their headline reward (mixture
+mean / posterior mean) and averaged over draws. A constant reward (no information) is the floor reference.
+
+Statistics: per trial, the mean over its test worlds; then mean ± s.e. and 95% intervals over trials (test
+worlds of one trial share a learned reward, so they are not independent replicates).
+
+Outputs under ``out``: ``fits/trial{t}_{method}.nc`` (the learned results), ``worlds/``,
+``figures/transfer.png`` (in-domain vs transfer EVD per method), ``figures/transfer_rewards.png`` (trial 0,
+test world 0: the true reward and each method's transferred reward), ``summary.json``, ``report.*``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+from analysis.common import (
+    ALL_METHODS,
+    METHOD_LABELS,
+    Budget,
+    Setting,
+    config_block,
+    diagnostics_tables,
+    fairness_text,
+    fit_method,
+    fmt,
+    fmt_ci,
+    make_trial,
+    make_world,
+    mean_se,
+    progress_printer,
+    save_figure,
+    trial_key,
+    write_json,
+)
+from analysis.executor import Executor, InProcess, add_executor_arguments, executor_from_args
+
+#: The no-information reference (a constant reward).
+CONSTANT = "constant"
+LABELS = {**METHOD_LABELS, CONSTANT: "constant reward (reference)"}
+
+
+@dataclasses.dataclass(frozen=True)
+class TransferConfig:
+    """The transfer experiment. Defaults (= :data:`FULL`): paper setting, every method, 5 x 5 worlds."""
+
+    setting: Setting = Setting()
+    budget: Budget = Budget()
+    methods: tuple[str, ...] = ALL_METHODS
+    n_trials: int = 5
+    n_test: int = 5
+    seed: int = 0
+
+
+FULL = TransferConfig()
+QUICK = TransferConfig(n_trials=2, n_test=3, budget=Budget(birl_warmup=300, birl_draws=300))
+
+
+class Task(NamedTuple):
+    config: TransferConfig
+    trial: int
+    progress: bool
+
+
+def run_trial(task: Task) -> dict:
+    from psirl.irl.birl import draws_evd
+    from psirl.metrics import evaluate_reward
+
+    config = task.config
+    say = progress_printer(task.progress, "transfer")
+    world, demos = make_trial(trial_key(config.seed, task.trial), config.setting)
+    tests = [make_world(trial_key(config.seed, task.trial, 1000 + j), config.setting) for j in range(config.n_test)]
+    rows, trees, maps = [], {}, []
+    if tests:
+        maps.append((np.asarray(tests[0].true_reward), "test world 0: true reward"))
+    for i, name in enumerate(config.methods):
+        fit = fit_method(name, trial_key(config.seed, task.trial, 1 + i), world, demos, config.budget)
+        trees[name] = fit.tree
+        for j, test in enumerate(tests):
+            reward = fit.reward_on(test.features)
+            row = {
+                "trial": task.trial,
+                "test": j,
+                "method": name,
+                "train_evd_mean": fit.row["evd_mean"],
+                **evaluate_reward(test.mdp, test.true_reward, reward),
+            }
+            if fit.draws_on is not None:
+                row["evd_mean_draws"] = float(
+                    np.mean(draws_evd(test.mdp, test.true_reward, fit.draws_on(test.features)))
+                )
+            rows.append(row)
+            if j == 0:
+                maps.append((reward, f"{LABELS[name]}, EVD {row['evd_mean']:.3f}"))
+        rows[-1]["warnings"] = fit.row["warnings"]  # the fit's diagnostics, once per (trial, method)
+        for key in (
+            "iterations",
+            "final_n",
+            "converged",
+            "last_relative_change",
+            "rhat_max",
+            "ess_bulk_min",
+            "ess_tail_min",
+            "divergences",
+            "acceptance_rate",
+        ):
+            if key in fit.row:
+                rows[-1][key] = fit.row[key]
+        mean_transfer = np.mean([r["evd_mean"] for r in rows if r["method"] == name])
+        say(f"trial {task.trial} {name:<16} EVD here {fit.row['evd_mean']:.4f}, on new worlds {mean_transfer:.4f}")
+    for j, test in enumerate(tests):
+        constant = np.zeros(test.mdp.n_states)
+        metrics = evaluate_reward(test.mdp, test.true_reward, constant)
+        metrics.pop("reward_correlation")  # undefined for a constant reward
+        rows.append({"trial": task.trial, "test": j, "method": CONSTANT, **metrics})
+    return {"trial": task.trial, "rows": rows, "trees": trees, "maps": maps, "world": world, "tests": tests}
+
+
+def per_trial_means(rows: list[dict], key: str) -> dict:
+    """``{method: [mean of rows[key] over the trial's test worlds, per trial]}``."""
+    out: dict[str, list[float]] = {}
+    for m in dict.fromkeys(r["method"] for r in rows):
+        trials = sorted({r["trial"] for r in rows if r["method"] == m and key in r})
+        out[m] = [
+            float(np.mean([r[key] for r in rows if r["method"] == m and r["trial"] == t and key in r])) for t in trials
+        ]
+    return {m: v for m, v in out.items() if v}
+
+
+def run(config: TransferConfig, out, *, executor: Executor | None = None, progress: bool = False) -> dict:
+    from psirl.io import save_result, save_world
+    from psirl.plots import plot_reward_panels
+    from psirl.report import save_manifest, write_report
+
+    if config.n_trials < 1 or config.n_test < 1:
+        raise ValueError("n_trials and n_test must be >= 1")
+    out = Path(out)
+    executor = executor or InProcess()
+    say = progress_printer(progress, "transfer")
+    tasks = [Task(config, t, progress and executor.name == "inprocess") for t in range(config.n_trials)]
+    results = executor.map(run_trial, tasks, on_done=lambda i, r: say(f"trial {i + 1}/{len(tasks)} done"))
+    rows = []
+    for res in results:
+        t = res["trial"]
+        save_world(res["world"], out / "worlds" / f"train{t}.nc")
+        for j, test in enumerate(res["tests"]):
+            save_world(test, out / "worlds" / f"test{t}_{j}.nc")
+        for name, tree in res["trees"].items():
+            save_result(tree, out / "fits" / f"trial{t}_{name}.nc")
+        rows += res["rows"]
+    stats = {
+        key: {m: mean_se(v) for m, v in per_trial_means(rows, key).items()}
+        for key in ("train_evd_mean", "evd_mean", "evd_l2", "evd_mean_draws", "reward_correlation")
+    }
+    save_figure(plot_transfer(stats, config), out / "figures" / "transfer.png")
+    save_figure(
+        plot_reward_panels(results[0]["maps"], grid_size=config.setting.grid_size, ncols=4),
+        out / "figures" / "transfer_rewards.png",
+    )
+    payload = {"experiment": "transfer", "config": dataclasses.asdict(config), "rows": rows, "stats": stats}
+    write_json(out / "summary.json", payload)
+    save_manifest(out, "Transfer to new layouts", _blocks(config, stats, rows))
+    write_report(out)
+    return payload
+
+
+def plot_transfer(stats: dict, config: TransferConfig):
+    """Bars: EVD mean in the training world and on new worlds, per method (error bars: ±1 s.e.)."""
+    from matplotlib.figure import Figure
+
+    methods = [m for m in (*config.methods, CONSTANT) if m in stats["evd_mean"]]
+    fig = Figure(figsize=(8.5, 4.2), layout="constrained")
+    ax = fig.subplots()
+    x = np.arange(len(methods))
+    for offset, key, label in ((-0.2, "train_evd_mean", "training world"), (0.2, "evd_mean", "new worlds")):
+        mean = [stats[key][m]["mean"] if m in stats[key] else np.nan for m in methods]
+        se = [np.nan_to_num(stats[key][m]["se"]) if m in stats[key] else 0.0 for m in methods]
+        ax.bar(x + offset, mean, width=0.4, yerr=se, capsize=3, label=label)
+    ax.set_xticks(x, [LABELS[m] for m in methods], rotation=30, ha="right", fontsize=8)
+    ax.set_ylabel("EVD mean (mean ± s.e. over trials)")
+    ax.set_title(f"Transfer: {config.n_trials} training worlds x {config.n_test} new layouts")
+    ax.legend()
+    return fig
+
+
+def _blocks(config: TransferConfig, stats: dict, rows: list[dict]) -> list[dict]:
+    methods = [m for m in (*config.methods, CONSTANT) if m in stats["evd_mean"]]
+    table = []
+    for m in methods:
+        train = stats["train_evd_mean"].get(m)
+        draws = stats["evd_mean_draws"].get(m)
+        table.append(
+            [
+                LABELS[m],
+                fmt(train, 4) if train else "–",
+                fmt(stats["evd_mean"][m], 4),
+                fmt_ci(stats["evd_mean"][m], 4),
+                fmt(stats["evd_l2"][m], 3),
+                fmt(draws, 4) if draws else "–",
+                fmt(stats["reward_correlation"][m]) if m in stats["reward_correlation"] else "–",
+            ]
+        )
+    fit_rows = [r for r in rows if "warnings" in r]
+    return [
+        {
+            "type": "text",
+            "text": f"Rewards learned on one world of the paper's setting ({config.setting.grid_size}x"
+            f"{config.setting.grid_size}, {config.setting.n_objects} objects, {config.setting.n_demos} demos of "
+            f"length {config.setting.demo_length}) are applied through the features to {config.n_test} new "
+            f"layouts per trial, {config.n_trials} trials. Per trial the EVD is averaged over its new worlds; "
+            "the table gives mean ± s.e. and the 95% t-interval over trials. The constant reward is the "
+            "no-information floor (its greedy policy takes the first action everywhere).",
+        },
+        *[{"type": "text", "text": t} for t in fairness_text(config.budget)],
+        {
+            "type": "table",
+            "caption": "EVD mean in the training world and on new layouts",
+            "columns": [
+                "method",
+                "EVD training world",
+                "EVD new worlds",
+                "95% CI",
+                "EVD L2 new worlds",
+                "EVD over draws, new worlds",
+                "reward corr., new worlds",
+            ],
+            "rows": table,
+        },
+        {"type": "figure", "path": "figures/transfer.png", "caption": "In-domain and transfer EVD per method."},
+        {
+            "type": "figure",
+            "path": "figures/transfer_rewards.png",
+            "caption": "Trial 0, new world 0: the true reward and each method's transferred reward.",
+        },
+        {"type": "heading", "text": "Diagnostics of the training fits", "level": 2},
+        *diagnostics_tables(fit_rows),
+        {"type": "heading", "text": "Configuration", "level": 2},
+        config_block(config),
+    ]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--full", action="store_true", help="5 training worlds x 5 new layouts, full budgets")
+    parser.add_argument("--trials", type=int, default=None)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--methods", default=None, help=f"comma-separated subset of {','.join(ALL_METHODS)}")
+    parser.add_argument("--out", type=Path, default=Path("results/transfer"))
+    parser.add_argument("--quiet", action="store_true")
+    add_executor_arguments(parser)
+
+
+def main_from_args(args) -> int:
+    from psirl.runtime import enable_compilation_cache
+
+    enable_compilation_cache()
+    config = dataclasses.replace(FULL if args.full else QUICK, seed=args.seed)
+    if args.trials is not None:
+        config = dataclasses.replace(config, n_trials=args.trials)
+    if args.methods:
+        config = dataclasses.replace(config, methods=tuple(m.strip() for m in args.methods.split(",")))
+    run(config, args.out, executor=executor_from_args(args), progress=not args.quiet and sys.stderr.isatty())
+    print((args.out / "report.md").read_text())
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    return main_from_args(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
