@@ -342,19 +342,34 @@ def progress_printer(enabled: bool, prefix: str):
     return say
 
 
-def fairness_text(budget: Budget) -> list[str]:
-    """The fairness statement and the EVD-aggregate statement every report carries."""
+def fairness_text(budget: Budget, methods=ALL_METHODS) -> list[str]:
+    """The fairness statement (for the methods run) and the EVD-aggregate statement every report carries."""
+    parts = ["**Fairness.** Every method sees the same worlds and the same demonstrations."]
+    baselines = [m for m in ("maxent", "maxent_long", "deepmaxent", "deepmaxent_long") if m in methods]
+    if baselines:
+        parts.append(
+            f"Baselines: {', '.join(METHOD_LABELS[m] for m in baselines)}. 'Paper budget' is the paper's 20 epochs "
+            "of plain gradient ascent at rate 0.01; 'long run' is a run towards convergence (Adam, "
+            f"{budget.long_epochs} epochs, rate {budget.long_lr} for MaxEnt, {budget.deep_long_lr} for Deep MaxEnt)."
+        )
+    if any(m in methods for m in ("sirl", "dsirl")):
+        parts.append(
+            "SIRL and DSIRL use every paper default and stop by the MCEM rule or after "
+            f"{budget.sirl_max_iterations} iterations (N_t capped at {budget.sirl_n_max}, eps {budget.eps} "
+            "unless swept); their headline EVD is that of the mixture mean, as in the paper."
+        )
+    if "birl" in methods:
+        parts.append(
+            f"BIRL draws {budget.birl_chains} chains x {budget.birl_draws} by {budget.birl_sampler.upper()} after "
+            f"{budget.birl_warmup} warm-up steps; its headline is the posterior-mean reward."
+        )
+    if any(m in methods for m in ("deepmaxent", "deepmaxent_long")):
+        parts.append(
+            "Deep MaxEnt's likelihood has no maximum for a flexible reward on stochastic dynamics, so its long "
+            "run is a long run, not a converged one."
+        )
     return [
-        "**Fairness.** Every method sees the same worlds and the same demonstrations. MaxEnt and Deep MaxEnt "
-        "are run twice: at the paper's budget (20 epochs of plain gradient ascent, rate 0.01; rows labelled "
-        f"'paper budget') and in a long run towards convergence (Adam, {budget.long_epochs} epochs, rate "
-        f"{budget.long_lr} / {budget.deep_long_lr}; rows labelled 'long run'). SIRL and DSIRL use every paper "
-        f"default and stop by the MCEM rule or after {budget.sirl_max_iterations} iterations (N_t capped at "
-        f"{budget.sirl_n_max}); their headline EVD is that of the mixture mean, as in the paper. BIRL draws "
-        f"{budget.birl_chains} chains x {budget.birl_draws} by {budget.birl_sampler.upper()} after "
-        f"{budget.birl_warmup} warm-up steps; its headline is the posterior-mean reward. Deep MaxEnt's "
-        "likelihood has no maximum for a flexible reward on stochastic dynamics, so its long run is a long "
-        "run, not a converged one.",
+        " ".join(parts),
         "**EVD aggregate.** `EVD mean` is Levine's definition (mean over states of V* - V^pi under the true "
         "reward, design.md section 9), `EVD sum` the sum over states, `EVD L2` the Euclidean norm. The paper "
         "reports 48.9 / 31.1 / 33.7 / 11.3 (MaxEnt / DeepMaxEnt / SIRL / DSIRL) without naming its aggregate; "

@@ -6,10 +6,11 @@ Each sweep varies one quantity, the others stay at the paper's setting (20 demos
 - ``demo_length`` in {1, 2, 4, 8, 16, 32, 64} (Fig. 4),
 - ``eps`` (SIRL/DSIRL's subset portion) in {0.65, 0.70, ..., 0.95} (Fig. 5).
 
-SIRL and DSIRL run at every grid point; MaxEnt and Deep MaxEnt (paper budget) are the reference lines (they
-do not use eps, so in the eps sweep they are fitted once per trial and drawn flat). Trial ``t`` uses the same
-world at every grid point (common random numbers: the curves differ by the swept quantity, not by the world);
-the demos are drawn anew per grid point. EVD is ``EVD mean`` (Levine's); mean ± standard error over trials.
+SIRL and DSIRL run at every grid point; MaxEnt and Deep MaxEnt, at the paper's budget and in a long run, are
+the reference lines (they do not use eps, so in the eps sweep they are fitted once per trial and drawn flat).
+Trial ``t`` uses the same world at every grid point (common random numbers: the curves differ by the swept
+quantity, not by the world); the demos are drawn anew per grid point. EVD is ``EVD mean`` (Levine's); mean ±
+standard error over trials.
 
 Outputs under ``out``: ``figures/sweep_{name}.png`` (line plots with shaded ±1 s.e. bands), ``summary.json``
 (every fit's row, per-point statistics), ``report.*``. Fits are not saved one by one (a full sweep has
@@ -59,7 +60,7 @@ class HyperparameterConfig:
     demo_length: tuple[int, ...] = (1, 2, 4, 8, 16, 32, 64)
     eps: tuple[float, ...] = (0.65, 0.70, 0.75, 0.80, 0.85, 0.90, 0.95)
     methods: tuple[str, ...] = ("sirl", "dsirl")
-    reference: tuple[str, ...] = ("maxent", "deepmaxent")
+    reference: tuple[str, ...] = ("maxent", "deepmaxent", "maxent_long", "deepmaxent_long")
     sweeps: tuple[str, ...] = SWEEPS
     n_trials: int = 10
     seed: int = 0
@@ -207,11 +208,10 @@ def _blocks(config, stats, rows, figures) -> list[dict]:
             f"{config.setting.n_objects} objects; {config.setting.n_demos} demos of length "
             f"{config.setting.demo_length}, eps {config.budget.eps} unless swept); {config.n_trials} trials "
             "(random worlds), the same world at every grid point of a trial. SIRL/DSIRL at every point; MaxEnt "
-            "and Deep MaxEnt at the paper's budget as reference lines (fitted once per trial in the eps sweep, "
-            "which they do not use). SIRL/DSIRL stop by the MCEM rule or after "
-            f"{config.budget.sirl_max_iterations} iterations.",
+            "and Deep MaxEnt (paper budget and long run) as dashed reference lines, fitted once per trial in the "
+            "eps sweep, which they do not use.",
         },
-        *[{"type": "text", "text": t} for t in fairness_text(config.budget)[1:]],
+        *[{"type": "text", "text": t} for t in fairness_text(config.budget, (*config.methods, *config.reference))],
     ]
     for sweep, rel in figures:
         methods = [m for m in (*config.methods, *config.reference) if stats[sweep][m]]
@@ -249,13 +249,15 @@ def _blocks(config, stats, rows, figures) -> list[dict]:
     return blocks
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
+def add_arguments(parser: argparse.ArgumentParser, *, quiet: bool = True) -> None:
+    """This experiment's options (``quiet=False``: the caller already has ``--quiet``)."""
     parser.add_argument("--full", action="store_true", help="the paper's grids, 10 trials")
     parser.add_argument("--trials", type=int, default=None)
     parser.add_argument("--sweeps", default=None, help=f"comma-separated subset of {','.join(SWEEPS)}")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("results/hyperparameter"))
-    parser.add_argument("--quiet", action="store_true")
+    if quiet:
+        parser.add_argument("--quiet", action="store_true", help="no progress lines")
     add_executor_arguments(parser)
 
 
@@ -268,7 +270,12 @@ def main_from_args(args) -> int:
         config = dataclasses.replace(config, n_trials=args.trials)
     if args.sweeps:
         config = dataclasses.replace(config, sweeps=tuple(s.strip() for s in args.sweeps.split(",")))
-    run(config, args.out, executor=executor_from_args(args), progress=not args.quiet and sys.stderr.isatty())
+    run(
+        config,
+        args.out,
+        executor=executor_from_args(args),
+        progress=not getattr(args, "quiet", False) and sys.stderr.isatty(),
+    )
     print((args.out / "report.md").read_text())
     return 0
 

@@ -163,7 +163,7 @@ def _blocks(config: RecoveryConfig, summary: dict, distributional: dict, rows: l
             f"{config.n_trials} random world(s) (seed {config.seed}, trials 0..{config.n_trials - 1}); every "
             "method sees the same world and demos in each trial.",
         },
-        *[{"type": "text", "text": t} for t in fairness_text(config.budget)],
+        *[{"type": "text", "text": t} for t in fairness_text(config.budget, config.methods)],
         {"type": "heading", "text": "Expected value difference", "level": 2},
         evd_table(summary, methods, caption="EVD of the headline reward: mean ± s.e. over worlds, 95% t-interval"),
         {"type": "heading", "text": "Distributional methods", "level": 2},
@@ -209,13 +209,15 @@ def _blocks(config: RecoveryConfig, summary: dict, distributional: dict, rows: l
     ]
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
+def add_arguments(parser: argparse.ArgumentParser, *, quiet: bool = True) -> None:
+    """This experiment's options (``quiet=False``: the caller already has ``--quiet``)."""
     parser.add_argument("--full", action="store_true", help="the paper's scale (10 worlds, full BIRL budget)")
     parser.add_argument("--trials", type=int, default=None, help="number of random worlds")
     parser.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
     parser.add_argument("--methods", default=None, help=f"comma-separated subset of {','.join(ALL_METHODS)}")
     parser.add_argument("--out", type=Path, default=Path("results/recovery"), help="output folder")
-    parser.add_argument("--quiet", action="store_true", help="no progress lines")
+    if quiet:
+        parser.add_argument("--quiet", action="store_true", help="no progress lines")
     add_executor_arguments(parser)
 
 
@@ -236,7 +238,7 @@ def main_from_args(args) -> int:
 
     enable_compilation_cache()
     config = config_from_args(args)
-    progress = not args.quiet and sys.stderr.isatty()
+    progress = not getattr(args, "quiet", False) and sys.stderr.isatty()
     run(config, args.out, executor=executor_from_args(args), progress=progress)
     print((args.out / "report.md").read_text())
     print(f"results written to {args.out}/ (report.html, report.md, summary.json, fits/, figures/)")

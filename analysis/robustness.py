@@ -93,8 +93,6 @@ def run_trial(task: Task) -> dict:
     evd_of = evd_function(world.mdp, world.true_reward)
     rows, trees, panels = [], {}, {}
     for i, name in enumerate(config.methods):
-        if name not in ("sirl", "dsirl"):
-            raise ValueError(f"robustness needs a mixture: method {name!r} is not sirl or dsirl")
         fit = fit_method(name, trial_key(config.seed, task.trial, 1 + i), world, demos, config.budget)
         stage = (deep_sirl if name == "dsirl" else linear_sirl).first_stage(world.mdp, world.features, demos)
         mixture = _mixture(fit.tree)
@@ -175,6 +173,9 @@ def run(config: RobustnessConfig, out, *, executor: Executor | None = None, prog
 
     if config.n_trials < 1 or config.size < 1:
         raise ValueError("n_trials and size must be >= 1")
+    for name in config.methods:
+        if name not in ("sirl", "dsirl"):
+            raise ValueError(f"robustness needs a mixture: method {name!r} is not sirl or dsirl")
     out = Path(out)
     executor = executor or InProcess()
     say = progress_printer(progress, "robustness")
@@ -235,7 +236,7 @@ def _blocks(config, rows, figures) -> list[dict]:
             f"(design.md's correction of the paper's test against a single member). {eps_rule}; {delta_rule}; "
             f"at most {config.max_draws} draws for {config.size} members. EVD is `EVD mean` (Levine's).",
         },
-        *[{"type": "text", "text": t} for t in fairness_text(config.budget)[1:]],
+        *[{"type": "text", "text": t} for t in fairness_text(config.budget, config.methods)],
         {
             "type": "table",
             "caption": "Acceptance statistics (min gap: smallest distance between two members, always > delta)",
@@ -269,12 +270,14 @@ def _blocks(config, rows, figures) -> list[dict]:
     ]
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
+def add_arguments(parser: argparse.ArgumentParser, *, quiet: bool = True) -> None:
+    """This experiment's options (``quiet=False``: the caller already has ``--quiet``)."""
     parser.add_argument("--full", action="store_true", help="the full configuration (3 worlds, 6 members)")
     parser.add_argument("--trials", type=int, default=None, help="number of random worlds")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("results/robustness"))
-    parser.add_argument("--quiet", action="store_true")
+    if quiet:
+        parser.add_argument("--quiet", action="store_true", help="no progress lines")
     add_executor_arguments(parser)
 
 
@@ -285,7 +288,12 @@ def main_from_args(args) -> int:
     config = dataclasses.replace(FULL if args.full else QUICK, seed=args.seed)
     if args.trials is not None:
         config = dataclasses.replace(config, n_trials=args.trials)
-    run(config, args.out, executor=executor_from_args(args), progress=not args.quiet and sys.stderr.isatty())
+    run(
+        config,
+        args.out,
+        executor=executor_from_args(args),
+        progress=not getattr(args, "quiet", False) and sys.stderr.isatty(),
+    )
     print((args.out / "report.md").read_text())
     return 0
 

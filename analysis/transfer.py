@@ -221,7 +221,7 @@ def _blocks(config: TransferConfig, stats: dict, rows: list[dict]) -> list[dict]
             "the table gives mean ± s.e. and the 95% t-interval over trials. The constant reward is the "
             "no-information floor (its greedy policy takes the first action everywhere).",
         },
-        *[{"type": "text", "text": t} for t in fairness_text(config.budget)],
+        *[{"type": "text", "text": t} for t in fairness_text(config.budget, config.methods)],
         {
             "type": "table",
             "caption": "EVD mean in the training world and on new layouts",
@@ -249,13 +249,15 @@ def _blocks(config: TransferConfig, stats: dict, rows: list[dict]) -> list[dict]
     ]
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
+def add_arguments(parser: argparse.ArgumentParser, *, quiet: bool = True) -> None:
+    """This experiment's options (``quiet=False``: the caller already has ``--quiet``)."""
     parser.add_argument("--full", action="store_true", help="5 training worlds x 5 new layouts, full budgets")
     parser.add_argument("--trials", type=int, default=None)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--methods", default=None, help=f"comma-separated subset of {','.join(ALL_METHODS)}")
     parser.add_argument("--out", type=Path, default=Path("results/transfer"))
-    parser.add_argument("--quiet", action="store_true")
+    if quiet:
+        parser.add_argument("--quiet", action="store_true", help="no progress lines")
     add_executor_arguments(parser)
 
 
@@ -268,7 +270,12 @@ def main_from_args(args) -> int:
         config = dataclasses.replace(config, n_trials=args.trials)
     if args.methods:
         config = dataclasses.replace(config, methods=tuple(m.strip() for m in args.methods.split(",")))
-    run(config, args.out, executor=executor_from_args(args), progress=not args.quiet and sys.stderr.isatty())
+    run(
+        config,
+        args.out,
+        executor=executor_from_args(args),
+        progress=not getattr(args, "quiet", False) and sys.stderr.isatty(),
+    )
     print((args.out / "report.md").read_text())
     return 0
 

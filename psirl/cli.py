@@ -555,7 +555,37 @@ def build_parser() -> argparse.ArgumentParser:
         help="world file: grid size and true reward for the reward heat map of --plots",
     )
     diagnose.set_defaults(command=_cmd_diagnose)
+
+    report = commands.add_parser(
+        "report",
+        parents=[quiet],
+        help="render a results folder's report (report.md and a self-contained report.html)",
+        description="Render RESULTS_DIR/report.json (written by every experiment) as report.md and report.html "
+        "(figures embedded, no external resources). A folder of experiment folders gets one combined report.",
+    )
+    report.add_argument("results", type=Path, metavar="RESULTS_DIR", help="an experiment's output folder")
+    report.set_defaults(command=_cmd_report)
+
+    for register in _plugin_commands():
+        register(commands, [quiet])
     return parser
+
+
+#: Entry-point group through which other packages add commands (``register(commands, parents)``); the
+#: experiments in analysis/ add ``compare`` and ``experiment`` this way (psirl does not import analysis/).
+COMMAND_GROUP = "psirl.commands"
+
+
+def _plugin_commands() -> list[Callable]:
+    from importlib.metadata import entry_points
+
+    found = []
+    for entry in sorted(entry_points(group=COMMAND_GROUP), key=lambda e: e.name):
+        try:
+            found.append(entry.load())
+        except ImportError as err:  # an installed plugin that cannot load must not break the other commands
+            print(f"psirl: warning: command {entry.name!r} unavailable: {_one_line(err)}", file=sys.stderr)
+    return found
 
 
 # -------------------------------------------------------------------------------------------- commands
@@ -773,6 +803,17 @@ def _cmd_solutions(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_report(args: argparse.Namespace) -> int:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from psirl.report import write_report
+
+    for path in write_report(args.results):
+        print(path)
+    return 0
+
+
 def _cmd_diagnose(args: argparse.Namespace) -> int:
     from psirl import diagnostics
     from psirl.io import load_result, load_world
@@ -817,7 +858,7 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as exit_:  # --help (0) or a usage error (2, already reported on one line)
         return 0 if exit_.code is None else int(exit_.code)
     try:
-        if args.command_name not in ("world",):  # commands that compute: reuse compiled code across runs
+        if args.command_name not in ("world", "report"):  # commands that compute: reuse compiled code across runs
             from psirl.runtime import enable_compilation_cache
 
             enable_compilation_cache()
@@ -827,7 +868,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     # ValueError covers json.JSONDecodeError, OSError covers FileNotFoundError; RuntimeError covers JAX's
     # runtime failures (e.g. out of memory)
-    except (ValueError, OSError, KeyError, RuntimeError) as err:
+    except (ValueError, OSError, KeyError, RuntimeError, ImportError) as err:
         print(f"psirl: error: {_one_line(err)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:

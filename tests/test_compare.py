@@ -1,13 +1,11 @@
-"""The main job (analysis.compare) end to end at a tiny size, and its statistics against hand values."""
+"""The main job's command and the statistics every report uses, against hand-computed values."""
 
-import json
 import math
 
-import numpy as np
 import pytest
-import xarray as xr
 
-from analysis.compare import CompareConfig, mean_se, run
+from analysis.common import fmt, fmt_ci, mean_se
+from psirl.cli import main
 
 
 def test_mean_se_hand_values():
@@ -18,33 +16,34 @@ def test_mean_se_hand_values():
     # 95% t-interval with 3 degrees of freedom: t = 3.182446305284263
     assert stat["hi"] - stat["mean"] == pytest.approx(3.182446305284263 * stat["se"])
     assert stat["mean"] - stat["lo"] == pytest.approx(stat["hi"] - stat["mean"])
+    assert fmt(stat, 2) == "3.00 ± 1.08"
+    assert fmt_ci(stat, 1) == f"[{3 - 3.182446305284263 * 1.0801234:.1f}, {3 + 3.182446305284263 * 1.0801234:.1f}]"
     single = mean_se([2.5])
     assert single["mean"] == 2.5 and math.isnan(single["se"])
+    assert fmt(single) == "2.500" and fmt_ci(single) == "–"
 
 
-def test_compare_tiny_run_writes_every_output(tmp_path):
-    config = CompareConfig(
-        seeds=(0,), grid_size=5, n_objects=6, n_demos=6, demo_length=4, converged_epochs=30, sirl_max_iterations=2
-    )
-    payload = run(config, tmp_path, progress=False)
-    methods = [r["method"] for r in payload["rows"]]
-    assert methods == [
-        "maxent (paper budget)",
-        "maxent (long run)",
-        "deepmaxent (paper budget)",
-        "deepmaxent (long run)",
-        "sirl",
-        "dsirl",
-    ]
-    for row in payload["rows"]:
-        assert row["evd_mean"] >= -1e-5 and np.isfinite(row["evd_l2"])
-        assert row["evd_sum"] == pytest.approx(25 * row["evd_mean"], rel=1e-4, abs=1e-4)
-    summary = json.loads((tmp_path / "summary.json").read_text())
-    assert summary["config"]["grid_size"] == 5
-    report = (tmp_path / "report.md").read_text()
-    for text in ("Fairness", "48.9", "| sirl |", "heaviest", "MCEM convergence"):
-        assert text in report
-    files = sorted(p.name for p in tmp_path.glob("*.nc"))
-    assert len(files) == 6
-    tree = xr.open_datatree(tmp_path / "world0_sirl.nc")
-    assert tree.attrs["method"] == "sirl" and "mixture" in tree.children
+def test_mean_se_refuses_nan_and_empty():
+    with pytest.raises(ValueError, match="non-finite"):
+        mean_se([1.0, float("nan")])
+    with pytest.raises(ValueError, match="no values"):
+        mean_se([])
+
+
+def test_compare_and_experiment_are_psirl_commands(capsys):
+    assert main(["compare", "--help"]) == 0
+    assert "--full" in capsys.readouterr().out
+    for name in ("recovery", "robustness", "hyperparameter", "transfer"):
+        assert main(["experiment", name, "--help"]) == 0
+    assert main(["experiment", "nonsense"]) == 2
+
+
+def test_compare_command_runs_one_method(tmp_path, capsys):
+    # the real command on the paper's 10x10 world, one cheap method and one world
+    out = tmp_path / "compare"
+    assert main(["compare", "--trials", "1", "--methods", "maxent", "--out", str(out), "--quiet"]) == 0
+    printed = capsys.readouterr().out
+    assert "| MaxEnt (paper budget) |" in printed and "results written to" in printed
+    assert (out / "report.html").is_file() and (out / "fits" / "trial0_maxent.nc").is_file()
+    assert main(["compare", "--trials", "0", "--out", str(out)]) == 1
+    assert "--trials must be >= 1" in capsys.readouterr().err

@@ -1,0 +1,46 @@
+"""``psirl compare`` and ``psirl experiment NAME``: the experiments as commands of the ``psirl`` CLI.
+
+psirl does not import analysis/ (design.md section 2): these commands reach the CLI through the
+``psirl.commands`` entry-point group declared in ``pyproject.toml``; each entry is a function
+``register(commands, parents)`` that adds a sub-command to the CLI's sub-parsers.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+#: ``psirl experiment NAME`` -> the driver module.
+EXPERIMENTS = {
+    "recovery": "analysis.recovery",
+    "robustness": "analysis.robustness",
+    "hyperparameter": "analysis.hyperparameter",
+    "transfer": "analysis.transfer",
+}
+
+
+def register_compare(commands, parents) -> None:
+    from analysis import compare
+
+    parser = commands.add_parser(
+        "compare",
+        parents=parents,
+        help="the main job: every method on the paper's setting, with a report (quick; --full)",
+        description=compare.__doc__.splitlines()[0],
+    )
+    compare.add_arguments(parser, quiet=False)
+    parser.set_defaults(command=compare.main_from_args)
+
+
+def register_experiment(commands, parents) -> None:
+    parser = commands.add_parser(
+        "experiment",
+        parents=parents,
+        help="run one experiment (recovery, robustness, hyperparameter, transfer) and write its report",
+        description="Run one of the paper's experiments (or the transfer experiment); quick by default.",
+    )
+    names = parser.add_subparsers(dest="experiment", metavar="NAME", required=True)
+    for name, module_name in EXPERIMENTS.items():
+        module = importlib.import_module(module_name)
+        sub = names.add_parser(name, parents=parents, help=module.__doc__.splitlines()[0])
+        module.add_arguments(sub, quiet=False)
+        sub.set_defaults(command=module.main_from_args)

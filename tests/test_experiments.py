@@ -1,0 +1,188 @@
+"""Every experiment driver end to end at a tiny size: each declared output exists and agrees with the rows."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import xarray as xr
+
+from analysis import hyperparameter, recovery, robustness, transfer
+from analysis.common import ALL_METHODS, METHOD_LABELS, Budget, Setting, mean_se, summarise, trial_key
+from analysis.executor import InProcess, ProcessPool, make_executor
+
+TINY = Setting(grid_size=5, n_objects=6, n_demos=6, demo_length=4)
+TINY_BUDGET = Budget(
+    long_epochs=30, sirl_max_iterations=2, sirl_n_max=40, birl_chains=2, birl_warmup=30, birl_draws=30, evd_draws=50
+)
+
+
+def _report_ok(out, *texts):
+    for name in ("report.json", "report.md", "report.html", "summary.json"):
+        assert (out / name).is_file(), name
+    md = (out / "report.md").read_text()
+    for text in texts:
+        assert text in md, text
+    page = (out / "report.html").read_text()
+    figures = [b for b in json.loads((out / "report.json").read_text())["blocks"] if b["type"] == "figure"]
+    assert figures and page.count("data:image/png;base64,") == len(figures)
+    for block in figures:
+        assert (out / block["path"]).read_bytes()[:4] == b"\x89PNG"
+    return md
+
+
+def test_recovery_tiny(tmp_path):
+    config = recovery.RecoveryConfig(setting=TINY, budget=TINY_BUDGET, n_trials=2)
+    payload = recovery.run(config, tmp_path)
+    rows = payload["rows"]
+    assert [r["method"] for r in rows] == list(ALL_METHODS) * 2
+    for row in rows:
+        assert row["evd_mean"] >= -1e-5 and math.isfinite(row["evd_l2"])
+        assert row["evd_sum"] == pytest.approx(25 * row["evd_mean"], rel=1e-4, abs=1e-4)
+    # the summary is mean_se of the rows
+    sirl = [r["evd_mean"] for r in rows if r["method"] == "sirl"]
+    assert payload["summary"]["sirl"]["evd_mean"] == pytest.approx(mean_se(sirl))
+    assert set(payload["distributional"]) == {"sirl", "dsirl", "birl"}
+    for t in range(2):
+        assert (tmp_path / "worlds" / f"trial{t}.nc").is_file()
+        for m in ALL_METHODS:
+            assert (tmp_path / "fits" / f"trial{t}_{m}.nc").is_file()
+    tree = xr.open_datatree(tmp_path / "fits" / "trial0_birl.nc")
+    assert tree.attrs["method"] == "birl" and "posterior" in tree.children
+    md = _report_ok(tmp_path, "Fairness", "48.9", "R-hat max", "MCEM convergence", "Wall time", "95% CI")
+    for label in METHOD_LABELS.values():
+        assert f"| {label} |" in md
+    saved = json.loads((tmp_path / "summary.json").read_text())
+    assert saved["config"]["setting"]["grid_size"] == 5 and len(saved["rows"]) == 14
+
+
+def test_robustness_tiny(tmp_path):
+    config = robustness.RobustnessConfig(setting=TINY, budget=TINY_BUDGET, n_trials=1, size=3, max_draws=512)
+    payload = robustness.run(config, tmp_path)
+    assert [r["method"] for r in payload["rows"]] == ["sirl", "dsirl"]
+    for row in payload["rows"]:
+        tree = xr.open_datatree(tmp_path / "fits" / f"trial0_{row['method']}_solutions.nc")
+        members = tree["solutions"]["W"].values
+        evds = tree["solutions"]["evd"].values
+        assert len(members) == row["n_members"] <= 3
+        assert np.all(evds < row["evd_below"])  # Algorithm 2's acceptance rule, checked on the output
+        for i in range(len(members)):
+            for j in range(i):
+                assert np.linalg.norm(members[i] - members[j]) > row["min_distance"]
+        assert row["n_members"] + row["n_rejected_separation"] <= row["n_below_threshold"] <= row["n_drawn"]
+        assert (tmp_path / "figures" / f"solutions_trial0_{row['method']}.png").is_file()
+    _report_ok(tmp_path, "Acceptance statistics", "member EVDs")
+
+
+def test_hyperparameter_tiny(tmp_path):
+    config = hyperparameter.HyperparameterConfig(
+        setting=TINY, budget=TINY_BUDGET, n_trials=2, n_demos=(4, 8), demo_length=(2, 4), eps=(0.7, 0.95)
+    )
+    payload = hyperparameter.run(config, tmp_path)
+    stats = payload["stats"]
+    for sweep in hyperparameter.SWEEPS:
+        assert (tmp_path / "figures" / f"sweep_{sweep}.png").is_file()
+        for m in ("sirl", "dsirl"):
+            assert [p["value"] for p in stats[sweep][m]] == list(getattr(config, sweep))
+            assert all(p["evd_mean"]["n"] == 2 for p in stats[sweep][m])
+    # references do not use eps: fitted once per trial, one flat entry
+    assert [p["value"] for p in stats["eps"]["maxent"]] == [None]
+    assert stats["eps"]["maxent"][0]["evd_mean"]["n"] == 2
+    # the demo-count sweep really changes the number of demos
+    sizes = {r["value"] for r in payload["rows"] if r["sweep"] == "n_demos"}
+    assert sizes == {4, 8}
+    _report_ok(tmp_path, "EVD vs number of demonstrations", "EVD vs eps", "MCEM convergence per method")
+
+
+def test_transfer_tiny(tmp_path):
+    config = transfer.TransferConfig(
+        setting=TINY, budget=TINY_BUDGET, methods=("maxent", "sirl", "birl"), n_trials=2, n_test=2
+    )
+    payload = transfer.run(config, tmp_path)
+    rows = payload["rows"]
+    assert len(rows) == 2 * 2 * 4  # trials x new worlds x (methods + constant reference)
+    assert set(payload["stats"]["evd_mean"]) == {"maxent", "sirl", "birl", transfer.CONSTANT}
+    # per-trial means first, then over trials
+    per_trial = [np.mean([r["evd_mean"] for r in rows if r["method"] == "sirl" and r["trial"] == t]) for t in (0, 1)]
+    assert payload["stats"]["evd_mean"]["sirl"]["mean"] == pytest.approx(np.mean(per_trial))
+    # the new worlds are new layouts
+    train = xr.open_dataset(tmp_path / "worlds" / "train0.nc")
+    test = xr.open_dataset(tmp_path / "worlds" / "test0_0.nc")
+    assert not np.array_equal(train["features"].values, test["features"].values)
+    _report_ok(tmp_path, "new layouts", "constant reward (reference)")
+
+
+def _tiny_sweep():
+    return hyperparameter.HyperparameterConfig(
+        setting=TINY,
+        budget=TINY_BUDGET,
+        n_trials=2,
+        n_demos=(4, 8),
+        sweeps=("n_demos",),
+        methods=("maxent",),
+        reference=("maxent_long",),
+    )
+
+
+def _numbers(rows):
+    return [
+        (r["point"], r["trial"], r["method"], round(r["evd_mean"], 6), round(r["reward_correlation"], 5)) for r in rows
+    ]
+
+
+def test_same_numbers_under_a_process_pool(tmp_path):
+    config = _tiny_sweep()
+    local = hyperparameter.run(config, tmp_path / "a", executor=InProcess())
+    pooled = hyperparameter.run(config, tmp_path / "b", executor=ProcessPool(2))
+    assert _numbers(local["rows"]) == _numbers(pooled["rows"])
+
+
+def test_same_numbers_under_ray(tmp_path):
+    ray = pytest.importorskip("ray", reason="the 'ray' extra is not installed (pip install -e '.[ray]')")
+    from analysis.executor import RayExecutor
+
+    config = _tiny_sweep()
+    local = hyperparameter.run(config, tmp_path / "a", executor=InProcess())
+    ray.init(num_cpus=2, include_dashboard=False)
+    try:
+        remote = hyperparameter.run(config, tmp_path / "b", executor=RayExecutor())
+    finally:
+        ray.shutdown()
+    assert _numbers(local["rows"]) == _numbers(remote["rows"])
+
+
+def test_seeds_come_from_the_config():
+    import jax
+
+    assert np.array_equal(jax.random.key_data(trial_key(0, 3, 1)), jax.random.key_data(trial_key(0, 3, 1)))
+    assert not np.array_equal(jax.random.key_data(trial_key(0, 3, 1)), jax.random.key_data(trial_key(0, 1, 3)))
+    assert not np.array_equal(jax.random.key_data(trial_key(0, 3)), jax.random.key_data(trial_key(1, 3)))
+
+
+def test_executor_names_and_errors():
+    assert make_executor("inprocess").name == "inprocess"
+    assert make_executor("process", workers=2).name == "process"
+    with pytest.raises(ValueError, match="unknown executor 'dask'"):
+        make_executor("dask")
+    with pytest.raises(ValueError, match="workers must be >= 1"):
+        ProcessPool(0)
+    assert InProcess().map(abs, [-1, 2, -3]) == [1, 2, 3]
+
+
+def test_summarise_groups_in_order():
+    rows = [{"method": "b", "x": 1.0}, {"method": "a", "x": 2.0}, {"method": "b", "x": 3.0}]
+    out = summarise(rows, keys=("x",))
+    assert list(out) == ["b", "a"]
+    assert out["b"]["x"]["mean"] == 2.0 and out["b"]["x"]["se"] == pytest.approx(1.0)
+
+
+def test_bad_configs_are_named(tmp_path):
+    with pytest.raises(ValueError, match="unknown method 'maxnet'"):
+        recovery.run(recovery.RecoveryConfig(setting=TINY, methods=("maxnet",), n_trials=1), tmp_path)
+    with pytest.raises(ValueError, match="robustness needs a mixture"):
+        robustness.run(
+            robustness.RobustnessConfig(setting=TINY, budget=TINY_BUDGET, methods=("maxent",), n_trials=1), tmp_path
+        )
+    with pytest.raises(ValueError, match="unknown sweep 'gamma'"):
+        hyperparameter.run(hyperparameter.HyperparameterConfig(sweeps=("gamma",)), tmp_path)
+    assert not (tmp_path / "report.json").exists()
