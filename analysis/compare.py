@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from analysis import recovery
+from analysis import driver, recovery
 
 #: Where the main job writes by default.
 DEFAULT_OUT = Path("results/compare")
@@ -27,9 +27,7 @@ def main_from_args(args) -> int:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    add_arguments(parser)
-    return main_from_args(parser.parse_args(argv))
+    return driver.main(__doc__, add_arguments, main_from_args, argv)
 
 
 if __name__ == "__main__":

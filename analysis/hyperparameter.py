@@ -9,7 +9,8 @@ Each sweep varies one quantity, the others stay at the paper's setting (20 demos
 SIRL and DSIRL run at every grid point; MaxEnt and Deep MaxEnt, at the paper's budget and in a long run, are
 the reference lines (they do not use eps, so in the eps sweep they are fitted once per trial and drawn flat).
 Trial ``t`` uses the same world at every grid point (common random numbers: the curves differ by the swept
-quantity, not by the world); the demos are drawn anew per grid point. EVD is ``EVD mean`` (Levine's); mean ±
+quantity, not by the world); the demos are drawn anew per grid point of the demo-count and length sweeps and
+shared by the eps points. EVD is ``EVD mean`` (Levine's); mean ±
 standard error over trials.
 
 Outputs under ``out``: ``figures/sweep_{name}.png`` (line plots with shaded ±1 s.e. bands), ``summary.json``
@@ -22,12 +23,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
-import sys
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 
+from analysis import driver
 from analysis.common import (
     METHOD_LABELS,
     Budget,
@@ -44,7 +45,7 @@ from analysis.common import (
     trial_key,
     write_json,
 )
-from analysis.executor import Executor, InProcess, add_executor_arguments, executor_from_args
+from analysis.executor import Executor, InProcess
 
 SWEEPS = ("n_demos", "demo_length", "eps")
 AXIS_LABELS = {"n_demos": "number of demonstrations", "demo_length": "demonstration length", "eps": "eps"}
@@ -101,8 +102,11 @@ def run_point(task: Task) -> list[dict]:
     setting, budget = _point_setting(config, task.sweep, value)
     world = make_world(trial_key(config.seed, task.trial), setting)
     s = SWEEPS.index(task.sweep)
+    # eps changes only the fit, so every eps point of a trial sees the same demos (and the references fitted
+    # once are exact there); the other sweeps change the demos themselves
+    demo_point = 0 if task.sweep == "eps" else task.point
     demos = sample_demos(
-        trial_key(config.seed, task.trial, 1 + s, task.point),
+        trial_key(config.seed, task.trial, 1 + s, demo_point),
         world.mdp,
         optimal_policy(world.mdp, world.true_reward),
         n=setting.n_demos,
@@ -251,39 +255,21 @@ def _blocks(config, stats, rows, figures) -> list[dict]:
 
 def add_arguments(parser: argparse.ArgumentParser, *, quiet: bool = True) -> None:
     """This experiment's options (``quiet=False``: the caller already has ``--quiet``)."""
-    parser.add_argument("--full", action="store_true", help="the paper's grids, 10 trials")
-    parser.add_argument("--trials", type=int, default=None)
+    driver.add_arguments(
+        parser, out="results/hyperparameter", full_help="the paper's grids, 10 trials", methods=None, quiet=quiet
+    )
     parser.add_argument("--sweeps", default=None, help=f"comma-separated subset of {','.join(SWEEPS)}")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", type=Path, default=Path("results/hyperparameter"))
-    if quiet:
-        parser.add_argument("--quiet", action="store_true", help="no progress lines")
-    add_executor_arguments(parser)
 
 
 def main_from_args(args) -> int:
-    from psirl.runtime import enable_compilation_cache
-
-    enable_compilation_cache()
-    config = dataclasses.replace(FULL if args.full else QUICK, seed=args.seed)
-    if args.trials is not None:
-        config = dataclasses.replace(config, n_trials=args.trials)
+    config = driver.config_from_args(args, quick=QUICK, full=FULL)
     if args.sweeps:
-        config = dataclasses.replace(config, sweeps=tuple(s.strip() for s in args.sweeps.split(",")))
-    run(
-        config,
-        args.out,
-        executor=executor_from_args(args),
-        progress=not getattr(args, "quiet", False) and sys.stderr.isatty(),
-    )
-    print((args.out / "report.md").read_text())
-    return 0
+        config = dataclasses.replace(config, sweeps=driver.split_list(args.sweeps))
+    return driver.main_from_args(args, run, config)
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    add_arguments(parser)
-    return main_from_args(parser.parse_args(argv))
+    return driver.main(__doc__, add_arguments, main_from_args, argv)
 
 
 if __name__ == "__main__":

@@ -19,12 +19,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import sys
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 
+from analysis import driver
 from analysis.common import (
     ALL_METHODS,
     DISTRIBUTIONAL,
@@ -46,7 +46,7 @@ from analysis.common import (
     trial_key,
     write_json,
 )
-from analysis.executor import Executor, InProcess, add_executor_arguments, executor_from_args
+from analysis.executor import Executor, InProcess
 
 
 @dataclasses.dataclass(frozen=True)
@@ -211,44 +211,22 @@ def _blocks(config: RecoveryConfig, summary: dict, distributional: dict, rows: l
 
 def add_arguments(parser: argparse.ArgumentParser, *, quiet: bool = True) -> None:
     """This experiment's options (``quiet=False``: the caller already has ``--quiet``)."""
-    parser.add_argument("--full", action="store_true", help="the paper's scale (10 worlds, full BIRL budget)")
-    parser.add_argument("--trials", type=int, default=None, help="number of random worlds")
-    parser.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
-    parser.add_argument("--methods", default=None, help=f"comma-separated subset of {','.join(ALL_METHODS)}")
-    parser.add_argument("--out", type=Path, default=Path("results/recovery"), help="output folder")
-    if quiet:
-        parser.add_argument("--quiet", action="store_true", help="no progress lines")
-    add_executor_arguments(parser)
-
-
-def config_from_args(args) -> RecoveryConfig:
-    config = FULL if args.full else QUICK
-    changes: dict = {"seed": args.seed}
-    if args.trials is not None:
-        if args.trials < 1:
-            raise ValueError("--trials must be >= 1")
-        changes["n_trials"] = args.trials
-    if args.methods:
-        changes["methods"] = tuple(m.strip() for m in args.methods.split(",") if m.strip())
-    return dataclasses.replace(config, **changes)
+    driver.add_arguments(
+        parser,
+        out="results/recovery",
+        full_help="the paper's scale (10 worlds, full BIRL budget)",
+        methods=ALL_METHODS,
+        quiet=quiet,
+    )
 
 
 def main_from_args(args) -> int:
-    from psirl.runtime import enable_compilation_cache
-
-    enable_compilation_cache()
-    config = config_from_args(args)
-    progress = not getattr(args, "quiet", False) and sys.stderr.isatty()
-    run(config, args.out, executor=executor_from_args(args), progress=progress)
-    print((args.out / "report.md").read_text())
-    print(f"results written to {args.out}/ (report.html, report.md, summary.json, fits/, figures/)")
-    return 0
+    config = driver.config_from_args(args, quick=QUICK, full=FULL)
+    return driver.main_from_args(args, run, config)
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    add_arguments(parser)
-    return main_from_args(parser.parse_args(argv))
+    return driver.main(__doc__, add_arguments, main_from_args, argv)
 
 
 if __name__ == "__main__":

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import sys
 from pathlib import Path
 from typing import NamedTuple
 
@@ -24,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from analysis import driver
 from analysis.common import (
     METHOD_LABELS,
     Budget,
@@ -37,7 +37,7 @@ from analysis.common import (
     trial_key,
     write_json,
 )
-from analysis.executor import Executor, InProcess, add_executor_arguments, executor_from_args
+from analysis.executor import Executor, InProcess
 
 
 @dataclasses.dataclass(frozen=True)
@@ -272,36 +272,22 @@ def _blocks(config, rows, figures) -> list[dict]:
 
 def add_arguments(parser: argparse.ArgumentParser, *, quiet: bool = True) -> None:
     """This experiment's options (``quiet=False``: the caller already has ``--quiet``)."""
-    parser.add_argument("--full", action="store_true", help="the full configuration (3 worlds, 6 members)")
-    parser.add_argument("--trials", type=int, default=None, help="number of random worlds")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", type=Path, default=Path("results/robustness"))
-    if quiet:
-        parser.add_argument("--quiet", action="store_true", help="no progress lines")
-    add_executor_arguments(parser)
+    driver.add_arguments(
+        parser,
+        out="results/robustness",
+        full_help="the full configuration (3 worlds, 6 members)",
+        methods=None,
+        quiet=quiet,
+    )
 
 
 def main_from_args(args) -> int:
-    from psirl.runtime import enable_compilation_cache
-
-    enable_compilation_cache()
-    config = dataclasses.replace(FULL if args.full else QUICK, seed=args.seed)
-    if args.trials is not None:
-        config = dataclasses.replace(config, n_trials=args.trials)
-    run(
-        config,
-        args.out,
-        executor=executor_from_args(args),
-        progress=not getattr(args, "quiet", False) and sys.stderr.isatty(),
-    )
-    print((args.out / "report.md").read_text())
-    return 0
+    config = driver.config_from_args(args, quick=QUICK, full=FULL)
+    return driver.main_from_args(args, run, config)
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    add_arguments(parser)
-    return main_from_args(parser.parse_args(argv))
+    return driver.main(__doc__, add_arguments, main_from_args, argv)
 
 
 if __name__ == "__main__":

@@ -18,12 +18,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import sys
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 
+from analysis import driver
 from analysis.common import (
     ALL_METHODS,
     METHOD_LABELS,
@@ -43,7 +43,7 @@ from analysis.common import (
     trial_key,
     write_json,
 )
-from analysis.executor import Executor, InProcess, add_executor_arguments, executor_from_args
+from analysis.executor import Executor, InProcess
 
 #: The no-information reference (a constant reward).
 CONSTANT = "constant"
@@ -251,39 +251,22 @@ def _blocks(config: TransferConfig, stats: dict, rows: list[dict]) -> list[dict]
 
 def add_arguments(parser: argparse.ArgumentParser, *, quiet: bool = True) -> None:
     """This experiment's options (``quiet=False``: the caller already has ``--quiet``)."""
-    parser.add_argument("--full", action="store_true", help="5 training worlds x 5 new layouts, full budgets")
-    parser.add_argument("--trials", type=int, default=None)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--methods", default=None, help=f"comma-separated subset of {','.join(ALL_METHODS)}")
-    parser.add_argument("--out", type=Path, default=Path("results/transfer"))
-    if quiet:
-        parser.add_argument("--quiet", action="store_true", help="no progress lines")
-    add_executor_arguments(parser)
+    driver.add_arguments(
+        parser,
+        out="results/transfer",
+        full_help="5 training worlds x 5 new layouts, full budgets",
+        methods=ALL_METHODS,
+        quiet=quiet,
+    )
 
 
 def main_from_args(args) -> int:
-    from psirl.runtime import enable_compilation_cache
-
-    enable_compilation_cache()
-    config = dataclasses.replace(FULL if args.full else QUICK, seed=args.seed)
-    if args.trials is not None:
-        config = dataclasses.replace(config, n_trials=args.trials)
-    if args.methods:
-        config = dataclasses.replace(config, methods=tuple(m.strip() for m in args.methods.split(",")))
-    run(
-        config,
-        args.out,
-        executor=executor_from_args(args),
-        progress=not getattr(args, "quiet", False) and sys.stderr.isatty(),
-    )
-    print((args.out / "report.md").read_text())
-    return 0
+    config = driver.config_from_args(args, quick=QUICK, full=FULL)
+    return driver.main_from_args(args, run, config)
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    add_arguments(parser)
-    return main_from_args(parser.parse_args(argv))
+    return driver.main(__doc__, add_arguments, main_from_args, argv)
 
 
 if __name__ == "__main__":

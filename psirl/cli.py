@@ -8,6 +8,9 @@
     psirl fit maxent world.nc demos.nc --seed 2 --out maxent.nc
     psirl evaluate world.nc maxent.nc --json
     psirl diagnose maxent.nc --plots figures/ --world world.nc
+    psirl report results/compare            # report.md + self-contained report.html from report.json
+    psirl compare [--full]                  # the main job (added by analysis/, see below)
+    psirl experiment robustness [--full]    # recovery, robustness, hyperparameter, transfer
 
 Every command that draws takes ``--seed`` (default 0) and builds ``jax.random.key(seed)``; the seed is
 recorded in the files it writes. Errors are one line on stderr, ``psirl: error: ...``, with exit status 2
@@ -20,6 +23,9 @@ Extending
   ``add_arguments(parser)`` adds the method's own options to ``psirl fit NAME`` (the positional world and
   demos files, ``--seed`` and ``--out`` are added for every method); ``run(args, world, demos)`` returns the
   result ``xarray.DataTree`` (:mod:`psirl.io` layout), which the command saves to ``--out``.
+- Other packages add commands through the entry-point group :data:`COMMAND_GROUP` (``psirl.commands``):
+  each entry is ``register(commands, parents)``; that is how analysis/ adds ``compare`` and ``experiment``
+  without psirl importing it.
 - ``FitMethod.evaluate(world, tree) -> dict``, optional, adds method-specific metrics to what
   :func:`evaluate_result` reports for results whose ``method`` attribute is that name.
 

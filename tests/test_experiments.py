@@ -186,3 +186,19 @@ def test_bad_configs_are_named(tmp_path):
     with pytest.raises(ValueError, match="unknown sweep 'gamma'"):
         hyperparameter.run(hyperparameter.HyperparameterConfig(sweeps=("gamma",)), tmp_path)
     assert not (tmp_path / "report.json").exists()
+
+
+def test_ray_executor_without_the_extra_says_so(monkeypatch):
+    import sys
+
+    from analysis.executor import RayExecutor, executor_from_args
+
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray now raises ImportError
+    with pytest.raises(ImportError, match=r"pip install -e '\.\[ray\]'"):
+        RayExecutor()
+
+    class Args:
+        executor, address, workers = "inprocess", "10.0.0.1:6379", 2
+
+    with pytest.raises(ValueError, match="--address needs --executor ray"):
+        executor_from_args(Args())
