@@ -18,6 +18,7 @@ import math
 import sys
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any, NamedTuple
 
 import jax
@@ -391,7 +392,6 @@ def save_figure(fig, path) -> None:
 def write_json(path, payload) -> None:
     """Write JSON atomically; NaN becomes null (JSON has no NaN)."""
     import json
-    from pathlib import Path
 
     from psirl.io import atomic_write
 
@@ -543,3 +543,22 @@ def config_block(config) -> dict:
     import json
 
     return {"type": "code", "text": json.dumps(dataclasses.asdict(config), indent=1)}
+
+
+#: What an experiment writes into its output folder (and so removes from it before a new run).
+OUTPUT_FILES = ("report.json", "report.md", "report.html", "summary.json")
+OUTPUT_FOLDERS = {"fits": "*.nc", "worlds": "*.nc", "figures": "*.png"}
+
+
+def prepare_output(out) -> Path:
+    """Create ``out`` and remove a previous run's outputs from it (the report, ``summary.json`` and the
+    netCDF / PNG files of ``fits/``, ``worlds/``, ``figures/``), so that a run that stops half-way never
+    leaves an older report describing files of two different runs. Nothing else in ``out`` is touched."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    for name in OUTPUT_FILES:
+        (out / name).unlink(missing_ok=True)
+    for folder, pattern in OUTPUT_FOLDERS.items():
+        for path in (out / folder).glob(pattern):
+            path.unlink()
+    return out

@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
-from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
@@ -39,6 +38,7 @@ from analysis.common import (
     fit_method,
     fmt,
     make_world,
+    prepare_output,
     progress_printer,
     save_figure,
     summarise,
@@ -139,7 +139,7 @@ def run(config: HyperparameterConfig, out, *, executor: Executor | None = None, 
             raise ValueError(f"unknown sweep {sweep!r}; choose from {', '.join(SWEEPS)}")
         if not getattr(config, sweep):
             raise ValueError(f"sweep {sweep} has no grid points")
-    out = Path(out)
+    out = prepare_output(out)
     executor = executor or InProcess()
     say = progress_printer(progress, "hyperparameter")
     tasks = [

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
@@ -39,6 +38,7 @@ from analysis.common import (
     fmt,
     make_trial,
     policy_and_value,
+    prepare_output,
     progress_printer,
     runtime_table,
     save_figure,
@@ -103,7 +103,7 @@ def run(config: RecoveryConfig, out, *, executor: Executor | None = None, progre
     for name in config.methods:
         if name not in METHOD_LABELS:
             raise ValueError(f"unknown method {name!r}; choose from {', '.join(ALL_METHODS)}")
-    out = Path(out)
+    out = prepare_output(out)
     executor = executor or InProcess()
     say = progress_printer(progress, "recovery")
     tasks = [Task(config, t, progress and executor.name == "inprocess") for t in range(config.n_trials)]

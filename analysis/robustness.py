@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -32,6 +31,7 @@ from analysis.common import (
     fairness_text,
     fit_method,
     make_trial,
+    prepare_output,
     progress_printer,
     save_figure,
     trial_key,
@@ -176,7 +176,7 @@ def run(config: RobustnessConfig, out, *, executor: Executor | None = None, prog
     for name in config.methods:
         if name not in ("sirl", "dsirl"):
             raise ValueError(f"robustness needs a mixture: method {name!r} is not sirl or dsirl")
-    out = Path(out)
+    out = prepare_output(out)
     executor = executor or InProcess()
     say = progress_printer(progress, "robustness")
     tasks = [Task(config, t, progress and executor.name == "inprocess") for t in range(config.n_trials)]

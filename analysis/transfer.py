@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
@@ -38,6 +37,7 @@ from analysis.common import (
     make_trial,
     make_world,
     mean_se,
+    prepare_output,
     progress_printer,
     save_figure,
     trial_key,
@@ -144,7 +144,7 @@ def run(config: TransferConfig, out, *, executor: Executor | None = None, progre
 
     if config.n_trials < 1 or config.n_test < 1:
         raise ValueError("n_trials and n_test must be >= 1")
-    out = Path(out)
+    out = prepare_output(out)
     executor = executor or InProcess()
     say = progress_printer(progress, "transfer")
     tasks = [Task(config, t, progress and executor.name == "inprocess") for t in range(config.n_trials)]

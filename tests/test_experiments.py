@@ -202,3 +202,15 @@ def test_ray_executor_without_the_extra_says_so(monkeypatch):
 
     with pytest.raises(ValueError, match="--address needs --executor ray"):
         executor_from_args(Args())
+
+
+def test_a_new_run_replaces_the_previous_outputs(tmp_path):
+    (tmp_path / "fits").mkdir()
+    (tmp_path / "fits" / "trial9_maxent.nc").write_text("stale")
+    (tmp_path / "report.html").write_text("stale")
+    (tmp_path / "notes.txt").write_text("mine")
+    config = recovery.RecoveryConfig(setting=TINY, budget=TINY_BUDGET, methods=("maxent",), n_trials=1)
+    recovery.run(config, tmp_path)
+    assert sorted(p.name for p in (tmp_path / "fits").iterdir()) == ["trial0_maxent.nc"]
+    assert "stale" not in (tmp_path / "report.html").read_text()
+    assert (tmp_path / "notes.txt").read_text() == "mine"
