@@ -412,7 +412,8 @@ def evd_table(summary: dict, methods, *, caption: str, paper: bool = True) -> di
     reward correlation, misprediction, and (``paper``) the paper's reported figure."""
     columns = ["method", "EVD mean", "95% CI", "EVD sum", "EVD L2", "reward corr.", "mispredicted", "n"]
     if paper:
-        columns.append("paper (aggregate unstated)")
+        columns.append("paper")
+        caption += "; paper: the paper's reported EVD (aggregate unstated, not comparable)"
     rows = []
     for m in methods:
         if m not in summary:

@@ -31,7 +31,7 @@ MANIFEST = "report.json"
 BLOCK_TYPES = ("heading", "text", "table", "figure", "code")
 
 _STYLE = """
-body { font-family: system-ui, -apple-system, "Segoe UI", sans-serif; max-width: 1100px; margin: 2em auto;
+body { font-family: system-ui, -apple-system, "Segoe UI", sans-serif; max-width: 1200px; margin: 2em auto;
        padding: 0 1em; color: #222; line-height: 1.45; }
 h1 { border-bottom: 2px solid #444; padding-bottom: .2em; }
 h2 { border-bottom: 1px solid #bbb; padding-bottom: .15em; margin-top: 1.8em; }
@@ -39,7 +39,8 @@ table { border-collapse: collapse; margin: .6em 0 1.2em; font-size: 0.92em; }
 caption { text-align: left; font-weight: 600; padding-bottom: .3em; }
 th, td { border: 1px solid #ccc; padding: .25em .6em; text-align: right; white-space: nowrap; }
 th:first-child, td:first-child { text-align: left; }
-th { background: #f0f0f0; }
+th { background: #f0f0f0; white-space: normal; }
+.table-wrap { overflow-x: auto; }
 tr:nth-child(even) td { background: #fafafa; }
 figure { margin: 1em 0 1.6em; }
 figure img { max-width: 100%; border: 1px solid #ddd; }
@@ -164,13 +165,13 @@ def render_html(manifest: dict, directory) -> str:
         elif kind == "code":
             parts.append(f"<pre>{html.escape(block['text'])}</pre>")
         elif kind == "table":
-            parts.append("<table>")
+            parts.append('<div class="table-wrap"><table>')
             if block.get("caption"):
                 parts.append(f"<caption>{_inline(block['caption'])}</caption>")
             parts.append("<tr>" + "".join(f"<th>{_inline(c)}</th>" for c in block["columns"]) + "</tr>")
             for row in block["rows"]:
                 parts.append("<tr>" + "".join(f"<td>{_inline(c)}</td>" for c in row) + "</tr>")
-            parts.append("</table>")
+            parts.append("</table></div>")
         elif kind == "figure":
             data = base64.b64encode((directory / block["path"]).read_bytes()).decode("ascii")
             caption = block.get("caption", "")
