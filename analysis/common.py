@@ -17,7 +17,6 @@ import dataclasses
 import math
 import sys
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -80,16 +79,36 @@ class Budget:
 class MethodFit(NamedTuple):
     """One method's fit on one world.
 
-    ``reward_on(features[S', D]) -> r[S']`` and ``draws_on(features) -> r[n, S']`` (distributional methods
-    only, else ``None``) apply the learned reward to new features; they are closures, so they stay inside
-    the process that fitted (an executor returns only ``tree``, ``reward`` and ``row``).
+    ``model`` is the reward model (``psirl.rewards.RewardModel``) over flat parameter vectors; ``params[P]``
+    the headline parameters (the point estimate, the mixture mean, the posterior mean); ``draws[n, P]`` the
+    draws of a distributional method (else ``None``); ``mixture`` SIRL/DSIRL's fitted mixture (else ``None``).
+    :meth:`rewards_of` applies any parameters to any features, e.g. a new world's (transfer).
     """
 
     tree: Any
     reward: np.ndarray
-    reward_on: Callable
-    draws_on: Callable | None
+    model: Any
+    params: np.ndarray
+    draws: np.ndarray | None
+    mixture: Any
     row: dict
+
+    def rewards_of(self, params, features) -> np.ndarray:
+        """Rewards ``r[b, s]`` of parameter vectors ``params[B, P]`` on ``features[S, D]``."""
+        from psirl import rewards
+
+        flat = jnp.asarray(params)
+        return np.asarray(
+            rewards.batched_apply(self.model, rewards.unraveler(self.model), jnp.asarray(features), flat)
+        ).T
+
+    def reward_on(self, features) -> np.ndarray:
+        """The headline reward ``r[s]`` on ``features``."""
+        return self.rewards_of(self.params[None], features)[0]
+
+    def draws_on(self, features) -> np.ndarray:
+        """The draws' rewards ``r[n, s]`` on ``features`` (distributional methods only)."""
+        return self.rewards_of(self.draws, features)
 
 
 def trial_key(seed: int, *path: int) -> jax.Array:
@@ -125,8 +144,17 @@ def make_trial(key: jax.Array, setting: Setting):
     return world, demos
 
 
+def reward_model(name: str, n_features: int):
+    """The reward model of method ``name``: linear (MaxEnt, SIRL, BIRL) or the shared MLP (Deep MaxEnt,
+    DSIRL; :data:`psirl.rewards.DEFAULT_HIDDEN`). Only ``apply`` is used here, so the init scale is moot."""
+    import models.dsirl as deep_sirl
+    import models.sirl as linear_sirl
+
+    deep = name in ("deepmaxent", "deepmaxent_long", "dsirl")
+    return (deep_sirl if deep else linear_sirl).reward_model(n_features)
+
+
 def _point(name: str, key, world, demos, budget: Budget) -> MethodFit:
-    from psirl import rewards
     from psirl.io import point_fit_datatree
     from psirl.irl.maxent import PointFitConfig, fit_deep_maxent, fit_maxent
 
@@ -137,24 +165,12 @@ def _point(name: str, key, world, demos, budget: Budget) -> MethodFit:
     else:
         config = PointFitConfig()
     result = (fit_deep_maxent if deep else fit_maxent)(key, world.mdp, world.features, demos, config=config)
-    n_features = world.features.shape[1]
-    model = (
-        rewards.mlp(n_features, init_scale=config.init_scale)
-        if deep
-        else rewards.linear(n_features, init_scale=config.init_scale)
-    )
-    unravel = rewards.unraveler(model)
-    params = result.params
-
-    def reward_on(features):
-        return np.asarray(model.apply(unravel(params), jnp.asarray(features)))
-
+    model = reward_model(name, world.features.shape[1])
+    if model.name != result.reward_model:
+        raise RuntimeError(f"{name} fitted a {result.reward_model} reward, expected {model.name}")
+    row = {"converged": bool(result.converged)}
     return MethodFit(
-        point_fit_datatree(result, demos),
-        np.asarray(result.reward),
-        reward_on,
-        None,
-        {"converged": bool(result.converged)},
+        point_fit_datatree(result, demos), np.asarray(result.reward), model, np.asarray(result.params), None, None, row
     )
 
 
@@ -162,19 +178,17 @@ def _spaced(n_total: int, n: int) -> np.ndarray:
     return np.unique(np.linspace(0, n_total - 1, min(n, n_total)).astype(int))
 
 
-def _mcem(name: str, key, world, demos, budget: Budget) -> MethodFit:
+def _mcem(name: str, key, world, demos, budget: Budget, evd_of) -> MethodFit:
     import models.dsirl as deep_sirl
     import models.sirl as linear_sirl
     from psirl.io import sirl_datatree
     from psirl.irl.sirl import mixture_mean
-    from psirl.metrics import evd_function
 
     module = deep_sirl if name == "dsirl" else linear_sirl
     config = dataclasses.replace(
         module.CONFIG, max_iterations=budget.sirl_max_iterations, n_max=budget.sirl_n_max, eps=budget.eps
     )
     stage = module.first_stage(world.mdp, world.features, demos)
-    evd_of = evd_function(world.mdp, world.true_reward)
     result = module.fit(
         key,
         world.mdp,
@@ -185,19 +199,9 @@ def _mcem(name: str, key, world, demos, budget: Budget) -> MethodFit:
         progress=False,
     )
     tree = sirl_datatree(result, stage, demos, method=name)
-    mean_w = np.asarray(mixture_mean(result.mixture))
-    draws = np.asarray(result.draws)[_spaced(len(result.draws), budget.evd_draws)]
     heaviest = int(np.argmax(np.asarray(result.mixture.weights)))
     top = evd_of(jnp.asarray(tree["mixture"]["component_reward"].values[heaviest])[:, None])
-    cov = np.asarray(result.mixture.covariances)
-    diag = np.diagonal(cov, axis1=1, axis2=2)
-
-    def reward_on(features):
-        return np.asarray(stage.reward_fn((None, jnp.asarray(features), None), jnp.asarray(mean_w[None])))[:, 0]
-
-    def draws_on(features):
-        return np.asarray(stage.reward_fn((None, jnp.asarray(features), None), jnp.asarray(draws))).T
-
+    diag = np.diagonal(np.asarray(result.mixture.covariances), axis1=1, axis2=2)
     row = {
         "converged": bool(result.converged),
         "iterations": int(result.state.iteration),
@@ -209,7 +213,16 @@ def _mcem(name: str, key, world, demos, budget: Budget) -> MethodFit:
         "cov_diag_max": float(diag.max()),
         "cov_diag_mean": float(np.sum(np.asarray(result.mixture.weights)[:, None] * diag) / diag.shape[1]),
     }
-    return MethodFit(tree, np.asarray(tree["mixture"]["mean_reward"].values), reward_on, draws_on, row)
+    draws = np.asarray(result.draws)
+    return MethodFit(
+        tree,
+        np.asarray(tree["mixture"]["mean_reward"].values),
+        reward_model(name, world.features.shape[1]),
+        np.asarray(mixture_mean(result.mixture)),
+        draws[_spaced(len(draws), budget.evd_draws)],
+        result.mixture,
+        row,
+    )
 
 
 def _birl(key, world, demos, budget: Budget) -> MethodFit:
@@ -229,7 +242,6 @@ def _birl(key, world, demos, budget: Budget) -> MethodFit:
     tree = birl_datatree(result, demos, world.features)
     w = np.asarray(result.W).reshape(-1, np.asarray(result.W).shape[-1])
     mean_w = w.mean(axis=0)
-    draws = w[_spaced(len(w), budget.evd_draws)]
     var = w.var(axis=0, ddof=1) if len(w) > 1 else np.zeros_like(mean_w)
     row = {
         **mcmc_diagnostics(tree),
@@ -237,13 +249,9 @@ def _birl(key, world, demos, budget: Budget) -> MethodFit:
         "cov_diag_max": float(var.max()),
         "cov_diag_mean": float(var.mean()),
     }
-    return MethodFit(
-        tree,
-        np.asarray(world.features) @ mean_w,
-        lambda features: np.asarray(features) @ mean_w,
-        lambda features: draws @ np.asarray(features).T,
-        row,
-    )
+    model = reward_model("birl", w.shape[1])
+    fit = MethodFit(tree, None, model, mean_w, w[_spaced(len(w), budget.evd_draws)], None, row)
+    return fit._replace(reward=fit.reward_on(world.features))
 
 
 def fit_method(name: str, key: jax.Array, world, demos, budget: Budget) -> MethodFit:
@@ -255,25 +263,24 @@ def fit_method(name: str, key: jax.Array, world, demos, budget: Budget) -> Metho
     ``cov_diag_max`` / ``cov_diag_mean``; the diagnostics' warning codes are under ``warnings``.
     """
     from psirl.diagnostics import check
-    from psirl.irl.birl import draws_evd
-    from psirl.metrics import evaluate_reward, evd_function
+    from psirl.metrics import evaluate_reward, evd_function, evd_of_rewards
 
     if name not in METHOD_LABELS:
         raise ValueError(f"unknown method {name!r}; choose from {', '.join(ALL_METHODS)}")
+    evd_of = evd_function(world.mdp, world.true_reward)  # V* once per fit, shared by every EVD below
     t0 = time.perf_counter()
     if name in ("sirl", "dsirl"):
-        fit = _mcem(name, key, world, demos, budget)
+        fit = _mcem(name, key, world, demos, budget, evd_of)
     elif name == "birl":
         fit = _birl(key, world, demos, budget)
     else:
         fit = _point(name, key, world, demos, budget)
     wall = time.perf_counter() - t0
     row = {"method": name, "wall_time": wall, **evaluate_reward(world.mdp, world.true_reward, fit.reward), **fit.row}
-    if fit.draws_on is not None:
-        rewards = fit.draws_on(world.features)
-        row["evd_mean_draws"] = float(np.mean(draws_evd(world.mdp, world.true_reward, rewards)))
-        l2 = evd_function(world.mdp, world.true_reward)(jnp.asarray(rewards[: min(len(rewards), 256)].T)).l2
-        row["evd_l2_draws"] = float(np.mean(np.asarray(l2)))
+    if fit.draws is not None:
+        over_draws = evd_of_rewards(evd_of, fit.draws_on(world.features))
+        row["evd_mean_draws"] = float(np.mean(over_draws.mean))
+        row["evd_l2_draws"] = float(np.mean(over_draws.l2))
     row["warnings"] = sorted({w.code for w in check(fit.tree)})
     return fit._replace(row=row)
 

@@ -19,7 +19,6 @@ import dataclasses
 from typing import NamedTuple
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from analysis import driver
@@ -71,20 +70,9 @@ class Task(NamedTuple):
     progress: bool
 
 
-def _mixture(tree):
-    from psirl.mixture import GaussianMixture
-
-    mix = tree["mixture"]
-    return GaussianMixture(
-        jnp.asarray(mix["weights"].values), jnp.asarray(mix["means"].values), jnp.asarray(mix["covariances"].values)
-    )
-
-
 def run_trial(task: Task) -> dict:
-    import models.dsirl as deep_sirl
-    import models.sirl as linear_sirl
     from psirl.irl.generative import solution_set
-    from psirl.metrics import evd_function
+    from psirl.metrics import evd_function, evd_of_rewards
     from psirl.mixture import sample
 
     config = task.config
@@ -94,31 +82,24 @@ def run_trial(task: Task) -> dict:
     rows, trees, panels = [], {}, {}
     for i, name in enumerate(config.methods):
         fit = fit_method(name, trial_key(config.seed, task.trial, 1 + i), world, demos, config.budget)
-        stage = (deep_sirl if name == "dsirl" else linear_sirl).first_stage(world.mdp, world.features, demos)
-        mixture = _mixture(fit.tree)
-        mean_w = np.asarray(fit.tree["mixture"]["mean_W"].values)
 
-        def evd_fn(w, stage=stage):
-            return evd_of(stage.reward(w)).mean
+        def evd_fn(w, fit=fit):
+            return evd_of(fit.rewards_of(w, world.features).T).mean
 
         k_probe, k_set = jax.random.split(trial_key(config.seed, task.trial, 100 + i))
-        probe = np.asarray(sample(k_probe, mixture, PROBE_DRAWS))  # chunks of 256: solution_set's batch shape
-        probe_evd = np.concatenate(
-            [np.asarray(evd_fn(jnp.asarray(probe[j : j + 256]))) for j in range(0, PROBE_DRAWS, 256)]
-        )
+        probe = np.asarray(sample(k_probe, fit.mixture, PROBE_DRAWS))
+        probe_evd = evd_of_rewards(evd_of, fit.rewards_of(probe, world.features)).mean
         eps = config.evd_below if config.evd_below is not None else float(np.quantile(probe_evd, config.evd_quantile))
         eps = max(eps, 1e-9)
         delta = (
             config.min_distance
             if config.min_distance is not None
-            else config.distance_scale * float(np.median(np.linalg.norm(probe - mean_w, axis=1)))
+            else config.distance_scale * float(np.median(np.linalg.norm(probe - fit.params, axis=1)))
         )
         found = solution_set(
-            k_set, mixture, evd_fn, size=config.size, evd_below=eps, min_distance=delta, max_draws=config.max_draws
+            k_set, fit.mixture, evd_fn, size=config.size, evd_below=eps, min_distance=delta, max_draws=config.max_draws
         )
-        member_rewards = (
-            np.asarray(stage.reward(jnp.asarray(found.members))).T if len(found.members) else np.zeros((0, 1))
-        )
+        member_rewards = fit.rewards_of(found.members, world.features) if len(found.members) else np.zeros((0, 1))
         gaps = [float(np.linalg.norm(a - b)) for j, a in enumerate(found.members) for b in found.members[j + 1 :]]
         row = {
             "trial": task.trial,

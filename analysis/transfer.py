@@ -73,13 +73,13 @@ class Task(NamedTuple):
 
 
 def run_trial(task: Task) -> dict:
-    from psirl.irl.birl import draws_evd
-    from psirl.metrics import evaluate_reward
+    from psirl.metrics import evaluate_reward, evd_function, evd_of_rewards
 
     config = task.config
     say = progress_printer(task.progress, "transfer")
     world, demos = make_trial(trial_key(config.seed, task.trial), config.setting)
     tests = [make_world(trial_key(config.seed, task.trial, 1000 + j), config.setting) for j in range(config.n_test)]
+    evd_ofs = [evd_function(test.mdp, test.true_reward) for test in tests]  # V* of each new world, once
     rows, trees, maps = [], {}, []
     if tests:
         maps.append((np.asarray(tests[0].true_reward), "test world 0: true reward"))
@@ -95,10 +95,9 @@ def run_trial(task: Task) -> dict:
                 "train_evd_mean": fit.row["evd_mean"],
                 **evaluate_reward(test.mdp, test.true_reward, reward),
             }
-            if fit.draws_on is not None:
-                row["evd_mean_draws"] = float(
-                    np.mean(draws_evd(test.mdp, test.true_reward, fit.draws_on(test.features)))
-                )
+            if fit.draws is not None:
+                over_draws = evd_of_rewards(evd_ofs[j], fit.draws_on(test.features))
+                row["evd_mean_draws"] = float(np.mean(over_draws.mean))
             rows.append(row)
             if j == 0:
                 maps.append((reward, f"{LABELS[name]}, EVD {row['evd_mean']:.3f}"))

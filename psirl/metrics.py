@@ -96,6 +96,20 @@ def evd_function(mdp: TabularMDP, true_reward):
     return evd_of
 
 
+def evd_of_rewards(evd_of, rewards, *, chunk_size: int = 256) -> EVD:
+    """EVD of each reward ``rewards[n, S]`` (as numpy arrays ``[n]``), through ``evd_of`` from
+    :func:`evd_function`, in fixed-size chunks: one compilation for any ``n``, and the dense ``[B, S, S]``
+    policy-evaluation system stays bounded in memory."""
+    rewards = np.asarray(rewards)
+    n = rewards.shape[0]
+    if n == 0:
+        raise ValueError("no rewards to evaluate")
+    size = max(1, min(int(chunk_size), n))
+    padded = np.concatenate([rewards, np.repeat(rewards[-1:], (-n) % size, axis=0)])
+    parts = [evd_of(jnp.asarray(padded[i : i + size].T)) for i in range(0, len(padded), size)]
+    return EVD(*(np.concatenate([np.asarray(getattr(p, f)) for p in parts])[:n] for f in EVD._fields))
+
+
 def reward_correlation(true_reward, reward) -> float:
     """Pearson correlation of recovered and true reward over states (NaN if either is constant)."""
     a = np.asarray(true_reward, dtype=np.float64)

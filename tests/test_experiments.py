@@ -214,3 +214,15 @@ def test_a_new_run_replaces_the_previous_outputs(tmp_path):
     assert sorted(p.name for p in (tmp_path / "fits").iterdir()) == ["trial0_maxent.nc"]
     assert "stale" not in (tmp_path / "report.html").read_text()
     assert (tmp_path / "notes.txt").read_text() == "mine"
+
+
+@pytest.mark.parametrize("name", ["maxent", "deepmaxent_long", "sirl", "dsirl", "birl"])
+def test_headline_reward_is_the_model_applied_to_the_params(name):
+    from analysis.common import fit_method, make_trial
+
+    world, demos = make_trial(trial_key(0, 0), TINY)
+    fit = fit_method(name, trial_key(0, 0, 1), world, demos, TINY_BUDGET)
+    # the function transfer applies to new features reproduces the reward fitted on this world's features
+    np.testing.assert_allclose(fit.reward_on(world.features), fit.reward, rtol=1e-4, atol=1e-4)
+    if name in ("sirl", "dsirl", "birl"):
+        assert fit.draws_on(world.features).shape == (len(fit.draws), 25)

@@ -223,3 +223,18 @@ def test_misprediction_range_and_evaluate_reward(worlds, name):
     assert out["evd_l2"] == pytest.approx(float(e.l2))
     assert out["misprediction"] == rate
     assert out["reward_correlation"] == pytest.approx(reward_correlation(w.true_reward, reward))
+
+
+def test_evd_of_rewards_matches_one_at_a_time():
+    from psirl.metrics import evd_function, evd_of_rewards
+
+    world = objectworld(jax.random.key(3), grid_size=5, n_objects=6)
+    rewards = np.asarray(jax.random.normal(jax.random.key(4), (7, 25)))
+    out = evd_of_rewards(evd_function(world.mdp, world.true_reward), rewards, chunk_size=3)  # 3 + 3 + 1 (padded)
+    for i, r in enumerate(rewards):
+        one = evd(world.mdp, world.true_reward, r)
+        assert out.mean[i] == pytest.approx(float(one.mean), abs=1e-5)
+        assert out.l2[i] == pytest.approx(float(one.l2), abs=1e-4)
+    assert out.mean.shape == (7,)
+    with pytest.raises(ValueError, match="no rewards"):
+        evd_of_rewards(evd_function(world.mdp, world.true_reward), np.zeros((0, 25)))

@@ -558,19 +558,10 @@ def birl_datatree(
 
 
 def draws_evd(mdp: TabularMDP, true_reward, rewards, *, chunk_size: int = 256) -> np.ndarray:
-    """``EVD.mean`` of each reward ``rewards[n, S]``, evaluated in fixed-size chunks (one compilation).
+    """``EVD.mean`` of each reward ``rewards[n, S]`` (:func:`psirl.metrics.evd_of_rewards`)."""
+    from psirl.metrics import evd_function, evd_of_rewards
 
-    Exact policy evaluation builds a dense ``[B, S, S]`` system per chunk, so chunking bounds memory.
-    """
-    from psirl.metrics import evd_function
-
-    rewards = np.asarray(rewards)
-    n = rewards.shape[0]
-    size = max(1, min(int(chunk_size), n))
-    evd_of = evd_function(mdp, true_reward)
-    padded = np.concatenate([rewards, np.repeat(rewards[-1:], (-n) % size, axis=0)])
-    out = [np.asarray(evd_of(jnp.asarray(padded[i : i + size].T)).mean) for i in range(0, len(padded), size)]
-    return np.concatenate(out)[:n]
+    return evd_of_rewards(evd_function(mdp, true_reward), rewards, chunk_size=chunk_size).mean
 
 
 def _finite_or_none(x: float):
