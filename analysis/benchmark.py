@@ -1,6 +1,6 @@
 """Benchmarks: print throughput and wall-time figures (never asserted; see DEVELOPERS' standards).
 
-Run: ``python -m analysis.benchmark`` (``--quick`` for fewer repeats, ``--only planning,maxent,sirl``).
+Run: ``python -m psirl.analysis.benchmark`` (``--quick`` for fewer repeats, ``--only planning,maxent,sirl``).
 
 A "gradient step" is one evaluation of the maxent likelihood gradient for one reward (one backward soft-VI
 pass and one forward occupancy pass over the demo horizon); a batch of B rewards doing m steps counts B * m.
@@ -73,7 +73,7 @@ def bench_planning(repeats: int) -> None:
 
 def bench_first_stage(repeats: int) -> None:
     """The batched first stage on the paper's world: 5120 samples x 20 steps (the 200,000 steps/s target)."""
-    import models.sirl as linear_sirl
+    import psirl.models.sirl as linear_sirl
     from psirl import mixture as gmm
     from psirl.irl.first_stage import Ascent
     from psirl.irl.sirl import draw_subsets
@@ -111,8 +111,8 @@ def bench_maxent(repeats: int) -> None:
 
 def bench_sirl(repeats: int) -> None:
     """Full SIRL and DSIRL fits with the paper's defaults, to the stopping rule or the iteration cap."""
-    import models.dsirl as deep_sirl
-    import models.sirl as linear_sirl
+    import psirl.models.dsirl as deep_sirl
+    import psirl.models.sirl as linear_sirl
 
     world, demos = _paper_world_and_demos()
     print("\n## Full MCEM fits on the paper's setting, paper defaults (N_0=10 doubling to 5120, m=20, K=3)")

@@ -11,15 +11,15 @@ import importlib
 
 #: ``psirl experiment NAME`` -> the driver module.
 EXPERIMENTS = {
-    "recovery": "analysis.recovery",
-    "robustness": "analysis.robustness",
-    "hyperparameter": "analysis.hyperparameter",
-    "transfer": "analysis.transfer",
+    "recovery": "psirl.analysis.recovery",
+    "robustness": "psirl.analysis.robustness",
+    "hyperparameter": "psirl.analysis.hyperparameter",
+    "transfer": "psirl.analysis.transfer",
 }
 
 
 def register_compare(commands, parents) -> None:
-    from analysis import compare
+    from psirl.analysis import compare
 
     parser = commands.add_parser(
         "compare",

@@ -147,8 +147,8 @@ def make_trial(key: jax.Array, setting: Setting):
 def reward_model(name: str, n_features: int):
     """The reward model of method ``name``: linear (MaxEnt, SIRL, BIRL) or the shared MLP (Deep MaxEnt,
     DSIRL; :data:`psirl.rewards.DEFAULT_HIDDEN`). Only ``apply`` is used here, so the init scale is moot."""
-    import models.dsirl as deep_sirl
-    import models.sirl as linear_sirl
+    import psirl.models.dsirl as deep_sirl
+    import psirl.models.sirl as linear_sirl
 
     deep = name in ("deepmaxent", "deepmaxent_long", "dsirl")
     return (deep_sirl if deep else linear_sirl).reward_model(n_features)
@@ -179,8 +179,8 @@ def _spaced(n_total: int, n: int) -> np.ndarray:
 
 
 def _mcem(name: str, key, world, demos, budget: Budget, evd_of) -> MethodFit:
-    import models.dsirl as deep_sirl
-    import models.sirl as linear_sirl
+    import psirl.models.dsirl as deep_sirl
+    import psirl.models.sirl as linear_sirl
     from psirl.io import sirl_datatree
     from psirl.irl.sirl import mixture_mean
 

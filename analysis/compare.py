@@ -1,9 +1,10 @@
 """The main job: the recovery experiment (paper Fig. 1) for all five methods, quick by default.
 
-``psirl compare`` (or ``python -m analysis.compare``) runs :data:`analysis.recovery.QUICK` (2 random worlds of
+``psirl compare`` (or ``python -m psirl.analysis.compare``) runs :data:`psirl.analysis.recovery.QUICK`
+(2 random worlds of
 the paper's setting; BIRL with a reduced MCMC budget) and writes ``results/compare/`` with ``report.html``,
 ``report.md``, ``summary.json``, every fit as netCDF and the figures; ``--full`` runs the paper's scale
-(:data:`analysis.recovery.FULL`: 10 worlds). See :mod:`analysis.recovery` for what is computed.
+(:data:`psirl.analysis.recovery.FULL`: 10 worlds). See :mod:`psirl.analysis.recovery` for what is computed.
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from analysis import driver, recovery
+from psirl.analysis import driver, recovery
 
 #: Where the main job writes by default.
 DEFAULT_OUT = Path("results/compare")

@@ -1,4 +1,4 @@
-"""The command line shared by every experiment driver (``python -m analysis.NAME`` and ``psirl experiment``).
+"""The command line shared by every experiment driver (``python -m psirl.analysis.NAME`` and ``psirl experiment``).
 
 Each driver supplies its ``QUICK`` and ``FULL`` configs (frozen dataclasses with ``seed`` and ``n_trials``,
 and ``methods`` where the user may choose them) and its ``run(config, out, *, executor, progress)``.
@@ -11,7 +11,7 @@ import dataclasses
 import sys
 from pathlib import Path
 
-from analysis.executor import add_executor_arguments, executor_from_args
+from psirl.analysis.executor import add_executor_arguments, executor_from_args
 
 
 def add_arguments(
@@ -59,7 +59,7 @@ def main_from_args(args, run, config) -> int:
 
 
 def main(doc: str, add_arguments, main_from_args, argv=None) -> int:
-    """``python -m analysis.NAME``: parse ``argv`` with the driver's options and run it."""
+    """``python -m psirl.analysis.NAME``: parse ``argv`` with the driver's options and run it."""
     parser = argparse.ArgumentParser(description=doc.splitlines()[0])
     add_arguments(parser)
     return main_from_args(parser.parse_args(argv))

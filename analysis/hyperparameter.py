@@ -27,8 +27,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from analysis import driver
-from analysis.common import (
+from psirl.analysis import driver
+from psirl.analysis.common import (
     METHOD_LABELS,
     Budget,
     Setting,
@@ -45,7 +45,7 @@ from analysis.common import (
     trial_key,
     write_json,
 )
-from analysis.executor import Executor, InProcess
+from psirl.analysis.executor import Executor, InProcess
 
 SWEEPS = ("n_demos", "demo_length", "eps")
 AXIS_LABELS = {"n_demos": "number of demonstrations", "demo_length": "demonstration length", "eps": "eps"}

@@ -11,7 +11,7 @@ against the true reward. Outputs under ``out``:
 - ``summary.json``: the config, one row of metrics per fit, mean ± s.e. and 95% t-intervals per method;
 - ``report.json`` → ``report.md`` and ``report.html`` (:mod:`psirl.report`).
 
-``python -m analysis.recovery`` runs :data:`QUICK`; ``--full`` runs :data:`FULL` (the paper's setting, 10
+``python -m psirl.analysis.recovery`` runs :data:`QUICK`; ``--full`` runs :data:`FULL` (the paper's setting, 10
 worlds); ``psirl compare`` is this experiment.
 """
 
@@ -23,8 +23,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from analysis import driver
-from analysis.common import (
+from psirl.analysis import driver
+from psirl.analysis.common import (
     ALL_METHODS,
     DISTRIBUTIONAL,
     METHOD_LABELS,
@@ -46,7 +46,7 @@ from analysis.common import (
     trial_key,
     write_json,
 )
-from analysis.executor import Executor, InProcess
+from psirl.analysis.executor import Executor, InProcess
 
 
 @dataclasses.dataclass(frozen=True)

@@ -21,8 +21,8 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
-from analysis import driver
-from analysis.common import (
+from psirl.analysis import driver
+from psirl.analysis.common import (
     METHOD_LABELS,
     Budget,
     Setting,
@@ -36,7 +36,7 @@ from analysis.common import (
     trial_key,
     write_json,
 )
-from analysis.executor import Executor, InProcess
+from psirl.analysis.executor import Executor, InProcess
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,6 +1,6 @@
 """Render a report page in headless Chromium and save a screenshot (a check that report.html renders offline).
 
-``python -m analysis.screenshot results/compare/report.html shot.png`` — needs a Chromium binary (Debian's
+``python -m psirl.analysis.screenshot results/compare/report.html shot.png`` — needs a Chromium binary (Debian's
 ``chromium`` package). Chromium runs with ``--headless --no-sandbox --disable-gpu
 --disable-background-networking`` and a fresh ``--user-data-dir`` that is removed afterwards, so nothing is
 fetched and no profile state leaks between runs.

@@ -22,8 +22,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from analysis import driver
-from analysis.common import (
+from psirl.analysis import driver
+from psirl.analysis.common import (
     ALL_METHODS,
     METHOD_LABELS,
     Budget,
@@ -43,7 +43,7 @@ from analysis.common import (
     trial_key,
     write_json,
 )
-from analysis.executor import Executor, InProcess
+from psirl.analysis.executor import Executor, InProcess
 
 #: The no-information reference (a constant reward).
 CONSTANT = "constant"

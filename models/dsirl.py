@@ -10,12 +10,12 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from models.mixture import reward_mixture
 from psirl import rewards
 from psirl.irl import sirl
 from psirl.irl.first_stage import _flat_spec, maxent_first_stage
 from psirl.likelihood import trajectory_likelihood
 from psirl.mixture import GaussianMixture
+from psirl.models.mixture import reward_mixture
 
 #: Hidden layer widths of the DSIRL network (the same network as Deep MaxEnt's default).
 HIDDEN = rewards.DEFAULT_HIDDEN

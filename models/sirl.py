@@ -1,7 +1,7 @@
 """Linear SIRL (the paper's model), written with the model-definition API.
 
 Generative story: ``W ~ h(W | Theta2)`` (a K-component Gaussian mixture,
-:func:`models.mixture.reward_mixture`),
+:func:`psirl.models.mixture.reward_mixture`),
 ``r(s) = phi(s) . W``, and the demonstrations score ``log g(O | W)`` (maxent form,
 :func:`psirl.likelihood.trajectory_likelihood`).
 
@@ -14,12 +14,12 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from models.mixture import reward_mixture
 from psirl import rewards
 from psirl.irl import sirl
 from psirl.irl.first_stage import maxent_first_stage
 from psirl.likelihood import trajectory_likelihood
 from psirl.mixture import GaussianMixture
+from psirl.models.mixture import reward_mixture
 
 
 def model(mdp, features, demos, theta2: GaussianMixture, *, form: str = "maxent"):

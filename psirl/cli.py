@@ -278,9 +278,9 @@ def _run_mcem(args, world, demos, *, hidden=None):
 
 def _first_stage(world, demos, hidden):
     if hidden is None:
-        import models.sirl as model
+        import psirl.models.sirl as model
     else:
-        import models.dsirl as model
+        import psirl.models.dsirl as model
 
         return model.first_stage(world.mdp, world.features, demos, hidden=tuple(hidden))
     return model.first_stage(world.mdp, world.features, demos)
@@ -325,7 +325,7 @@ def _run_dsirl(args, world, demos):
     return _run_mcem(args, world, demos, hidden=args.hidden)
 
 
-# BIRL's argparse choices; psirl.irl.birl.SAMPLERS / CHAIN_METHODS and models.birl.PRIORS are the source of
+# BIRL's argparse choices; psirl.irl.birl.SAMPLERS / CHAIN_METHODS and psirl.models.birl.PRIORS are the source of
 # truth (tests/test_birl.py checks they agree).
 BIRL_SAMPLER_CHOICES = ("nuts", "policywalk")
 BIRL_CHAIN_METHOD_CHOICES = ("mapped", "sequential", "vectorized", "parallel")

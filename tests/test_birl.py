@@ -1,4 +1,4 @@
-"""Tests for Bayesian IRL: the posterior (models.birl), the PolicyWalk kernel and fit_birl (psirl.irl.birl),
+"""Tests for Bayesian IRL: the posterior (psirl.models.birl), the PolicyWalk kernel and fit_birl (psirl.irl.birl),
 the result DataTree and the ``psirl fit birl`` command.
 
 Statistical tests and their tolerances
@@ -35,7 +35,6 @@ from numpyro.infer import MCMC
 from numpyro.infer.util import initialize_model, log_density
 from scipy import special, stats
 
-from models import birl as model_birl
 from psirl import cli
 from psirl.cli import main
 from psirl.demos import optimal_policy, sample_demos
@@ -44,6 +43,7 @@ from psirl.io import load_result, save_result
 from psirl.irl import birl
 from psirl.mdp import Demos, from_dense, make_demos
 from psirl.metrics import evaluate_reward, evd
+from psirl.models import birl as model_birl
 
 # ------------------------------------------------------------------------------------------- planning K
 

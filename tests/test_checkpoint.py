@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-import models.sirl as linear_sirl
+import psirl.models.sirl as linear_sirl
 from psirl.demos import optimal_policy, sample_demos
 from psirl.envs import objectworld
 from psirl.io import load_checkpoint

@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from analysis.common import fmt, fmt_ci, mean_se
+from psirl.analysis.common import fmt, fmt_ci, mean_se
 from psirl.cli import main
 
 

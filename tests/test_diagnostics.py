@@ -349,7 +349,7 @@ def maxent_fit(small_world):
 
 @pytest.fixture(scope="module")
 def sirl_fit(small_world):
-    import models.sirl as model
+    import psirl.models.sirl as model
     from psirl.irl.sirl import SIRLConfig
 
     world, demos = small_world

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from analysis import hyperparameter, recovery, robustness, transfer
-from analysis.common import ALL_METHODS, METHOD_LABELS, Budget, Setting, mean_se, summarise, trial_key
-from analysis.executor import InProcess, ProcessPool, make_executor
+from psirl.analysis import hyperparameter, recovery, robustness, transfer
+from psirl.analysis.common import ALL_METHODS, METHOD_LABELS, Budget, Setting, mean_se, summarise, trial_key
+from psirl.analysis.executor import InProcess, ProcessPool, make_executor
 
 TINY = Setting(grid_size=5, n_objects=6, n_demos=6, demo_length=4)
 TINY_BUDGET = Budget(
@@ -139,7 +139,7 @@ def test_same_numbers_under_a_process_pool(tmp_path):
 
 def test_same_numbers_under_ray(tmp_path):
     ray = pytest.importorskip("ray", reason="the 'ray' extra is not installed (pip install -e '.[ray]')")
-    from analysis.executor import RayExecutor
+    from psirl.analysis.executor import RayExecutor
 
     config = _tiny_sweep()
     local = hyperparameter.run(config, tmp_path / "a", executor=InProcess())
@@ -191,7 +191,7 @@ def test_bad_configs_are_named(tmp_path):
 def test_ray_executor_without_the_extra_says_so(monkeypatch):
     import sys
 
-    from analysis.executor import RayExecutor, executor_from_args
+    from psirl.analysis.executor import RayExecutor, executor_from_args
 
     monkeypatch.setitem(sys.modules, "ray", None)  # import ray now raises ImportError
     with pytest.raises(ImportError, match=r"pip install -e '\.\[ray\]'"):
@@ -218,7 +218,7 @@ def test_a_new_run_replaces_the_previous_outputs(tmp_path):
 
 @pytest.mark.parametrize("name", ["maxent", "deepmaxent_long", "sirl", "dsirl", "birl"])
 def test_headline_reward_is_the_model_applied_to_the_params(name):
-    from analysis.common import fit_method, make_trial
+    from psirl.analysis.common import fit_method, make_trial
 
     world, demos = make_trial(trial_key(0, 0), TINY)
     fit = fit_method(name, trial_key(0, 0, 1), world, demos, TINY_BUDGET)

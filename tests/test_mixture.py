@@ -1,4 +1,4 @@
-"""Tests for psirl.mixture and models.mixture: EM against scikit-learn, densities against SciPy."""
+"""Tests for psirl.mixture and psirl.models.mixture: EM against scikit-learn, densities against SciPy."""
 
 from __future__ import annotations
 
@@ -15,8 +15,8 @@ from scipy.special import logsumexp
 from sklearn.exceptions import ConvergenceWarning
 from sklearn.mixture import GaussianMixture as SkGaussianMixture
 
-from models.mixture import reward_mixture
 from psirl import mixture as mx
+from psirl.models.mixture import reward_mixture
 
 K = 3
 # EM from the same start runs the same arithmetic in float64 (up to the order of floating-point sums and

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from test_experiments import TINY, TINY_BUDGET
 
-from analysis import robustness
-from analysis.screenshot import find_chromium, screenshot
+from psirl.analysis import robustness
+from psirl.analysis.screenshot import find_chromium, screenshot
 
 pytestmark = pytest.mark.slow
 

@@ -1,4 +1,4 @@
-"""Tests for psirl.irl.sirl (MCEM, design.md section 7), its first stage, models.sirl / models.dsirl and the
+"""Tests for psirl.irl.sirl (MCEM, design.md section 7), its first stage, psirl.models.sirl / psirl.models.dsirl and the
 SIRL result DataTree (psirl.io.sirl_datatree).
 
 The MCEM machinery is checked against an analytic case plugged in through the model-definition API
@@ -58,8 +58,6 @@ import numpy as np
 import numpyro
 import pytest
 
-from models import dsirl as model_dsirl
-from models import sirl as model_sirl
 from psirl import mixture as gmm
 from psirl.demos import optimal_policy, sample_demos
 from psirl.envs.objectworld import objectworld
@@ -67,6 +65,8 @@ from psirl.io import load_result, save_result, sirl_datatree
 from psirl.irl import sirl
 from psirl.irl.first_stage import Ascent, ascend, numpyro_first_stage
 from psirl.metrics import evd_function
+from psirl.models import dsirl as model_dsirl
+from psirl.models import sirl as model_sirl
 
 # ------------------------------------------------------------------------------------ analytic case
 

@@ -1,6 +1,6 @@
 """Bayesian IRL by MCMC (design.md section 8): NUTS, and BIRL's own sampler PolicyWalk as a NumPyro kernel.
 
-The posterior is a NumPyro model of the reward weights (default: :func:`models.birl.model`, a Normal or
+The posterior is a NumPyro model of the reward weights (default: :func:`psirl.models.birl.model`, a Normal or
 Laplace prior times the Boltzmann-rational likelihood ``P(a | s) ∝ exp(beta Q_W(s, a))`` of every demo
 step). Both samplers run through :class:`numpyro.infer.MCMC`, so chains, warm-up, thinning, progress bars
 and the conversion to ArviZ (:func:`arviz.from_numpyro`) are NumPyro's.
@@ -318,7 +318,7 @@ class PolicyWalk(MCMCKernel):
 class BIRLConfig:
     """Settings of a BIRL fit (recorded in the result's attrs).
 
-    ``beta``, ``prior``, ``prior_scale`` define the posterior (:func:`models.birl.model`); ``planning_tol``
+    ``beta``, ``prior``, ``prior_scale`` define the posterior (:func:`psirl.models.birl.model`); ``planning_tol``
     fixes the number of value-iteration backups ``K = ceil(log(tol) / log(gamma))``. NUTS: ``target_accept_prob``,
     ``max_tree_depth``, ``dense_mass``. PolicyWalk: ``step_size`` (the grid step delta) and ``bound`` (R).
     ``num_warmup`` is NUTS's adaptation phase, PolicyWalk's burn-in (no adaptation: choose ``step_size``
@@ -418,14 +418,14 @@ def fit_birl(
         ``thinning``-th is kept (``num_samples // thinning`` draws); ``chain_method`` default
         :data:`CHAIN_METHOD`, plus ``"mapped"`` (see the module docstring).
     beta, prior, prior_scale, planning_tol
-        The posterior (see :mod:`models.birl`).
+        The posterior (see :mod:`psirl.models.birl`).
     target_accept_prob, max_tree_depth, dense_mass
         NUTS settings.
     step_size, bound
         PolicyWalk's grid step ``delta`` and box ``[-R, R]`` (``None``: unbounded).
     model : callable, optional
         A NumPyro model ``model(mdp, features, demos, *, beta, prior, prior_scale, n_iter)`` with a latent
-        site ``"W"``; default :func:`models.birl.model` (imported here, on call: psirl does not import
+        site ``"W"``; default :func:`psirl.models.birl.model` (imported here, on call: psirl does not import
         models/ at import time).
     progress : bool, optional
         NumPyro progress bars (default: only when stderr is a terminal).
@@ -448,7 +448,7 @@ def fit_birl(
         bound=None if bound is None else float(bound),
     )
     if model is None:
-        from models.birl import model
+        from psirl.models.birl import model
 
     demos = check_demos(demos, mdp)
     features = jnp.asarray(check_features(features, mdp.n_states), dtype=mdp.probs.dtype)
