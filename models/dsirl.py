@@ -43,4 +43,6 @@ def first_stage(mdp, features, demos, *, hidden=HIDDEN):
 
 def fit(key, mdp, features, demos, *, config: sirl.SIRLConfig = CONFIG, hidden=HIDDEN, **kwargs):
     """Run DSIRL by MCEM (diagonal covariances by default)."""
+    identity = {"world": (mdp, features), "demos": demos, "model": f"mlp{list(hidden)}"}
+    kwargs.setdefault("identity", identity)
     return sirl.fit(key, first_stage(mdp, features, demos, hidden=hidden), config=config, **kwargs)

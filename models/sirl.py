@@ -46,4 +46,5 @@ CONFIG = sirl.SIRLConfig()
 
 def fit(key, mdp, features, demos, *, config: sirl.SIRLConfig = CONFIG, **kwargs) -> sirl.SIRLResult:
     """Run SIRL by MCEM (full covariances by default)."""
+    kwargs.setdefault("identity", {"world": (mdp, features), "demos": demos, "model": "linear"})
     return sirl.fit(key, first_stage(mdp, features, demos), config=config, **kwargs)

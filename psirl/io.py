@@ -1,7 +1,11 @@
 """Files: worlds, demos and results as netCDF (h5netcdf engine); results are ``xarray.DataTree`` s.
 
 No pickle anywhere: everything is arrays plus JSON-encoded attributes. Writes are atomic (a temporary file in
-the same folder, then ``os.replace``), so an interrupted write never leaves a file that looks complete.
+the same folder, then ``os.replace``), so an interrupted write never leaves a file that looks complete; the
+temporary file of a writer killed outright (``kill -9``) is removed by the next write of the same target.
+
+Every file is validated as a whole when it is loaded (:func:`load_world`, :func:`load_demos`,
+:func:`load_result`, :func:`load_checkpoint`), with the checks the builders apply, and errors name the file.
 
 Result layout (design.md section 11), readable by ArviZ 1.x:
 
@@ -13,17 +17,20 @@ Result layout (design.md section 11), readable by ArviZ 1.x:
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import re
 import tempfile
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
+from typing import Any
 
 import jax.numpy as jnp
 import numpy as np
 import xarray as xr
 
-from psirl.mdp import Demos, World, make_demos, make_mdp
+from psirl.mdp import Demos, World, check_demo_dynamics, check_world, make_demos, make_mdp
 
 __all__ = [
     "psirl_version",
@@ -36,6 +43,13 @@ __all__ = [
     "point_fit_datatree",
     "save_result",
     "load_result",
+    "fingerprint",
+    "save_checkpoint",
+    "load_checkpoint",
+    "resume_checkpoint",
+    "RESULT_GROUPS",
+    "check_result",
+    "remove_stale_temporaries",
 ]
 
 ENGINE = "h5netcdf"
@@ -48,11 +62,60 @@ def psirl_version() -> str:
         return "0+unknown"
 
 
-def atomic_write(path, write) -> Path:
-    """Call ``write(tmp_path)`` then move the temporary file onto ``path`` (same folder, atomic)."""
+def _temp_pattern(name: str) -> re.Pattern:
+    """Temporary files of target ``name``: ``.NAME.PID.RANDOM.tmp`` (see :func:`atomic_write`)."""
+    return re.compile(rf"^\.{re.escape(name)}\.(\d+)\.[^.]+\.tmp$")
+
+
+def _pid_alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's live process
+        return True
+    return True
+
+
+def remove_stale_temporaries(path) -> list[Path]:
+    """Remove temporary files left beside ``path`` by writers that no longer run (e.g. killed by ``kill -9``).
+
+    A temporary file is ``.NAME.PID.RANDOM.tmp`` beside ``NAME``; it is stale when process ``PID`` is gone. A
+    live writer's temporary file (another process writing the same target right now) is left alone.
+    Returns the files removed.
+    """
     path = Path(path)
+    pattern = _temp_pattern(path.name)
+    removed = []
+    try:
+        entries = list(path.parent.iterdir())
+    except OSError:
+        return removed
+    for entry in entries:
+        match = pattern.match(entry.name)
+        if match and not _pid_alive(int(match.group(1))):
+            try:
+                entry.unlink()
+                removed.append(entry)
+            except OSError:  # removed meanwhile by another writer: fine
+                pass
+    return removed
+
+
+def atomic_write(path, write) -> Path:
+    """Call ``write(tmp_path)`` then move the temporary file onto ``path`` (same folder, atomic).
+
+    Stale temporary files of the same target (from writers killed outright) are removed first. Errors name
+    ``path``, never the hidden temporary file.
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(f"cannot write {path}: it is a directory")
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    remove_stale_temporaries(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
     try:
         write(tmp)
@@ -60,17 +123,34 @@ def atomic_write(path, write) -> Path:
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give the file the usual permissions
         os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    except Exception as err:
+        _remove(tmp)
+        text = str(err)
+        if tmp in text or Path(tmp).name in text:
+            message = text.replace(tmp, str(path)).replace(Path(tmp).name, path.name)
+            try:
+                renamed = type(err)(f"cannot write {path}: {message}")
+            except Exception:
+                renamed = OSError(f"cannot write {path}: {message}")
+            raise renamed from None
+        raise
+    except BaseException:  # KeyboardInterrupt, SystemExit: no partial file is left, and nothing to rename
+        _remove(tmp)
         raise
     return path
+
+
+def _remove(tmp: str) -> None:
+    if os.path.exists(tmp):
+        os.remove(tmp)
 
 
 def _open(path, kind: str) -> xr.Dataset:
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{kind} file not found: {path}")
+    if path.is_dir():
+        raise IsADirectoryError(f"{kind} file {path} is a directory, not a netCDF file")
     try:
         with xr.open_dataset(path, engine=ENGINE) as ds:
             return ds.load()
@@ -106,25 +186,40 @@ def save_world(world: World, path) -> Path:
 
 
 def load_world(path) -> World:
-    """Load and re-validate a world written by :func:`save_world`."""
+    """Load and re-validate a world written by :func:`save_world` (the MDP as :func:`~psirl.mdp.make_mdp`
+    checks it, then the whole world as :func:`~psirl.mdp.check_world` does); errors name the file."""
     ds = _open(path, "world")
     if ds.attrs.get("kind") != "psirl.world":
         raise ValueError(f"{path} is not a psirl world file (attribute kind={ds.attrs.get('kind')!r})")
     try:
+        settings_text = ds.attrs["settings"]
+        try:
+            settings = json.loads(settings_text)
+        except (TypeError, json.JSONDecodeError) as err:
+            raise ValueError(f"attribute 'settings' is not valid JSON ({err})") from None
+        if not isinstance(settings, dict):
+            raise ValueError(f"attribute 'settings' must be a JSON object, got {type(settings).__name__}")
+        try:
+            grid_size = int(ds.attrs["grid_size"])
+        except (TypeError, ValueError):
+            raise ValueError(f"attribute 'grid_size' must be an integer, got {ds.attrs['grid_size']!r}") from None
         mdp = make_mdp(ds["successors"].values, ds["probs"].values, ds.attrs["discount"], ds["init_dist"].values)
-        features = ds["features"].values
-        if not np.all(np.isfinite(features)):
-            raise ValueError("features contain NaN or inf")
-        return World(
+        objects = ds["objects"].values
+        if not np.all(np.isfinite(objects)) or not np.array_equal(objects, np.round(objects)):
+            raise ValueError("objects must hold integers (x, y, inner, outer)")
+        world = World(
             mdp=mdp,
-            features=jnp.asarray(features),
+            features=jnp.asarray(ds["features"].values),
             true_reward=jnp.asarray(ds["true_reward"].values),
-            grid_size=int(ds.attrs["grid_size"]),
-            objects=ds["objects"].values.astype(np.int32),
-            settings=json.loads(ds.attrs["settings"]),
+            grid_size=grid_size,
+            objects=objects.astype(np.int32),
+            settings=settings,
         )
+        return check_world(world)
     except KeyError as err:
         raise ValueError(f"world file {path} lacks {err}") from err
+    except ValueError as err:
+        raise ValueError(f"world file {path}: {err}") from None
 
 
 # --- demos --------------------------------------------------------------------------------------------
@@ -148,17 +243,26 @@ def save_demos(demos: Demos, path, *, attrs: dict | None = None) -> Path:
 
 
 def load_demos(path, *, world: World | None = None) -> Demos:
-    """Load demos; with ``world`` given, state and action indices are checked against its MDP."""
+    """Load and validate demos: integer states and actions, a 0/1 prefix mask; with ``world`` given, indices
+    are checked against its MDP and every step must be possible under its dynamics
+    (:func:`~psirl.mdp.check_demo_dynamics`). Errors name the file."""
     ds = _open(path, "demos")
     if ds.attrs.get("kind") != "psirl.demos":
         raise ValueError(f"{path} is not a psirl demos file (attribute kind={ds.attrs.get('kind')!r})")
     try:
-        states, actions, mask = ds["states"].values, ds["actions"].values, ds["mask"].values.astype(bool)
+        states, actions, mask = ds["states"].values, ds["actions"].values, ds["mask"].values
     except KeyError as err:
         raise ValueError(f"demos file {path} lacks {err}") from err
-    n_states = world.mdp.n_states if world is not None else None
-    n_actions = world.mdp.n_actions if world is not None else None
-    return make_demos(states, actions, mask, n_states=n_states, n_actions=n_actions)
+    try:
+        if mask.size and not np.all(np.isin(mask, (0, 1))):
+            bad = np.unique(mask[~np.isin(mask, (0, 1))])
+            raise ValueError(f"mask values must be 0 or 1, got {bad[:5].tolist()}")
+        demos = make_demos(states, actions, mask.astype(bool))
+        if world is not None:
+            demos = check_demo_dynamics(demos, world.mdp)
+    except ValueError as err:
+        raise ValueError(f"demos file {path}: {err}") from None
+    return demos
 
 
 # --- results ------------------------------------------------------------------------------------------
@@ -218,6 +322,52 @@ def load_result(path) -> xr.DataTree:
         raise ValueError(f"cannot read result file {path}: not a valid netCDF file ({err})") from err
     if tree.attrs.get("kind") != "psirl.result" or "posterior" not in tree.children:
         raise ValueError(f"{path} is not a psirl result file (no posterior group / kind attribute)")
+    try:
+        check_result(tree)
+    except ValueError as err:
+        raise ValueError(f"result file {path}: {err}") from None
+    return tree
+
+
+#: Groups a result of each built-in method must have besides ``posterior`` (checked by :func:`check_result`).
+RESULT_GROUPS = {
+    "maxent": ("optimization",),
+    "deepmaxent": ("optimization",),
+    "sirl": ("mixture", "mcem"),
+    "dsirl": ("mixture", "mcem"),
+    "birl": ("sample_stats",),
+}
+
+
+def check_result(tree: xr.DataTree) -> xr.DataTree:
+    """Validate a result DataTree as a whole: a JSON ``config`` attribute, ``posterior/W`` (when present) with
+    dims ``(chain, draw, weight)`` and ``posterior/reward`` with ``(chain, draw, state)``, the groups its
+    ``method`` requires (:data:`RESULT_GROUPS`, e.g. a ``sirl`` result has ``mixture``) and valid
+    ``observed_data`` demos. Returns the tree."""
+    method = tree.attrs.get("method")
+    if "config" in tree.attrs:
+        try:
+            json.loads(tree.attrs["config"])
+        except (TypeError, json.JSONDecodeError) as err:
+            raise ValueError(f"attribute 'config' is not valid JSON ({err})") from None
+    posterior = tree["posterior"]
+    for name, last in (("W", "weight"), ("reward", "state")):
+        if name in posterior.data_vars:
+            dims = tuple(posterior[name].dims)
+            if dims != ("chain", "draw", last):
+                raise ValueError(f"posterior/{name} must have dims (chain, draw, {last}), got {dims}")
+    missing = [g for g in RESULT_GROUPS.get(method, ()) if g not in tree.children]
+    if missing:
+        groups = ", ".join(missing)
+        raise ValueError(f"method is {method!r} but the file has no {groups} group: not a {method} result")
+    if "observed_data" in tree.children:
+        obs = tree["observed_data"]
+        try:
+            make_demos(obs["states"].values, obs["actions"].values, obs["mask"].values.astype(bool))
+        except KeyError as err:
+            raise ValueError(f"observed_data lacks {err}") from None
+        except ValueError as err:
+            raise ValueError(f"observed_data: {err}") from None
     return tree
 
 
@@ -268,8 +418,40 @@ def sirl_datatree(result, stage, demos: Demos, *, method: str = "sirl", seed=Non
     )
 
 
-def save_checkpoint(path, state, rows: list[dict], config: dict) -> Path:
-    """Write an MCEM state (its key included) and the history so far, atomically."""
+# --- MCEM checkpoints ---------------------------------------------------------------------------------
+
+#: Config fields a resumed run may change: raising ``max_iterations`` extends a run.
+EXTENDABLE = ("max_iterations",)
+
+
+def _digest(value) -> str:
+    """sha256 of a value: a pytree of arrays (JAX keys by their key data), numbers, strings, JSON-able dicts."""
+    import jax
+
+    h = hashlib.sha256()
+    for leaf in jax.tree.leaves(value):
+        if isinstance(leaf, jax.Array) and jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key):
+            h.update(f"key:{jax.random.key_impl(leaf)}".encode())
+            leaf = jax.random.key_data(leaf)
+        if isinstance(leaf, np.ndarray | np.generic | jax.Array):
+            a = np.ascontiguousarray(np.asarray(leaf))
+            h.update(f"array:{a.dtype.str}:{a.shape}:".encode())
+            h.update(a.tobytes())
+        else:
+            h.update(f"json:{json.dumps(leaf, sort_keys=True, default=str)};".encode())
+    return h.hexdigest()
+
+
+def fingerprint(**parts) -> dict[str, str]:
+    """``{name: sha256 hex digest}`` of each named part of what determines a run (world arrays, demos,
+    model, config, seed key, ...): :func:`resume_checkpoint` compares them part by part and names the ones
+    that differ."""
+    return {name: _digest(value) for name, value in parts.items()}
+
+
+def save_checkpoint(path, state, rows: list[dict], config: dict, *, fingerprint: dict | None = None) -> Path:
+    """Write an MCEM state (its key included), the history so far, the config and the run's
+    :func:`fingerprint`, atomically."""
     import jax
 
     mix = state.mixture
@@ -289,14 +471,14 @@ def save_checkpoint(path, state, rows: list[dict], config: dict) -> Path:
             "converged": int(state.converged),
             "key_impl": str(jax.random.key_impl(state.key)),
             "config": json.dumps(config),
+            "fingerprint": json.dumps(fingerprint or {}),
             "psirl_version": psirl_version(),
         },
     )
     return atomic_write(path, lambda tmp: ds.to_netcdf(tmp, engine=ENGINE))
 
 
-def load_checkpoint(path):
-    """Read a checkpoint: ``(MCEMState, history rows, config dict)``."""
+def _read_checkpoint(path):
     import jax
 
     from psirl.irl.sirl import MCEMInfo, MCEMState
@@ -304,19 +486,79 @@ def load_checkpoint(path):
 
     ds = _open(path, "checkpoint")
     if ds.attrs.get("kind") != "psirl.mcem_checkpoint":
-        raise ValueError(f"{path} is not a psirl MCEM checkpoint")
-    key = jax.random.wrap_key_data(jnp.asarray(ds["key_data"].values), impl=ds.attrs["key_impl"])
-    mixture = GaussianMixture(*(jnp.asarray(ds[k].values) for k in ("weights", "means", "covariances")))
-    state = MCEMState(
-        key,
-        mixture,
-        int(ds.attrs["n_samples"]),
-        int(ds.attrs["iteration"]),
-        int(ds.attrs["stable_count"]),
-        bool(ds.attrs["converged"]),
-    )
+        raise ValueError(f"{path} is not a psirl MCEM checkpoint (attribute kind={ds.attrs.get('kind')!r})")
+    try:
+        key = jax.random.wrap_key_data(jnp.asarray(ds["key_data"].values), impl=ds.attrs["key_impl"])
+        mixture = GaussianMixture(*(jnp.asarray(ds[k].values) for k in ("weights", "means", "covariances")))
+        state = MCEMState(
+            key,
+            mixture,
+            int(ds.attrs["n_samples"]),
+            int(ds.attrs["iteration"]),
+            int(ds.attrs["stable_count"]),
+            bool(ds.attrs["converged"]),
+        )
+        config = json.loads(ds.attrs["config"])
+        saved_fingerprint = json.loads(ds.attrs.get("fingerprint", "{}"))
+    except KeyError as err:
+        raise ValueError(f"checkpoint {path} lacks {err}") from None
+    except (TypeError, json.JSONDecodeError) as err:
+        raise ValueError(f"checkpoint {path}: an attribute is not valid JSON ({err})") from None
     names = [*MCEMInfo._fields, "evd_mixture_mean", "stable_count"]
     columns = {k: ds[k].values for k in names if k in ds}
     n_rows = int(ds.sizes.get("iteration", 0))
     rows = [{k: v[i].item() for k, v in columns.items()} for i in range(n_rows)]
-    return state, rows, json.loads(ds.attrs["config"])
+    return state, rows, config, saved_fingerprint
+
+
+def load_checkpoint(path):
+    """Read a checkpoint: ``(MCEMState, history rows, config dict)`` (no check that it fits a run: see
+    :func:`resume_checkpoint`)."""
+    state, rows, config, _ = _read_checkpoint(path)
+    return state, rows, config
+
+
+def resume_checkpoint(path, *, config: dict, fingerprint: dict) -> tuple[Any, list[dict], list[str]]:
+    """Read checkpoint ``path`` for a run with ``config`` and :func:`fingerprint` ``fingerprint``.
+
+    The checkpoint must come from the same run: every fingerprint part equal and every config field equal
+    except :data:`EXTENDABLE` ones (``max_iterations`` may be raised to extend a run, or lowered down to the
+    checkpoint's iteration). Returns ``(state, rows, notes)``, ``notes`` saying what was extended.
+
+    Raises
+    ------
+    ValueError
+        Naming what differs (the fingerprint parts, the config keys with both values), or when the checkpoint
+        has no fingerprint (written by an older psirl: it cannot be matched to a run).
+    """
+    state, rows, saved_config, saved_fingerprint = _read_checkpoint(path)
+    problems = []
+    if not saved_fingerprint:
+        problems.append("it has no run fingerprint (written by an older psirl), so it cannot be matched to this run")
+    else:
+        parts = sorted(set(saved_fingerprint) | set(fingerprint))
+        differ = [p for p in parts if saved_fingerprint.get(p) != fingerprint.get(p)]
+        differ = [p for p in differ if p != "config"]  # config differences are named key by key below
+        if differ:
+            problems.append(f"its {', '.join(differ)} differ from this run's")
+    keys = sorted((set(saved_config) | set(config)) - set(EXTENDABLE))
+    changed = [k for k in keys if saved_config.get(k) != config.get(k)]
+    if changed:
+        listed = ", ".join(f"{k} (checkpoint {saved_config.get(k)!r}, this run {config.get(k)!r})" for k in changed)
+        problems.append(f"it was written with a different config: {listed}")
+    notes = []
+    old_max, new_max = saved_config.get("max_iterations"), config.get("max_iterations")
+    if old_max != new_max:
+        if new_max is not None and state.iteration > new_max:
+            problems.append(
+                f"it is at iteration {state.iteration}, past this run's max_iterations {new_max} (checkpoint "
+                f"{old_max!r})"
+            )
+        else:
+            notes.append(f"max_iterations changed from {old_max} to {new_max} (run extended)")
+    if problems:
+        raise ValueError(
+            f"checkpoint {path} belongs to another run: {'; '.join(problems)}. Delete it or give another "
+            "checkpoint file"
+        )
+    return state, rows, notes

@@ -272,12 +272,10 @@ def make_demos(states, actions, mask=None, *, n_states: int | None = None, n_act
     if not np.array_equal(prefix, m):
         raise ValueError("each demo's mask must be a prefix (valid steps first, padding after)")
     valid_s, valid_a = st[m], ac[m]
-    if valid_s.min() < 0 or (n_states is not None and valid_s.max() >= n_states):
-        raise ValueError(f"demo state indices must be in [0, {n_states}), got range [{valid_s.min()}, {valid_s.max()}]")
-    if valid_a.min() < 0 or (n_actions is not None and valid_a.max() >= n_actions):
-        raise ValueError(
-            f"demo action indices must be in [0, {n_actions}), got range [{valid_a.min()}, {valid_a.max()}]"
-        )
+    for what, values, upper in (("state", valid_s, n_states), ("action", valid_a, n_actions)):
+        if values.min() < 0 or (upper is not None and values.max() >= upper):
+            allowed = f"in [0, {upper})" if upper is not None else ">= 0"
+            raise ValueError(f"demo {what} indices must be {allowed}, got range [{values.min()}, {values.max()}]")
     # padding entries are set to 0 so they are always valid gather indices
     st = np.where(m, st, 0)
     ac = np.where(m, ac, 0)
@@ -287,6 +285,73 @@ def make_demos(states, actions, mask=None, *, n_states: int | None = None, n_act
 def check_demos(demos: Demos, mdp: TabularMDP) -> Demos:
     """Validate ``demos`` against ``mdp`` (index ranges); returns the demos."""
     return make_demos(demos.states, demos.actions, demos.mask, n_states=mdp.n_states, n_actions=mdp.n_actions)
+
+
+def check_demo_dynamics(demos: Demos, mdp: TabularMDP) -> Demos:
+    """Validate ``demos`` against ``mdp``: index ranges, and every step ``(s_t, a_t) -> s_{t+1}`` has positive
+    probability under the MDP's dynamics. Returns the demos.
+
+    Raises
+    ------
+    ValueError
+        Naming the first impossible step (demo, step, states and action) and how many there are.
+    """
+    demos = check_demos(demos, mdp)
+    states, actions, mask = (np.asarray(x) for x in demos)
+    if states.shape[1] < 2:
+        return demos
+    s, a, nxt = states[:, :-1], actions[:, :-1], states[:, 1:]
+    steps = mask[:, 1:]  # the mask is a prefix: step t+1 valid implies step t valid
+    succ = np.asarray(mdp.successors)[s, a]  # [n, T-1, K]
+    p = np.asarray(mdp.probs)[s, a]
+    prob = np.sum(np.where(succ == nxt[..., None], p, 0.0), axis=-1)
+    impossible = steps & ~(prob > 0)
+    if impossible.any():
+        n, t = (int(v) for v in np.argwhere(impossible)[0])
+        raise ValueError(
+            f"demo {n} step {t}: state {int(s[n, t])} with action {int(a[n, t])} cannot lead to state "
+            f"{int(nxt[n, t])} under the world's dynamics ({int(impossible.sum())} impossible step(s))"
+        )
+    return demos
+
+
+#: ``settings["env"]`` of worlds whose states are the cells of a ``grid_size x grid_size`` grid.
+GRID_ENVS = ("objectworld", "gridworld")
+
+
+def check_world(world: World) -> World:
+    """Validate a :class:`World` as a whole: ``features[S, D]`` finite with ``D >= 1``, ``true_reward[S]``
+    finite, ``objects[n, 4]`` integer; for grid worlds (``settings["env"]`` in :data:`GRID_ENVS`)
+    ``grid_size ** 2 == S`` and every object on a distinct cell of the grid with colours in
+    ``[0, n_colours)``; ``settings["grid_size"]`` (when present) equal to ``grid_size``. Returns the world.
+    """
+    n_states = world.mdp.n_states
+    features = check_features(world.features, n_states)
+    if features.shape[1] == 0:
+        raise ValueError(f"features have no columns (shape {features.shape}): a reward cannot depend on them")
+    reward = np.asarray(world.true_reward)
+    if reward.shape != (n_states,):
+        raise ValueError(f"true_reward must have shape ({n_states},), got {reward.shape}")
+    if not np.all(np.isfinite(reward)):
+        raise ValueError(f"true_reward contains NaN or inf ({int((~np.isfinite(reward)).sum())} states)")
+    settings = world.settings if isinstance(world.settings, dict) else {}
+    grid = world.grid_size
+    if isinstance(grid, bool) or not isinstance(grid, int | np.integer) or grid < 0:
+        raise ValueError(f"grid_size must be a non-negative integer, got {grid!r}")
+    if "grid_size" in settings and settings["grid_size"] != grid:
+        raise ValueError(f"grid_size {grid} disagrees with settings grid_size {settings['grid_size']!r}")
+    objects = np.asarray(world.objects)
+    if objects.size and (objects.ndim != 2 or objects.shape[1] != 4 or not np.issubdtype(objects.dtype, np.integer)):
+        raise ValueError(f"objects must be integers [n_objects, 4] (x, y, inner, outer), got shape {objects.shape}")
+    if settings.get("env") in GRID_ENVS:
+        if grid * grid != n_states:
+            raise ValueError(f"grid_size {grid} does not match the state count: {grid}x{grid} != {n_states} states")
+        if objects.size:
+            from psirl.envs.objectworld import _check_objects
+
+            n_colours = int(settings.get("n_colours", int(objects[:, 2:].max()) + 1))
+            _check_objects(objects.reshape(-1, 4).tolist(), grid, n_colours)
+    return world
 
 
 def check_features(features, n_states: int) -> np.ndarray:

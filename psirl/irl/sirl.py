@@ -279,6 +279,7 @@ def fit(
     state: MCEMState | None = None,
     callback: Any = None,
     checkpoint: Any = None,
+    identity: dict | None = None,
 ) -> SIRLResult:
     """Run MCEM to the stopping rule or ``max_iterations``.
 
@@ -298,19 +299,35 @@ def fit(
     callback : callable, optional
         ``callback(state, info)`` after each iteration.
     checkpoint : path, optional
-        A netCDF file written atomically after every iteration (state, key and history). If it exists when
-        ``fit`` starts, the run resumes from it; with the same ``key`` and config, a resumed run gives the same
-        result as an uninterrupted one.
+        A netCDF file written atomically after every iteration (state, key, history and the run's
+        fingerprint). If it exists when ``fit`` starts, the run resumes from it; with the same ``key`` and
+        config, a resumed run gives the same result as an uninterrupted one. A checkpoint of another run
+        (other world, demos, model, config or key) is refused, naming what differs; a raised
+        ``max_iterations`` extends the run (said on stderr with ``progress``).
+    identity : dict, optional
+        Named parts of what determines the run beyond the first stage's arrays, config and key (e.g. the
+        world, the demos and a model description), added to the checkpoint's fingerprint.
     """
-    from psirl.io import load_checkpoint, save_checkpoint
+    from psirl.io import fingerprint, resume_checkpoint, save_checkpoint
 
     k_init, k_draws = jax.random.split(key)
     config_dict = dataclasses.asdict(config)
     rows: list[dict] = []
+    run_id = None
+    if checkpoint is not None:
+        gradient = stage.gradient
+        parts = {
+            "first_stage": (stage.data, stage.n_params, stage.n_demos),
+            "model": f"{getattr(gradient, '__module__', '')}.{getattr(gradient, '__qualname__', '')}",
+            "config": {k: v for k, v in config_dict.items() if k != "max_iterations"},
+            "seed": key,
+        }
+        run_id = fingerprint(**{**parts, **(identity or {})})
     if checkpoint is not None and Path(checkpoint).exists():
-        state, rows, saved = load_checkpoint(checkpoint)
-        if saved != config_dict:
-            raise ValueError(f"checkpoint {checkpoint} was written with a different config: {saved}")
+        state, rows, notes = resume_checkpoint(checkpoint, config=config_dict, fingerprint=run_id)
+        if progress or (progress is None and sys.stderr.isatty()):
+            extra = f" ({'; '.join(notes)})" if notes else ""
+            print(f"[sirl] resuming {checkpoint} at iteration {state.iteration}{extra}", file=sys.stderr)
     elif state is None:
         state = init(k_init, n_params=stage.n_params, config=config)
     ascent = Ascent(stage, m_steps=config.m_steps, learning_rate=config.learning_rate)
@@ -324,7 +341,7 @@ def fit(
         extra = f"  EVD={row['evd_mixture_mean']:.4g}" if evd_fn is not None else ""
         show(state.iteration, info, extra)
         if checkpoint is not None:
-            save_checkpoint(checkpoint, state, rows, config_dict)
+            save_checkpoint(checkpoint, state, rows, config_dict, fingerprint=run_id)
         if callback is not None:
             callback(state, info)
     history = {k: np.asarray([r[k] for r in rows]) for k in rows[0]} if rows else {}
