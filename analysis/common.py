@@ -7,15 +7,24 @@
   ``sirl_max_iterations``; BIRL samples by NUTS.
 - :func:`fit_method`: one method on one world; returns a :class:`MethodFit` with the result DataTree, the
   headline reward, functions that map *new* features to rewards (for transfer) and a row of metrics.
-- :func:`trial_key`: seeds derive from the config and the trial's position, never from execution order.
+- :func:`trial_key`: seeds derive from the config, the trial's position and the method's name, never from
+  execution order or from which other methods run.
 - :func:`mean_se`: mean, standard error and a 95% t-interval.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import functools
+import hashlib
 import math
+import os
+import re
+import shutil
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -111,12 +120,19 @@ class MethodFit(NamedTuple):
         return self.rewards_of(self.draws, features)
 
 
-def trial_key(seed: int, *path: int) -> jax.Array:
-    """The key of a trial: ``seed`` folded with each index of ``path`` (e.g. ``(trial,)`` or
-    ``(point, trial)``); the same config gives the same keys under any executor and order."""
+def name_word(name: str) -> int:
+    """A stable 32-bit identifier of a name: the first four bytes of its sha256 (little-endian)."""
+    return int.from_bytes(hashlib.sha256(name.encode("utf-8")).digest()[:4], "little")
+
+
+def trial_key(seed: int, *path: int | str) -> jax.Array:
+    """The key of a trial: ``seed`` folded with each element of ``path`` (e.g. ``(trial,)``,
+    ``(trial, "sirl")`` or ``(point, trial)``); a string, such as a method name, is folded as its
+    :func:`name_word`, so a method's key does not depend on which other methods run or in what order. The
+    same config gives the same keys under any executor and order."""
     key = jax.random.key(int(seed))
     for i in path:
-        key = jax.random.fold_in(key, int(i))
+        key = jax.random.fold_in(key, name_word(i) if isinstance(i, str) else int(i))
     return key
 
 
@@ -560,13 +576,102 @@ OUTPUT_FOLDERS = {"fits": "*.nc", "worlds": "*.nc", "figures": "*.png"}
 
 def prepare_output(out) -> Path:
     """Create ``out`` and remove a previous run's outputs from it (the report, ``summary.json`` and the
-    netCDF / PNG files of ``fits/``, ``worlds/``, ``figures/``), so that a run that stops half-way never
-    leaves an older report describing files of two different runs. Nothing else in ``out`` is touched."""
+    netCDF / PNG files of ``fits/``, ``worlds/``, ``figures/``); nothing else in ``out`` is touched.
+    Experiments run inside :func:`staged_output`, so ``out`` here is their fresh staging folder and the
+    previous results stay in place until the new ones are complete."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    for name in OUTPUT_FILES:
-        (out / name).unlink(missing_ok=True)
-    for folder, pattern in OUTPUT_FOLDERS.items():
-        for path in (out / folder).glob(pattern):
-            path.unlink()
+    for path in _output_paths(out):
+        path.unlink()
     return out
+
+
+def _output_paths(out: Path) -> list[Path]:
+    """The files of ``out`` that are an experiment's outputs (:data:`OUTPUT_FILES`, :data:`OUTPUT_FOLDERS`)."""
+    found = [out / name for name in OUTPUT_FILES if (out / name).is_file()]
+    for folder, pattern in OUTPUT_FOLDERS.items():
+        found += sorted(p for p in (out / folder).glob(pattern) if p.is_file())
+    return found
+
+
+_STAGING = re.compile(r"^\.(?P<name>.+)\.(?P<kind>partial|old)-(?P<pid>\d+)$")
+
+
+def _remove_stale_staging(out: Path) -> None:
+    """Remove staging / trash folders of ``out`` left by runs killed outright (their process is gone)."""
+    from psirl.io import _pid_alive
+
+    if not out.parent.is_dir():
+        return
+    for entry in out.parent.iterdir():
+        match = _STAGING.match(entry.name)
+        if match and match["name"] == out.name and entry.is_dir() and not _pid_alive(int(match["pid"])):
+            shutil.rmtree(entry, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def staged_output(out):
+    """Build an experiment's outputs in a staging folder beside ``out``; swap them into ``out`` only when the
+    body completes.
+
+    Yields the staging folder (``.OUT.partial-PID`` in ``out``'s parent). On success, the previous run's
+    outputs in ``out`` (:func:`_output_paths`) are moved aside and the new ones moved in, with SIGINT and
+    SIGTERM held back for those few renames, then the old ones are deleted; files of ``out`` that are not
+    outputs are kept. On any error or Ctrl-C in the body the staging folder is removed and ``out`` is
+    exactly as before.
+    """
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise NotADirectoryError(f"output folder {out} is a file")
+    _remove_stale_staging(out)
+    stage = out.parent / f".{out.name}.partial-{os.getpid()}"
+    if stage.exists():
+        shutil.rmtree(stage)
+    stage.mkdir(parents=True)
+    try:
+        yield stage
+    except BaseException:
+        shutil.rmtree(stage, ignore_errors=True)
+        raise
+    trash = out.parent / f".{out.name}.old-{os.getpid()}"
+    with _signals_held():
+        out.mkdir(parents=True, exist_ok=True)
+        for path in _output_paths(out):
+            target = trash / path.relative_to(out)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(path, target)
+        new = [p for p in sorted(stage.rglob("*")) if p.is_file()]
+        # the report last: a report never describes files that are not there yet
+        new.sort(key=lambda p: p.name in ("report.json", "report.md", "report.html"))
+        for path in new:
+            target = out / path.relative_to(stage)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(path, target)
+    shutil.rmtree(stage, ignore_errors=True)
+    shutil.rmtree(trash, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def _signals_held():
+    """Hold SIGINT / SIGTERM back (delivered on exit) when on the main thread; else do nothing."""
+    held = {signal.SIGINT, signal.SIGTERM}
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, held)
+
+
+def writes_output(run):
+    """Decorator of an experiment's ``run(config, out, ...)``: it writes into a :func:`staged_output` folder,
+    swapped into ``out`` when ``run`` returns (an interrupted re-run leaves the previous results intact)."""
+
+    @functools.wraps(run)
+    def staged_run(config, out, *args, **kwargs):
+        with staged_output(out) as stage:
+            return run(config, stage, *args, **kwargs)
+
+    return staged_run

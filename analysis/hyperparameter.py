@@ -44,6 +44,7 @@ from psirl.analysis.common import (
     summarise,
     trial_key,
     write_json,
+    writes_output,
 )
 from psirl.analysis.executor import Executor, InProcess
 
@@ -117,8 +118,7 @@ def run_point(task: Task) -> list[dict]:
         names += list(config.reference)
     rows = []
     for name in names:
-        k = list(METHOD_LABELS).index(name)
-        fit = fit_method(name, trial_key(config.seed, task.trial, 10 + s, task.point, k), world, demos, budget)
+        fit = fit_method(name, trial_key(config.seed, task.trial, 10 + s, task.point, name), world, demos, budget)
         row = {"sweep": task.sweep, "point": task.point, "value": value, "trial": task.trial, **fit.row}
         row["key"] = f"{task.sweep}={value}"
         rows.append(row)
@@ -129,6 +129,7 @@ def run_point(task: Task) -> list[dict]:
     return rows
 
 
+@writes_output
 def run(config: HyperparameterConfig, out, *, executor: Executor | None = None, progress: bool = False) -> dict:
     from psirl.report import save_manifest, write_report
 

@@ -45,6 +45,7 @@ from psirl.analysis.common import (
     summarise,
     trial_key,
     write_json,
+    writes_output,
 )
 from psirl.analysis.executor import Executor, InProcess
 
@@ -81,8 +82,8 @@ def run_trial(task: Task) -> dict:
     policy, value = policy_and_value(world.mdp, world.true_reward)
     maps = [{"label": "true", "reward": np.asarray(world.true_reward), "value": value, "policy": policy}]
     rows, trees = [], {}
-    for i, name in enumerate(config.methods):
-        fit = fit_method(name, trial_key(config.seed, task.trial, 1 + i), world, demos, config.budget)
+    for name in config.methods:
+        fit = fit_method(name, trial_key(config.seed, task.trial, name), world, demos, config.budget)
         row = {"trial": task.trial, **fit.row}
         rows.append(row)
         trees[name] = fit.tree
@@ -92,6 +93,7 @@ def run_trial(task: Task) -> dict:
     return {"trial": task.trial, "rows": rows, "trees": trees, "maps": maps, "world": world, "demos": demos}
 
 
+@writes_output
 def run(config: RecoveryConfig, out, *, executor: Executor | None = None, progress: bool = False) -> dict:
     """Run the experiment, write every output under ``out`` and return the summary payload."""
     from psirl.io import save_demos, save_result, save_world

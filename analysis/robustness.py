@@ -35,6 +35,7 @@ from psirl.analysis.common import (
     save_figure,
     trial_key,
     write_json,
+    writes_output,
 )
 from psirl.analysis.executor import Executor, InProcess
 
@@ -80,13 +81,13 @@ def run_trial(task: Task) -> dict:
     world, demos = make_trial(trial_key(config.seed, task.trial), config.setting)
     evd_of = evd_function(world.mdp, world.true_reward)
     rows, trees, panels = [], {}, {}
-    for i, name in enumerate(config.methods):
-        fit = fit_method(name, trial_key(config.seed, task.trial, 1 + i), world, demos, config.budget)
+    for name in config.methods:
+        fit = fit_method(name, trial_key(config.seed, task.trial, name), world, demos, config.budget)
 
         def evd_fn(w, fit=fit):
             return evd_of(fit.rewards_of(w, world.features).T).mean
 
-        k_probe, k_set = jax.random.split(trial_key(config.seed, task.trial, 100 + i))
+        k_probe, k_set = jax.random.split(trial_key(config.seed, task.trial, name, "solutions"))
         probe = np.asarray(sample(k_probe, fit.mixture, PROBE_DRAWS))
         probe_evd = evd_of_rewards(evd_of, fit.rewards_of(probe, world.features)).mean
         eps = config.evd_below if config.evd_below is not None else float(np.quantile(probe_evd, config.evd_quantile))
@@ -147,6 +148,7 @@ def _solutions_tree(found, member_rewards, row):
     return xr.DataTree.from_dict({"/": xr.Dataset(attrs={"method": "solution_set"}), "solutions": ds})
 
 
+@writes_output
 def run(config: RobustnessConfig, out, *, executor: Executor | None = None, progress: bool = False) -> dict:
     from psirl.io import save_result
     from psirl.plots import plot_reward_panels

@@ -42,6 +42,7 @@ from psirl.analysis.common import (
     save_figure,
     trial_key,
     write_json,
+    writes_output,
 )
 from psirl.analysis.executor import Executor, InProcess
 
@@ -83,8 +84,8 @@ def run_trial(task: Task) -> dict:
     rows, trees, maps = [], {}, []
     if tests:
         maps.append((np.asarray(tests[0].true_reward), "test world 0: true reward"))
-    for i, name in enumerate(config.methods):
-        fit = fit_method(name, trial_key(config.seed, task.trial, 1 + i), world, demos, config.budget)
+    for name in config.methods:
+        fit = fit_method(name, trial_key(config.seed, task.trial, name), world, demos, config.budget)
         trees[name] = fit.tree
         for j, test in enumerate(tests):
             reward = fit.reward_on(test.features)
@@ -136,6 +137,7 @@ def per_trial_means(rows: list[dict], key: str) -> dict:
     return {m: v for m, v in out.items() if v}
 
 
+@writes_output
 def run(config: TransferConfig, out, *, executor: Executor | None = None, progress: bool = False) -> dict:
     from psirl.io import save_result, save_world
     from psirl.plots import plot_reward_panels

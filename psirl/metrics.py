@@ -134,7 +134,21 @@ def misprediction(mdp: TabularMDP, true_reward, reward) -> float:
 
 
 def evaluate_reward(mdp: TabularMDP, true_reward, reward) -> dict:
-    """The foundation metrics of one reward, as plain floats (the CLI's ``evaluate --json`` keys)."""
+    """The foundation metrics of one reward, as plain floats (the CLI's ``evaluate --json`` keys).
+
+    Raises
+    ------
+    ValueError
+        If ``reward`` or ``true_reward`` is not a finite ``[S]`` vector (a NaN reward has no greedy policy:
+        its EVD would be a number about nothing).
+    """
+    for name, r in (("reward", reward), ("true_reward", true_reward)):
+        r = np.asarray(r)
+        if r.shape != (mdp.n_states,):
+            raise ValueError(f"{name} must have shape ({mdp.n_states},), got {r.shape}")
+        if not np.all(np.isfinite(r)):
+            bad = int((~np.isfinite(r)).sum())
+            raise ValueError(f"{name} is not finite (NaN or inf in {bad} of {r.size} states): cannot evaluate it")
     e = evd(mdp, true_reward, reward)
     return {
         "evd_mean": float(e.mean),

@@ -5,7 +5,8 @@ A report is a title and a list of blocks (plain JSON, written by the experiment 
 - ``{"type": "heading", "text": ..., "level": 2}``
 - ``{"type": "text", "text": ...}``: a paragraph; ``**bold**`` and ```code``` are rendered in HTML
 - ``{"type": "table", "caption": ..., "columns": [...], "rows": [[...], ...]}``: cells are strings
-- ``{"type": "figure", "path": "figures/x.png", "caption": ...}``: a PNG, relative to the folder
+- ``{"type": "figure", "path": "figures/x.png", "caption": ...}``: a PNG, relative to the folder and inside it
+  (absolute paths, ``..`` and symbolic links leading out are refused)
 - ``{"type": "code", "text": ...}``: a preformatted block
 
 :func:`write_report` renders one folder. A folder without ``report.json`` whose sub-folders have one (e.g.
@@ -24,7 +25,15 @@ from pathlib import Path
 
 from psirl.io import atomic_write
 
-__all__ = ["MANIFEST", "load_manifest", "render_markdown", "render_html", "save_manifest", "write_report"]
+__all__ = [
+    "MANIFEST",
+    "figure_path",
+    "load_manifest",
+    "render_markdown",
+    "render_html",
+    "save_manifest",
+    "write_report",
+]
 
 #: The manifest's file name inside a results folder.
 MANIFEST = "report.json"
@@ -64,6 +73,26 @@ def _check_block(block: dict, where: str) -> None:
         for i, row in enumerate(block["rows"]):
             if len(row) != n:
                 raise ValueError(f"{where}: table row {i} has {len(row)} cells, the header {n}")
+
+
+def figure_path(directory, relative) -> Path:
+    """The file of a figure block: ``relative`` resolved inside ``directory``.
+
+    Raises
+    ------
+    ValueError
+        If ``relative`` is absolute or leads outside ``directory`` (through ``..`` or a symbolic link): a
+        report embeds only files of its own results folder.
+    """
+    directory = Path(directory)
+    rel = Path(str(relative))
+    if rel.is_absolute():
+        raise ValueError(f"report figure path {relative!r} is absolute: figures must be inside {directory}")
+    path = directory / rel
+    root = directory.resolve()
+    if not path.resolve().is_relative_to(root):
+        raise ValueError(f"report figure path {relative!r} leads outside the results folder {directory}")
+    return path
 
 
 def load_manifest(directory) -> dict:
@@ -173,7 +202,7 @@ def render_html(manifest: dict, directory) -> str:
                 parts.append("<tr>" + "".join(f"<td>{_inline(c)}</td>" for c in row) + "</tr>")
             parts.append("</table></div>")
         elif kind == "figure":
-            data = base64.b64encode((directory / block["path"]).read_bytes()).decode("ascii")
+            data = base64.b64encode(figure_path(directory, block["path"]).read_bytes()).decode("ascii")
             caption = block.get("caption", "")
             parts.append(
                 f'<figure><img alt="{html.escape(caption)}" src="data:image/png;base64,{data}">'
@@ -189,7 +218,7 @@ def write_report(directory) -> tuple[Path, Path]:
     manifest = load_manifest(directory)
     for block in manifest["blocks"]:
         if block["type"] == "figure":
-            path = directory / block["path"]
+            path = figure_path(directory, block["path"])
             if not path.is_file():
                 raise FileNotFoundError(f"report figure {path} does not exist")
             if path.read_bytes()[:8] != b"\x89PNG\r\n\x1a\n":

@@ -3,6 +3,7 @@ files, non-finite rewards, seeds by method name, outputs swapped in only when co
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -323,3 +324,159 @@ def test_result_labelled_with_another_method_is_refused(problem, tmp_path):
     save_result(tree, path)
     with pytest.raises(ValueError, match=r"method is 'sirl' but the file has no mixture, mcem group"):
         load_result(path)
+
+
+# ------------------------------------------------------------------------------------ non-finite rewards
+
+
+def test_evaluate_reward_refuses_a_non_finite_reward(problem):
+    from psirl.metrics import evaluate_reward
+
+    world, _ = problem
+    reward = np.asarray(world.true_reward).copy()
+    assert evaluate_reward(world.mdp, world.true_reward, reward)["evd_mean"] == 0.0
+    for bad in (np.nan, np.inf):
+        reward[4] = bad
+        with pytest.raises(ValueError, match=r"reward is not finite \(NaN or inf in 1 of 25 states\)"):
+            evaluate_reward(world.mdp, world.true_reward, reward)
+
+
+# ------------------------------------------------------------------------------------ seeds by method name
+
+
+def _tiny():
+    from psirl.analysis.common import Budget, Setting
+
+    return Setting(grid_size=5, n_objects=6, n_demos=6, demo_length=4), Budget(long_epochs=30)
+
+
+def test_a_method_subset_reproduces_the_full_runs_rows():
+    from psirl.analysis import recovery
+
+    setting, budget = _tiny()
+
+    def rows(methods):
+        config = recovery.RecoveryConfig(setting=setting, budget=budget, methods=methods, n_trials=1, seed=3)
+        return {r["method"]: r for r in recovery.run_trial(recovery.Task(config, 0, False))["rows"]}
+
+    full = rows(("maxent", "deepmaxent", "maxent_long"))
+    for subset in (("maxent_long",), ("deepmaxent", "maxent")):
+        part = rows(subset)
+        for name in subset:
+            for key in ("evd_mean", "evd_l2", "reward_correlation", "misprediction"):
+                assert part[name][key] == full[name][key], (subset, name, key)
+
+
+def test_method_words_are_distinct_and_far_from_small_path_indices():
+    from psirl.analysis.common import ALL_METHODS, name_word, trial_key
+
+    words = [name_word(m) for m in ALL_METHODS]
+    assert len(set(words)) == len(words) and min(words) > 10_000  # trials, points, 1000 + j never collide
+    assert name_word("sirl") == int.from_bytes(__import__("hashlib").sha256(b"sirl").digest()[:4], "little")
+    a, b = trial_key(0, 1, "sirl"), trial_key(0, 1, "dsirl")
+    assert not np.array_equal(jax.random.key_data(a), jax.random.key_data(b))
+    np.testing.assert_array_equal(jax.random.key_data(a), jax.random.key_data(trial_key(0, 1, name_word("sirl"))))
+
+
+# ------------------------------------------------------------------------------- outputs swapped in whole
+
+
+def _snapshot(folder):
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_interrupted_rerun_leaves_the_previous_results_intact(tmp_path, monkeypatch):
+    from psirl.analysis import recovery
+
+    setting, budget = _tiny()
+    out = tmp_path / "compare"
+    config = recovery.RecoveryConfig(setting=setting, budget=budget, methods=("maxent",), n_trials=1)
+    recovery.run(config, out)
+    (out / "notes.txt").write_text("mine")
+    before = _snapshot(out)
+    assert "report.html" in before and "fits/trial0_maxent.nc" in before
+
+    def interrupt(directory):  # Ctrl-C after fits, worlds and summary.json of the new run were written
+        assert (directory / "summary.json").is_file() and directory != out
+        raise KeyboardInterrupt
+
+    import psirl.report
+
+    monkeypatch.setattr(psirl.report, "write_report", interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        recovery.run(_with_seed(config, 1), out)
+    assert _snapshot(out) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["compare"]  # no staging folder left
+
+
+def _with_seed(config, seed):
+    import dataclasses
+
+    return dataclasses.replace(config, seed=seed)
+
+
+def test_completed_rerun_replaces_outputs_and_keeps_other_files(tmp_path):
+    from psirl.analysis import recovery
+
+    setting, budget = _tiny()
+    out = tmp_path / "compare"
+    config = recovery.RecoveryConfig(setting=setting, budget=budget, methods=("maxent",), n_trials=2)
+    recovery.run(config, out)
+    (out / "notes.txt").write_text("mine")
+    recovery.run(_with_seed(dataclasses_replace_trials(config, 1), 1), out)
+    assert sorted(p.name for p in (out / "fits").iterdir()) == ["trial0_maxent.nc"]  # trial1 was the old run's
+    assert json.loads((out / "summary.json").read_text())["config"]["seed"] == 1
+    assert (out / "notes.txt").read_text() == "mine"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["compare"]
+
+
+def dataclasses_replace_trials(config, n):
+    import dataclasses
+
+    return dataclasses.replace(config, n_trials=n)
+
+
+def test_staging_left_by_a_killed_run_is_removed(tmp_path):
+    from psirl.analysis.common import staged_output
+
+    out = tmp_path / "res"
+    stale = tmp_path / f".res.partial-{_dead_pid()}"
+    (stale / "fits").mkdir(parents=True)
+    with staged_output(out) as stage:
+        (stage / "summary.json").write_text("{}")
+    assert not stale.exists() and (out / "summary.json").read_text() == "{}"
+
+
+# ----------------------------------------------------------------------------------- report figure paths
+
+
+def _png_file(path):
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(1, 1))
+    fig.subplots().plot([0, 1])
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, format="png")
+
+
+@pytest.mark.parametrize("kind", ["absolute", "dotdot", "symlink"])
+def test_report_figures_must_stay_inside_the_results_folder(tmp_path, kind):
+    from psirl.report import write_report
+
+    secret = tmp_path / "elsewhere" / "secret.png"
+    _png_file(secret)
+    results = tmp_path / "results"
+    results.mkdir()
+    if kind == "absolute":
+        path = str(secret)
+    elif kind == "dotdot":
+        path = "../elsewhere/secret.png"
+    else:
+        (results / "figures").mkdir()
+        (results / "figures" / "link.png").symlink_to(secret)
+        path = "figures/link.png"
+    manifest = {"title": "t", "blocks": [{"type": "figure", "path": path, "caption": "c"}]}
+    (results / "report.json").write_text(json.dumps(manifest))
+    with pytest.raises(ValueError, match="absolute|outside the results folder"):
+        write_report(results)
+    assert not (results / "report.html").exists() and not (results / "report.md").exists()
