@@ -71,18 +71,21 @@ def maxent_reward_gradient(
 ) -> tuple[jax.Array, jax.Array]:
     """Analytic ``d log g / d r`` of the maxent form and ``log g`` itself, batched (``reward[S, B]``).
 
-    One backward soft-VI pass and one forward occupancy pass (the "custom first-stage update"):
+    One backward soft-VI pass and one forward occupancy pass (the "custom first-stage update"), each one
+    ``lax.scan`` over time (compile time independent of ``H``):
     ``grad[s] = empirical[s] - sum_t d_t[s]``, ``d_t = propagate(d_{t-1} * pi_{t-1}) + starts[t]``.
     Returns ``(grad[S, B], log_g[B])``.
     """
-    horizon = starts.shape[0]
-    values, policies = finite_horizon_backups(mdp, reward, horizon, discount)  # index t = 0..H-1
-    log_g = jnp.sum(empirical * reward, axis=0) - sum(jnp.sum(starts[t] * values[t], axis=0) for t in range(horizon))
-    d = starts[0]
-    total = d
-    for t in range(1, horizon):
-        d = discount * propagate(mdp, d[:, None, :] * policies[t - 1]) + starts[t]
-        total = total + d
+    values, policies = finite_horizon_backups(mdp, reward, starts.shape[0], discount)  # V_t, t = 0..H-1
+    log_g = jnp.sum(empirical * reward, axis=0) - jnp.sum(starts * values, axis=(0, 1))
+
+    def forward(carry, xs):
+        d, total = carry
+        pi_prev, start_t = xs
+        d = discount * propagate(mdp, d[:, None, :] * pi_prev) + start_t
+        return (d, total + d), None
+
+    (_, total), _ = jax.lax.scan(forward, (starts[0], starts[0]), (policies, starts[1:]))
     return empirical - total, log_g
 
 

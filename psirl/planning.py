@@ -9,22 +9,40 @@ Every function accepts one reward ``r[S]`` or a batch ``r[S, B]``; the batch axi
 benchmark this was faster than ``vmap`` over a per-reward gather. Outputs drop the batch axis when the input
 had none.
 
-Differentiability: the finite-horizon functions unroll a static loop and are reverse-differentiable. The
-discounted fixed points use ``lax.while_loop`` (forward-mode only) unless ``n_iter`` is given, in which case a
-``fori_loop`` with a static bound runs exactly ``n_iter`` backups and reverse mode works.
+Cost. Every loop over time is a ``lax.scan`` or ``lax.while_loop`` (compile time does not grow with the
+horizon), and nothing builds an ``S x S`` matrix except the dense policy-evaluation solve, which is used only
+for small worlds (``S <= DENSE_MAX_STATES``); larger worlds solve ``(I - gamma P_pi) V = r`` by successive
+approximation on the successor table (:func:`policy_evaluation`, :func:`occupancy`), linear in ``S`` per sweep.
+
+Tolerances are relative (issue 12 item 6): value iteration stops column ``b`` when
+``max_s |V_new - V| <= tol * span(r_b) * (1 - gamma) / (2 gamma)`` — the classic ``eps (1 - gamma) / (2 gamma)``
+bound with ``eps = tol * span(r_b)``, so the greedy policy is ``tol * span(r_b)``-optimal — or when the change
+is at round-off level (``4 eps_machine max_s |V_new|``). Converged columns are frozen, so a column's result
+does not depend on the rest of the batch, and scaling a reward scales its values (scale invariance).
+
+Differentiability: the finite-horizon functions are reverse-differentiable (``scan``). The discounted fixed
+points use ``lax.while_loop`` (forward-mode only) unless ``n_iter`` is given, in which case a ``fori_loop``
+with a static bound runs exactly ``n_iter`` backups and reverse mode works.
+
+Compilation: each public function is a ``jax.jit`` of its implementation with the tolerances, iteration
+counts and horizons static, so a direct (un-jitted) call compiles once per shape and is then reused; it can
+also be called under an outer ``jit``.
 """
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from psirl.mdp import TabularMDP
 
 __all__ = [
     "SoftPlan",
+    "DENSE_MAX_STATES",
     "expected_next",
     "finite_horizon_backups",
     "propagate",
@@ -35,6 +53,18 @@ __all__ = [
     "policy_evaluation",
     "occupancy",
 ]
+
+#: Policy evaluation and discounted occupancy use a dense ``S x S`` LU solve up to this many states and
+#: successive approximation on the successor table above (analysis/benchmark.py, ``--only solve``: on 2 CPU
+#: cores the iterative path overtakes the dense one between 256 and 1024 states for a batch of 256 policies).
+DENSE_MAX_STATES = 512
+
+#: Relative tolerance of the iterative policy-evaluation / occupancy solve: stop when the bound on the
+#: remaining error, ``gamma / (1 - gamma) * max_s |x_new - x|``, is below ``tol * max_s |x|`` (or at round-off).
+SOLVE_TOL = {np.dtype(np.float32): 1e-6, np.dtype(np.float64): 1e-12}
+
+#: Iteration cap of the iterative solve (reached only for ``gamma`` very close to 1 in float64).
+SOLVE_MAX_ITER = 100_000
 
 
 class SoftPlan(NamedTuple):
@@ -75,6 +105,11 @@ def propagate(mdp: TabularMDP, mass: jax.Array) -> jax.Array:
     """
     n_states, _, n_union = mdp.union_probs.shape
     per_pair = jnp.einsum("saj,sab->sjb", mdp.union_probs, mass).reshape(n_states * n_union, -1)
+    return _gather_predecessors(mdp, per_pair)
+
+
+def _gather_predecessors(mdp: TabularMDP, per_pair: jax.Array) -> jax.Array:
+    """``sum`` of ``per_pair[(s, j), b]`` over the pairs leading to each state: ``[S, B]``."""
     # the pad index S * J is out of range: "fill" reads it as 0 (no copy of per_pair with a zero row)
     return per_pair.at[mdp.predecessors].get(mode="fill", fill_value=0).sum(axis=1)
 
@@ -87,20 +122,41 @@ def _soft_backup(q: jax.Array) -> tuple[jax.Array, jax.Array]:
     return m + jnp.log(z), e / z[:, None, :]
 
 
-def _fixed_point(backup, v0, *, tol, max_iter, n_iter):
+def _roundoff(v: jax.Array) -> jax.Array:
+    """Per column: a change this small is round-off (``4 eps max_s |v|``, a few ulps of the largest value)."""
+    return 4 * jnp.finfo(v.dtype).eps * jnp.max(jnp.abs(v), axis=0)
+
+
+def value_tolerance(reward: jax.Array, gamma, tol: float, *, offset: float = 0.0) -> jax.Array:
+    """Per-column stopping threshold of value iteration: ``tol * (span(r_b) + offset) * (1 - gamma) / (2 gamma)``.
+
+    With ``eps = tol * (span(r_b) + offset)``, a sup-norm change below ``eps (1 - gamma) / (2 gamma)`` means
+    ``||V - V*|| < eps / 2`` and an ``eps``-optimal greedy policy (Puterman 1994, Thm 6.3.1). ``offset`` is
+    ``log A`` for soft value iteration, whose values are not shift-invariant in the temperature.
+    """
+    span = jnp.max(reward, axis=0) - jnp.min(reward, axis=0) + offset
+    gamma = jnp.asarray(gamma, reward.dtype)
+    # gamma = 0: one backup is exact
+    return jnp.where(gamma > 0, tol * span * (1 - gamma) / (2 * jnp.maximum(gamma, 1e-30)), jnp.inf)
+
+
+def _fixed_point(backup, v0, threshold, *, max_iter, n_iter):
+    """Iterate ``backup`` from ``v0[S, B]``; column ``b`` stops (is frozen) when its change is below
+    ``threshold[b]`` or at round-off. ``n_iter``: exactly that many backups of every column instead."""
     if n_iter is not None:
         return jax.lax.fori_loop(0, n_iter, lambda _, v: backup(v), v0)
 
     def cond(carry):
-        i, _, delta = carry
-        return (i < max_iter) & (delta > tol)
+        i, _, done = carry
+        return (i < max_iter) & ~jnp.all(done)
 
     def body(carry):
-        i, v, _ = carry
-        v_new = backup(v)
-        return i + 1, v_new, jnp.max(jnp.abs(v_new - v))
+        i, v, done = carry
+        v_new = jnp.where(done, v, backup(v))
+        delta = jnp.max(jnp.abs(v_new - v), axis=0)
+        return i + 1, v_new, done | (delta <= jnp.maximum(threshold, _roundoff(v_new)))
 
-    _, v, _ = jax.lax.while_loop(cond, body, (0, v0, jnp.asarray(jnp.inf, v0.dtype)))
+    _, v, _ = jax.lax.while_loop(cond, body, (0, v0, jnp.zeros(v0.shape[1], bool)))
     return v
 
 
@@ -109,20 +165,28 @@ def value_iteration(
 ) -> tuple[jax.Array, jax.Array]:
     """Discounted hard value iteration, ``V(s) = max_a Q(s, a)``.
 
-    Stops when ``max_s |V_new - V| <= tol`` or after ``max_iter`` backups (or exactly ``n_iter`` backups,
-    which makes it reverse-differentiable). Returns ``(V[S(, B)], Q[S, A(, B)])``.
+    Column ``b`` stops when ``max_s |V_new - V| <= tol * span(r_b) * (1 - gamma) / (2 gamma)`` (relative to
+    the reward's span: its greedy policy is ``tol * span(r_b)``-optimal) or the change is at round-off, or
+    after ``max_iter`` backups; ``n_iter`` runs exactly that many backups instead, which makes it
+    reverse-differentiable. Returns ``(V[S(, B)], Q[S, A(, B)])``.
     """
     r, squeeze = _batched(reward)
     _check_reward(mdp, r)
+    v, q = _value_iteration(mdp, r, tol=float(tol), max_iter=int(max_iter), n_iter=n_iter)
+    return (v[:, 0], q[:, :, 0]) if squeeze else (v, q)
+
+
+@functools.partial(jax.jit, static_argnames=("tol", "max_iter", "n_iter"))
+def _value_iteration(mdp, r, *, tol, max_iter, n_iter):
     gamma = mdp.discount
 
     def backup(v):
         return (r[:, None, :] + gamma * expected_next(mdp, v)).max(axis=1)
 
-    v = _fixed_point(backup, jnp.zeros_like(r), tol=tol, max_iter=max_iter, n_iter=n_iter)
+    threshold = value_tolerance(r, gamma, tol)
+    v = _fixed_point(backup, jnp.zeros_like(r), threshold, max_iter=max_iter, n_iter=n_iter)
     q = r[:, None, :] + gamma * expected_next(mdp, v)
-    v = q.max(axis=1)
-    return (v[:, 0], q[:, :, 0]) if squeeze else (v, q)
+    return q.max(axis=1), q
 
 
 def soft_value_iteration(
@@ -140,7 +204,8 @@ def soft_value_iteration(
     Finite horizon ``H`` (design.md section 6): ``V_H = 0``,
     ``Q_t[s, a] = r[s] + discount * sum_s' T[s, a, s'] V_{t+1}[s']``, ``V_t = logsumexp_a Q_t``,
     ``pi_t = exp(Q_t - V_t)``; ``discount`` defaults to 1 (undiscounted). With ``horizon=None`` the
-    discounted infinite-horizon fixed point with ``discount`` (default ``mdp.discount``) is computed.
+    discounted infinite-horizon fixed point with ``discount`` (default ``mdp.discount``) is computed, to the
+    relative tolerance of :func:`value_iteration` (span of ``r_b`` plus ``log A``).
     """
     r, squeeze = _batched(reward)
     _check_reward(mdp, r)
@@ -148,43 +213,53 @@ def soft_value_iteration(
         if int(horizon) < 1:
             raise ValueError(f"horizon must be >= 1, got {horizon}")
         gamma = 1.0 if discount is None else discount
-        values, policies = finite_horizon_backups(mdp, r, int(horizon), gamma)
-        values, policies = [*values, jnp.zeros_like(r)], policies
-        values = jnp.stack(values)
-        policy = jnp.stack(policies)
+        values, policy = _soft_finite(mdp, r, gamma, horizon=int(horizon))
         if squeeze:
             return SoftPlan(values[..., 0], policy[..., 0])
         return SoftPlan(values, policy)
-
     gamma = mdp.discount if discount is None else discount
-
-    def backup(v):
-        return _soft_backup(r[:, None, :] + gamma * expected_next(mdp, v))[0]
-
-    v = _fixed_point(backup, jnp.zeros_like(r), tol=tol, max_iter=max_iter, n_iter=n_iter)
-    v, pi = _soft_backup(r[:, None, :] + gamma * expected_next(mdp, v))
+    v, pi = _soft_discounted(mdp, r, gamma, tol=float(tol), max_iter=int(max_iter), n_iter=n_iter)
     return SoftPlan(v[:, 0], pi[:, :, 0]) if squeeze else SoftPlan(v, pi)
 
 
+@functools.partial(jax.jit, static_argnames=("horizon",))
+def _soft_finite(mdp, r, gamma, *, horizon):
+    values, policies = finite_horizon_backups(mdp, r, horizon, gamma)
+    n_actions = mdp.successors.shape[1]
+    last = jnp.full((1, r.shape[0], n_actions, r.shape[1]), 1.0 / n_actions, r.dtype)
+    return jnp.concatenate([values, jnp.zeros_like(r)[None]]), jnp.concatenate([policies, last])
+
+
+@functools.partial(jax.jit, static_argnames=("tol", "max_iter", "n_iter"))
+def _soft_discounted(mdp, r, gamma, *, tol, max_iter, n_iter):
+    def backup(v):
+        return _soft_backup(r[:, None, :] + gamma * expected_next(mdp, v))[0]
+
+    threshold = value_tolerance(r, gamma, tol, offset=float(np.log(mdp.successors.shape[1])))
+    v = _fixed_point(backup, jnp.zeros_like(r), threshold, max_iter=max_iter, n_iter=n_iter)
+    return _soft_backup(r[:, None, :] + gamma * expected_next(mdp, v))
+
+
 def finite_horizon_backups(
-    mdp: TabularMDP, reward: jax.Array, horizon: int, discount: float = 1.0
-) -> tuple[list[jax.Array], list[jax.Array]]:
+    mdp: TabularMDP, reward: jax.Array, horizon: int, discount=1.0
+) -> tuple[jax.Array, jax.Array]:
     """The finite-horizon soft backups behind :func:`soft_value_iteration`, for a batch ``reward[S, B]``.
 
-    Returns Python lists ``values[t]`` (``V_t[S, B]``) and ``policies[t]`` (``pi_t[S, A, B]``) for
-    t = 0..H-1 (``V_H = 0`` is not included), so hot loops (the maxent gradient) can use them unstacked.
-    The last step is closed-form: ``Q_{H-1} = r`` for every action, so ``V_{H-1} = r + log A`` and
-    ``pi_{H-1}`` is uniform (no exponentials).
+    Returns ``values[t, s, b]`` (``V_t``) for t = 0..H-1 (``V_H = 0`` is not included) and
+    ``policies[t, s, a, b]`` (``pi_t``) for t = 0..H-2: the last policy ``pi_{H-1}`` is uniform and left out
+    (``Q_{H-1} = r`` for every action, so ``V_{H-1} = r + log A`` in closed form). One ``lax.scan`` over
+    time: compile time does not depend on ``H``. The policies are the memory footprint of a call:
+    ``(H - 1) * S * A * B`` floats.
     """
-    n_states, n_actions = mdp.n_states, mdp.n_actions
-    v = reward + jnp.log(n_actions).astype(reward.dtype)
-    values = [v]
-    policies = [jnp.full((n_states, n_actions, reward.shape[1]), 1.0 / n_actions, reward.dtype)]
-    for _ in range(1, horizon):
-        v, pi = _soft_backup(reward[:, None, :] + discount * expected_next(mdp, v))
-        values.append(v)
-        policies.append(pi)
-    return values[::-1], policies[::-1]
+    n_actions = mdp.successors.shape[1]
+    v_last = reward + jnp.log(n_actions).astype(reward.dtype)
+
+    def backup(v_next, _):
+        v, pi = _soft_backup(reward[:, None, :] + discount * expected_next(mdp, v_next))
+        return v, (v, pi)
+
+    _, (values, policies) = jax.lax.scan(backup, v_last, None, length=int(horizon) - 1, reverse=True)
+    return jnp.concatenate([values, v_last[None]]), policies
 
 
 def greedy_policy(q: jax.Array) -> jax.Array:
@@ -209,11 +284,60 @@ def _state_transitions(mdp: TabularMDP, pi: jax.Array) -> jax.Array:
     return jnp.zeros((pi.shape[-1], n_states, n_states), pi.dtype).at[:, rows, cols].add(w)
 
 
-def policy_evaluation(mdp: TabularMDP, reward, policy, *, discount: float | None = None) -> jax.Array:
-    """Exact discounted values of a policy: solves ``(I - gamma P_pi) V = r`` (dense linear solve).
+def _use_dense(method: str, n_states: int) -> bool:
+    if method not in ("auto", "dense", "iterative"):
+        raise ValueError(f"method must be 'auto', 'dense' or 'iterative', got {method!r}")
+    return method == "dense" or (method == "auto" and n_states <= DENSE_MAX_STATES)
+
+
+def _solve_tol(tol: float | None, dtype) -> float:
+    return SOLVE_TOL.get(np.dtype(dtype), 1e-6) if tol is None else float(tol)
+
+
+def _successive_approximation(apply, rhs, gamma, tol, max_iter):
+    """Solve ``x = rhs + gamma M x`` (``apply(x) = M x``, ``M`` stochastic) column by column from ``x = rhs``.
+
+    Column ``b`` stops when ``gamma / (1 - gamma) * max|x_new - x| <= tol * max|x_new|`` (the remaining error
+    bound of a ``gamma``-contraction, relative) or the change is at round-off; converged columns are frozen.
+    """
+    gamma = jnp.asarray(gamma, rhs.dtype)
+    factor = gamma / jnp.maximum(1 - gamma, jnp.finfo(rhs.dtype).tiny)
+
+    def cond(carry):
+        i, _, done = carry
+        return (i < max_iter) & ~jnp.all(done)
+
+    def body(carry):
+        i, x, done = carry
+        x_new = jnp.where(done, x, rhs + gamma * apply(x))
+        scale = jnp.max(jnp.abs(x_new), axis=0)
+        delta = jnp.max(jnp.abs(x_new - x), axis=0)
+        return i + 1, x_new, done | (factor * delta <= tol * scale) | (delta <= _roundoff(x_new))
+
+    _, x, _ = jax.lax.while_loop(cond, body, (0, rhs, jnp.zeros(rhs.shape[1], bool)))
+    return x
+
+
+def policy_evaluation(
+    mdp: TabularMDP,
+    reward,
+    policy,
+    *,
+    discount: float | None = None,
+    method: str = "auto",
+    tol: float | None = None,
+    max_iter: int = SOLVE_MAX_ITER,
+) -> jax.Array:
+    """Discounted values of a policy: the solution of ``(I - gamma P_pi) V = r``.
 
     ``policy`` is actions ``[S(, B)]`` or probabilities ``pi[s, a(, b)]``; ``reward`` is ``[S]`` (shared by
-    the batch) or ``[S, B]``. Returns ``V[S(, B)]``. Cost is cubic in S: meant for metrics and tests.
+    the batch) or ``[S, B]``. Returns ``V[S(, B)]``.
+
+    ``method="auto"`` (default) solves densely (LU, exact to round-off, cubic in S) when
+    ``S <= DENSE_MAX_STATES``, else iteratively: successive approximation ``V <- r + gamma P_pi V`` on the
+    successor table (``O(S * J)`` per sweep per column, no ``S x S`` matrix) until the error bound
+    ``gamma / (1 - gamma) * max|V_new - V|`` is below ``tol * max|V|`` (``tol`` default :data:`SOLVE_TOL`
+    of the dtype: 1e-12 in float64, 1e-6 in float32) or at round-off. ``"dense"`` / ``"iterative"`` force one.
     """
     pi = policy_matrix(policy, mdp.n_actions)
     squeeze = pi.ndim == 2
@@ -222,24 +346,50 @@ def policy_evaluation(mdp: TabularMDP, reward, policy, *, discount: float | None
     r, r_squeeze = _batched(reward)
     _check_reward(mdp, r)
     gamma = mdp.discount if discount is None else discount
-    p_pi = _state_transitions(mdp, pi.astype(r.dtype))
-    eye = jnp.eye(mdp.n_states, dtype=r.dtype)
-    rhs = jnp.broadcast_to(r.T, (p_pi.shape[0], r.shape[0]))[..., None]
-    v = jnp.linalg.solve(eye - gamma * p_pi, rhs)[..., 0].T
+    dense = _use_dense(method, mdp.n_states)
+    v = _policy_evaluation(
+        mdp, r, pi.astype(r.dtype), gamma, dense=dense, tol=_solve_tol(tol, r.dtype), max_iter=int(max_iter)
+    )
     return v[:, 0] if (squeeze and r_squeeze) else v
 
 
+@functools.partial(jax.jit, static_argnames=("dense", "tol", "max_iter"))
+def _policy_evaluation(mdp, r, pi, gamma, *, dense, tol, max_iter):
+    n_batch = max(r.shape[1], pi.shape[2])
+    r = jnp.broadcast_to(r, (r.shape[0], n_batch))
+    pi = jnp.broadcast_to(pi, pi.shape[:2] + (n_batch,))
+    if dense:
+        p_pi = _state_transitions(mdp, pi)
+        eye = jnp.eye(mdp.n_states, dtype=r.dtype)
+        return jnp.linalg.solve(eye - gamma * p_pi, r.T[..., None])[..., 0].T
+    mix = jnp.einsum("saj,sab->sjb", mdp.union_probs, pi)  # P_pi on the union successors: [S, J, B]
+
+    def apply(v):
+        return jnp.einsum("sjb,sjb->sb", mix, v[mdp.union_successors])
+
+    return _successive_approximation(apply, r, gamma, tol, max_iter)
+
+
 def occupancy(
-    mdp: TabularMDP, policy: jax.Array, start, *, horizon: int | None = None, discount: float | None = None
+    mdp: TabularMDP,
+    policy: jax.Array,
+    start,
+    *,
+    horizon: int | None = None,
+    discount: float | None = None,
+    method: str = "auto",
+    tol: float | None = None,
+    max_iter: int = SOLVE_MAX_ITER,
 ) -> jax.Array:
     """Expected state visitation counts.
 
     Finite horizon (``horizon=H``): ``D[s] = sum_{t=0}^{H-1} d_t[s]`` with ``d_0 = start`` and
     ``d_{t+1}[s'] = sum_{s,a} d_t[s] pi_t[a|s] T[s, a, s']``; ``policy`` is time-dependent ``[H, S, A(, B)]``
-    or stationary ``[S, A(, B)]``. ``sum_s D = H * sum_s start``.
+    or stationary ``[S, A(, B)]``. ``sum_s D = H * sum_s start``. One ``lax.scan`` over time.
 
-    Discounted (``horizon=None``): ``D = sum_t gamma^t d_t``, by the exact solve
-    ``(I - gamma P_pi^T) D = start``; ``sum_s D = sum_s start / (1 - gamma)``.
+    Discounted (``horizon=None``): ``D = sum_t gamma^t d_t``, the solution of ``(I - gamma P_pi^T) D = start``
+    (``sum_s D = sum_s start / (1 - gamma)``), dense or iterative as in :func:`policy_evaluation` (the
+    iterative sweep ``D <- start + gamma P_pi^T D`` gathers over the predecessor table).
     """
     start = jnp.asarray(start)
     squeeze = start.ndim == 1
@@ -250,17 +400,41 @@ def occupancy(
             pi = pi[..., None]
         pi = jnp.broadcast_to(pi, pi.shape[:2] + (d.shape[1],))
         gamma = mdp.discount if discount is None else discount
-        p_pi = _state_transitions(mdp, pi.astype(d.dtype))
-        eye = jnp.eye(mdp.n_states, dtype=d.dtype)
-        out = jnp.linalg.solve(eye - gamma * jnp.swapaxes(p_pi, 1, 2), d.T[..., None])[..., 0].T
+        dense = _use_dense(method, mdp.n_states)
+        out = _occupancy_discounted(
+            mdp, pi.astype(d.dtype), d, gamma, dense=dense, tol=_solve_tol(tol, d.dtype), max_iter=int(max_iter)
+        )
         return out[:, 0] if squeeze else out
     horizon = int(horizon)
     time_dependent = pi.ndim == (4 if not squeeze else 3)
     if squeeze or pi.ndim == 2:  # a stationary unbatched policy is shared by a batch of starts
         pi = pi[..., None]
-    total = d
-    for t in range(horizon - 1):
-        pi_t = pi[t] if time_dependent else pi
-        d = propagate(mdp, d[:, None, :] * pi_t)
-        total = total + d
-    return total[:, 0] if squeeze else total
+    out = _occupancy_finite(mdp, pi, d, horizon=horizon, time_dependent=time_dependent)
+    return out[:, 0] if squeeze else out
+
+
+@functools.partial(jax.jit, static_argnames=("horizon", "time_dependent"))
+def _occupancy_finite(mdp, pi, d, *, horizon, time_dependent):
+    def step(carry, pi_t):
+        d, total = carry
+        d = propagate(mdp, d[:, None, :] * (pi_t if time_dependent else pi))
+        return (d, total + d), None
+
+    xs = pi[: horizon - 1] if time_dependent else None
+    (_, total), _ = jax.lax.scan(step, (d, d), xs, length=horizon - 1)
+    return total
+
+
+@functools.partial(jax.jit, static_argnames=("dense", "tol", "max_iter"))
+def _occupancy_discounted(mdp, pi, d, gamma, *, dense, tol, max_iter):
+    if dense:
+        p_pi = _state_transitions(mdp, pi)
+        eye = jnp.eye(mdp.n_states, dtype=d.dtype)
+        return jnp.linalg.solve(eye - gamma * jnp.swapaxes(p_pi, 1, 2), d.T[..., None])[..., 0].T
+    n_states, _, n_union = mdp.union_probs.shape
+    mix = jnp.einsum("saj,sab->sjb", mdp.union_probs, pi).reshape(n_states * n_union, -1)
+
+    def apply(x):
+        return _gather_predecessors(mdp, mix * jnp.repeat(x, n_union, axis=0))
+
+    return _successive_approximation(apply, d, gamma, tol, max_iter)
