@@ -9,14 +9,19 @@ Builders:
 - :func:`numpyro_first_stage`: any user likelihood written as a NumPyro model of the reward parameters,
   differentiated by ``jax.grad`` of its log density.
 
-:func:`ascend` runs ``m`` steps ``W <- W + lr * grad`` for all samples at once, in fixed-size chunks so one
-compiled function serves every Monte Carlo sample size ``N_t``.
+:class:`Ascent` runs ``m`` steps ``W <- W + lr * grad`` for all samples at once, in blocks so one compiled
+function serves every Monte Carlo sample size ``N_t``. The block size comes from a memory budget and the
+stage's per-sample footprint (:mod:`psirl.memory`): for the maxent stage ``H x S x A`` floats per sample,
+the time-dependent policies that the backward pass hands to the forward pass. An :class:`Ascent` owns its
+compiled function and its thread pool; close it (or use it as a context manager) to release the threads.
 """
 
 from __future__ import annotations
 
 import functools
+import math
 import os
+import threading
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, NamedTuple
@@ -26,15 +31,15 @@ import jax.numpy as jnp
 import numpy as np
 from numpyro.infer.util import log_density
 
-from psirl import rewards
+from psirl import memory, rewards
 from psirl.likelihood import demo_counts, maxent_reward_gradient, weighted_counts
 from psirl.mdp import Demos, TabularMDP, check_demos, check_features
 
-__all__ = ["FirstStage", "maxent_first_stage", "numpyro_first_stage", "ascend", "DEFAULT_CHUNK"]
+__all__ = ["FirstStage", "maxent_first_stage", "numpyro_first_stage", "maxent_footprint", "ascend", "DEFAULT_CHUNK"]
 
-#: Samples per compiled first-stage call. On 2 CPU cores with one thread per core, blocks of 128-256 gave
-#: the highest throughput (about 280,000 steps/s; 512: 256,000; 5120: 156,000), measured on the paper's world.
-DEFAULT_CHUNK = 256
+#: The largest number of samples per compiled first-stage call (:data:`psirl.memory.MAX_BLOCK`); smaller
+#: blocks are used when the memory budget requires it. MCEM draws samples in whole blocks of this size.
+DEFAULT_CHUNK = memory.MAX_BLOCK
 
 
 class FirstStage(NamedTuple):
@@ -57,6 +62,9 @@ class FirstStage(NamedTuple):
         ``(data, demo_weights) -> context``, computed once per ascent (hoisted out of the m steps).
     reward_fn : callable, optional
         ``(data, params[B, P]) -> r[S, B]``: rewards of a batch (EVD, saved reward maps).
+    footprint : int, optional
+        Bytes of working memory per sample of one gradient evaluation (sizes the blocks under a memory
+        budget); ``None``: unknown, blocks of :data:`DEFAULT_CHUNK`.
     """
 
     gradient: Callable
@@ -65,6 +73,7 @@ class FirstStage(NamedTuple):
     data: Any = None
     prepare: Callable | None = None
     reward_fn: Callable | None = None
+    footprint: int | None = None
 
     def reward(self, params) -> jax.Array:
         """Rewards ``r[S, B]`` of parameter vectors ``params[B, P]``."""
@@ -117,7 +126,16 @@ def maxent_first_stage(
     counts = demo_counts(demos, mdp.n_states, dtype=features.dtype)
     n_params, _ = _flat_spec(model)
     gradient, prepare, reward_fn = _maxent_functions(model, float(discount))
-    return FirstStage(gradient, n_params, demos.n_demos, (mdp, features, counts), prepare, reward_fn)
+    footprint = maxent_footprint(mdp.n_states, mdp.n_actions, demos.horizon, n_params, features.dtype.itemsize)
+    return FirstStage(gradient, n_params, demos.n_demos, (mdp, features, counts), prepare, reward_fn, footprint)
+
+
+def maxent_footprint(n_states: int, n_actions: int, horizon: int, n_params: int, itemsize: int = 4) -> int:
+    """Working bytes per sample of the maxent gradient: the policies ``pi_t[S, A]`` for t < H - 1 (kept from
+    the backward to the forward pass), the values and start masses ``[H, S]``, and a few ``[S]`` and
+    ``[S, A]`` temporaries of one backup (the exponentials of ``Q``)."""
+    h, s, a = int(horizon), int(n_states), int(n_actions)
+    return itemsize * (max(h - 1, 0) * s * a + 2 * h * s + 3 * s * a + 6 * s + 4 * int(n_params))
 
 
 def numpyro_first_stage(
@@ -157,13 +175,53 @@ def _ascent_fn(gradient: Callable, prepare: Callable | None, m_steps: int, learn
 
 
 class Ascent:
-    """Compiled m-step ascent for one (stage, m, lr, chunk): call it on any number of samples."""
+    """Compiled m-step ascent for one (stage, m, lr): call it on any number of samples.
 
-    def __init__(self, stage: FirstStage, *, m_steps: int, learning_rate: float, chunk: int = DEFAULT_CHUNK):
-        self.stage, self.chunk = stage, int(chunk)
+    Parameters
+    ----------
+    stage : FirstStage
+    m_steps, learning_rate
+        ``m`` and ``lambda`` of the paper's first stage.
+    chunk : int, optional
+        Samples per compiled call on each device. Default: the largest power of two ``<= DEFAULT_CHUNK``
+        whose working memory (``stage.footprint`` per sample) fits ``memory_budget``.
+    memory_budget : int or str, optional
+        Bytes (or ``"4GiB"``) the blocks in flight may use together; default
+        :func:`psirl.memory.default_budget` (half the available memory). On a CPU backend, blocks run
+        concurrently on threads (one per core, at most 8) only as far as whole blocks fit the budget.
+
+    The Ascent owns its thread pool: use it as a context manager or call :meth:`close` when done.
+    """
+
+    def __init__(
+        self,
+        stage: FirstStage,
+        *,
+        m_steps: int,
+        learning_rate: float,
+        chunk: int | None = None,
+        memory_budget: int | str | None = None,
+    ):
+        self.stage = stage
+        self.memory_budget = memory.default_budget() if memory_budget is None else memory.parse_bytes(memory_budget)
+        per_sample = stage.footprint or 1
+        max_workers = _cpu_workers()
+        if chunk is None:
+            block, workers = memory.block_plan(
+                per_sample * jax.device_count(), self.memory_budget, max_block=DEFAULT_CHUNK, max_workers=max_workers
+            )
+        else:
+            if int(chunk) < 1:
+                raise ValueError(f"chunk must be >= 1, got {chunk}")
+            block = int(chunk)
+            workers = max(1, min(max_workers, self.memory_budget // max(1, block * per_sample * jax.device_count())))
+        self.chunk, self.workers = block, workers
         # compiled functions are cached per (gradient, prepare, m, lr): one compilation per shape serves
         # every Ascent and every world
         self._run = _ascent_fn(stage.gradient, stage.prepare, int(m_steps), float(learning_rate))
+        self._pool: ThreadPoolExecutor | None = None
+        self._lock = threading.Lock()
+        self._closed = False
 
     @property
     def block(self) -> int:
@@ -171,19 +229,48 @@ class Ascent:
         return self.chunk * jax.device_count()
 
     def padded_size(self, n: int) -> int:
-        """``n`` rounded up to a whole number of blocks."""
-        return -(-int(n) // self.block) * self.block
+        """``n`` rounded up to a whole number of blocks and of :data:`DEFAULT_CHUNK` blocks per device: the
+        size MCEM draws, so the draws (and hence the fit) do not depend on the memory budget."""
+        granule = math.lcm(self.block, DEFAULT_CHUNK * jax.device_count())
+        return -(-int(n) // granule) * granule
+
+    def _executor(self) -> ThreadPoolExecutor | None:
+        if self.workers < 2 or jax.default_backend() != "cpu":
+            return None
+        with self._lock:
+            if self._closed:
+                raise RuntimeError("this Ascent is closed")
+            if self._pool is None:
+                self._pool = ThreadPoolExecutor(max_workers=self.workers, thread_name_prefix="psirl-first-stage")
+            return self._pool
+
+    def close(self) -> None:
+        """Shut the thread pool down (idempotent); the Ascent cannot run afterwards."""
+        with self._lock:
+            self._closed = True
+            pool, self._pool = self._pool, None
+        if pool is not None:
+            pool.shutdown(wait=True)
+
+    def __enter__(self) -> Ascent:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     def __call__(self, params: jax.Array, demo_weights: jax.Array):
         """``params[N, P]``, ``demo_weights[n, N]`` -> ``(W^m[N, P], log_g[N], n_nonfinite)``.
 
         Samples run in blocks of :attr:`block` (the last one padded), so the ascent compiles once for every
         ``N``; callers that pass ``N = padded_size(N)`` avoid the padding copies. ``log_g`` is the
-        log-likelihood at the start of the m-th (last) ascent step.
+        log-likelihood at the start of the m-th (last) ascent step. The result does not depend on the thread
+        schedule (blocks are independent and joined in order).
         """
+        if self._closed:
+            raise RuntimeError("this Ascent is closed")
         n = params.shape[0]
         size = self.block
-        padded = self.padded_size(n)
+        padded = -(-n // size) * size
         if padded != n:
             params, demo_weights = _pad_samples(params, demo_weights, padded)
         place = _sample_sharding(size, jax.device_count())
@@ -193,7 +280,7 @@ class Ascent:
             return jax.block_until_ready(self._run(self.stage.data, *args))
 
         n_blocks = padded // size
-        pool = _cpu_pool() if n_blocks > 1 else None
+        pool = self._executor() if n_blocks > 1 else None
         outs = list(pool.map(run_block, range(n_blocks))) if pool else [run_block(i) for i in range(n_blocks)]
         p, log_g, n_bad = _join(tuple(o[0] for o in outs), tuple(o[1] for o in outs), n)
         return p, log_g, n_bad
@@ -219,19 +306,16 @@ def _join(params, log_g, n):
     return p, jnp.concatenate(log_g)[:n], jnp.sum(~jnp.all(jnp.isfinite(p), axis=1))
 
 
-@functools.cache
-def _cpu_pool() -> ThreadPoolExecutor | None:
-    """Threads that run blocks concurrently on a CPU backend, one per core.
+def _cpu_workers() -> int:
+    """Concurrent blocks on a CPU backend: one per core, at most 8 (1 on accelerators).
 
     XLA's CPU backend spreads one small op over several cores poorly: on 2 cores, running two 512-sample
-    blocks at once in two threads was 1.9x faster than one call per block (analysis/benchmark.py). The
-    blocks are independent and their results are joined in order, so the output does not depend on the
-    thread schedule. On accelerators, calls are dispatched asynchronously and no pool is used.
+    blocks at once in two threads was 1.9x faster than one call per block (analysis/benchmark.py). On
+    accelerators, calls are dispatched asynchronously and no pool is used.
     """
     if jax.default_backend() != "cpu":
-        return None
-    workers = min(8, os.cpu_count() or 1)
-    return ThreadPoolExecutor(max_workers=workers, thread_name_prefix="psirl-first-stage") if workers > 1 else None
+        return 1
+    return max(1, min(8, os.cpu_count() or 1))
 
 
 def _sample_sharding(size: int, n_dev: int):
@@ -249,10 +333,16 @@ def _sample_sharding(size: int, n_dev: int):
     return place
 
 
-def _next_pow2(n: int) -> int:
-    return 1 << max(0, int(np.ceil(np.log2(max(1, n)))))
-
-
-def ascend(stage: FirstStage, params, demo_weights, *, m_steps: int, learning_rate: float, chunk=DEFAULT_CHUNK):
-    """One-off convenience wrapper of :class:`Ascent` (compiles on each call; loops should keep an Ascent)."""
-    return Ascent(stage, m_steps=m_steps, learning_rate=learning_rate, chunk=chunk)(params, demo_weights)
+def ascend(
+    stage: FirstStage,
+    params,
+    demo_weights,
+    *,
+    m_steps: int,
+    learning_rate: float,
+    chunk: int | None = None,
+    memory_budget: int | str | None = None,
+):
+    """One-off convenience wrapper of :class:`Ascent` (loops should keep one Ascent)."""
+    with Ascent(stage, m_steps=m_steps, learning_rate=learning_rate, chunk=chunk, memory_budget=memory_budget) as a:
+        return a(params, demo_weights)

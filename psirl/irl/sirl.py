@@ -223,7 +223,8 @@ def step(
     recompiling.
     """
     t0 = time.perf_counter()
-    if ascent is None:
+    owned = ascent is None
+    if owned:
         ascent = Ascent(stage, m_steps=config.m_steps, learning_rate=config.learning_rate)
     key, k_step = jax.random.split(state.key)
     n = state.n_samples
@@ -232,6 +233,8 @@ def step(
     t_stage = time.perf_counter()
     w_m, log_g, _ = jax.block_until_ready(ascent(w, weights))
     first_stage_time = time.perf_counter() - t_stage
+    if owned:
+        ascent.close()
     x, weight, n_bad = _usable(w_m, n)
     new_mixture, em_info = _em(x, weight, state.mixture, config)
     change, mean_ll = _iteration_stats(new_mixture, state.mixture, log_g, weight > 0, config.stop_on, config.delta)
@@ -280,6 +283,7 @@ def fit(
     callback: Any = None,
     checkpoint: Any = None,
     identity: dict | None = None,
+    memory_budget: int | str | None = None,
 ) -> SIRLResult:
     """Run MCEM to the stopping rule or ``max_iterations``.
 
@@ -307,6 +311,10 @@ def fit(
     identity : dict, optional
         Named parts of what determines the run beyond the first stage's arrays, config and key (e.g. the
         world, the demos and a model description), added to the checkpoint's fingerprint.
+    memory_budget : int or str, optional
+        Bytes (or ``"4GiB"``) the first stage's sample blocks may use (:class:`~psirl.irl.first_stage.Ascent`;
+        default half the available memory). It sets the block size, not the result: draws are made in whole
+        blocks of :data:`~psirl.irl.first_stage.DEFAULT_CHUNK` whatever the budget.
     """
     from psirl.io import fingerprint, resume_checkpoint, save_checkpoint
 
@@ -330,20 +338,22 @@ def fit(
             print(f"[sirl] resuming {checkpoint} at iteration {state.iteration}{extra}", file=sys.stderr)
     elif state is None:
         state = init(k_init, n_params=stage.n_params, config=config)
-    ascent = Ascent(stage, m_steps=config.m_steps, learning_rate=config.learning_rate)
     show = _progress(progress)
-    while not state.converged and state.iteration < config.max_iterations:
-        state, info = step(state, stage, config=config, ascent=ascent)
-        row = info._asdict()
-        row["evd_mixture_mean"] = float(evd_fn(mixture_mean(state.mixture))) if evd_fn is not None else np.nan
-        row["stable_count"] = state.stable_count
-        rows.append(row)
-        extra = f"  EVD={row['evd_mixture_mean']:.4g}" if evd_fn is not None else ""
-        show(state.iteration, info, extra)
-        if checkpoint is not None:
-            save_checkpoint(checkpoint, state, rows, config_dict, fingerprint=run_id)
-        if callback is not None:
-            callback(state, info)
+    with Ascent(
+        stage, m_steps=config.m_steps, learning_rate=config.learning_rate, memory_budget=memory_budget
+    ) as ascent:
+        while not state.converged and state.iteration < config.max_iterations:
+            state, info = step(state, stage, config=config, ascent=ascent)
+            row = info._asdict()
+            row["evd_mixture_mean"] = float(evd_fn(mixture_mean(state.mixture))) if evd_fn is not None else np.nan
+            row["stable_count"] = state.stable_count
+            rows.append(row)
+            extra = f"  EVD={row['evd_mixture_mean']:.4g}" if evd_fn is not None else ""
+            show(state.iteration, info, extra)
+            if checkpoint is not None:
+                save_checkpoint(checkpoint, state, rows, config_dict, fingerprint=run_id)
+            if callback is not None:
+                callback(state, info)
     history = {k: np.asarray([r[k] for r in rows]) for k in rows[0]} if rows else {}
     draws = gmm.sample(k_draws, state.mixture, config.n_draws)
     return SIRLResult(state.mixture, bool(state.converged), history, draws, state, config_dict)

@@ -1,0 +1,110 @@
+"""Memory budgets: how many samples (or rewards) one compiled call may hold at once.
+
+The first stage (:class:`psirl.irl.first_stage.Ascent`) and EVD over many rewards
+(:func:`psirl.metrics.evd_function`) process their batch in blocks whose size comes from a byte budget and the
+known per-item footprint, instead of a fixed count: small worlds keep the throughput-best block
+(:data:`MAX_BLOCK`), large worlds get smaller blocks and never run out of memory.
+
+The default budget is :data:`DEFAULT_FRACTION` of the memory available when it is asked for
+(``MemAvailable`` in ``/proc/meminfo``). Blocks are powers of two, so a sample count drawn in whole
+:data:`MAX_BLOCK` blocks splits evenly for any budget.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+
+__all__ = [
+    "DEFAULT_FRACTION",
+    "MAX_BLOCK",
+    "available_bytes",
+    "default_budget",
+    "parse_bytes",
+    "format_bytes",
+    "block_plan",
+]
+
+#: Fraction of the currently available memory used when no budget is given.
+DEFAULT_FRACTION = 0.5
+
+#: The largest block: on 2 CPU cores blocks of 128-256 samples gave the highest first-stage throughput
+#: (about 280,000 steps/s; 512: 256,000; 5120: 156,000) on the paper's world.
+MAX_BLOCK = 256
+
+_FALLBACK_AVAILABLE = 4 * 2**30
+_UNITS = {"": 1, "b": 1, "k": 2**10, "kb": 10**3, "kib": 2**10, "m": 2**20, "mb": 10**6, "mib": 2**20}
+_UNITS.update({"g": 2**30, "gb": 10**9, "gib": 2**30, "t": 2**40, "tb": 10**12, "tib": 2**40})
+
+
+def available_bytes() -> int:
+    """Memory available to new allocations now (``MemAvailable``; else free physical pages; else 4 GiB)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return int(os.sysconf("SC_AVPHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+    except (AttributeError, OSError, ValueError):
+        return _FALLBACK_AVAILABLE
+
+
+def default_budget() -> int:
+    """:data:`DEFAULT_FRACTION` of :func:`available_bytes`, in bytes."""
+    return int(DEFAULT_FRACTION * available_bytes())
+
+
+def parse_bytes(text) -> int:
+    """A byte count from ``"4GiB"``, ``"512M"``, ``"1.5g"``, ``"2e9"`` or a number (binary units for K/M/G/T).
+
+    Raises
+    ------
+    ValueError
+        If ``text`` is not a positive size.
+    """
+    if isinstance(text, (int, float)) and not isinstance(text, bool):
+        value, unit = float(text), ""
+    else:
+        match = re.fullmatch(r"\s*([0-9]*\.?[0-9]+(?:[eE][+-]?[0-9]+)?)\s*([A-Za-z]*)\s*", str(text))
+        if match is None or match.group(2).lower() not in _UNITS:
+            raise ValueError(f"memory budget must be a size such as 4GiB, 512MiB or a byte count, got {text!r}")
+        value, unit = float(match.group(1)), match.group(2).lower()
+    size = int(value * _UNITS[unit])
+    if not size > 0:
+        raise ValueError(f"memory budget must be positive, got {text!r}")
+    return size
+
+
+def format_bytes(n: float) -> str:
+    """``n`` bytes as a short human-readable string (binary units)."""
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if abs(n) < 1024:
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024
+    return f"{n:.1f} TiB"
+
+
+def block_plan(per_item: int, budget: int, *, max_block: int = MAX_BLOCK, max_workers: int = 1) -> tuple[int, int]:
+    """``(block, workers)``: the largest power-of-two block ``<= max_block`` and the most concurrent blocks
+    ``<= max_workers`` with ``workers * block * per_item <= budget``. The block is sized first: concurrent
+    blocks are added only while whole blocks still fit.
+
+    Raises
+    ------
+    ValueError
+        If the budget cannot hold even one item.
+    """
+    per_item, budget = max(1, int(per_item)), int(budget)
+    if per_item > budget:
+        raise ValueError(
+            f"memory budget {format_bytes(budget)} is below the footprint of a single item "
+            f"({format_bytes(per_item)}); raise the budget (--memory-budget) or shorten the demos"
+        )
+    block = 1 << (max(1, int(max_block)).bit_length() - 1)  # max_block rounded down to a power of two
+    while block > 1 and block * per_item > budget:
+        block //= 2
+    workers = max(1, min(int(max_workers), budget // (block * per_item)))
+    return block, workers
