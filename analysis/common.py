@@ -194,7 +194,7 @@ def _spaced(n_total: int, n: int) -> np.ndarray:
     return np.unique(np.linspace(0, n_total - 1, min(n, n_total)).astype(int))
 
 
-def _mcem(name: str, key, world, demos, budget: Budget, evd_of) -> MethodFit:
+def _mcem(name: str, key, world, demos, budget: Budget, evd_of, progress: bool = False) -> MethodFit:
     import psirl.models.dsirl as deep_sirl
     import psirl.models.sirl as linear_sirl
     from psirl.io import sirl_datatree
@@ -212,7 +212,7 @@ def _mcem(name: str, key, world, demos, budget: Budget, evd_of) -> MethodFit:
         demos,
         config=config,
         evd_fn=lambda w: evd_of(stage.reward(w[None])).mean[0],
-        progress=False,
+        progress=progress,
     )
     tree = sirl_datatree(result, stage, demos, method=name)
     heaviest = int(np.argmax(np.asarray(result.mixture.weights)))
@@ -241,7 +241,7 @@ def _mcem(name: str, key, world, demos, budget: Budget, evd_of) -> MethodFit:
     )
 
 
-def _birl(key, world, demos, budget: Budget) -> MethodFit:
+def _birl(key, world, demos, budget: Budget, progress: bool = False) -> MethodFit:
     from psirl.irl.birl import birl_datatree, fit_birl, mcmc_diagnostics
 
     result = fit_birl(
@@ -253,7 +253,7 @@ def _birl(key, world, demos, budget: Budget) -> MethodFit:
         num_chains=budget.birl_chains,
         num_warmup=budget.birl_warmup,
         num_samples=budget.birl_draws,
-        progress=False,
+        progress=progress,
     )
     tree = birl_datatree(result, demos, world.features)
     w = np.asarray(result.W).reshape(-1, np.asarray(result.W).shape[-1])
@@ -270,13 +270,15 @@ def _birl(key, world, demos, budget: Budget) -> MethodFit:
     return fit._replace(reward=fit.reward_on(world.features))
 
 
-def fit_method(name: str, key: jax.Array, world, demos, budget: Budget) -> MethodFit:
+def fit_method(name: str, key: jax.Array, world, demos, budget: Budget, *, progress: bool = False) -> MethodFit:
     """Fit method ``name`` (one of :data:`ALL_METHODS`) and evaluate it on ``world``'s true reward.
 
     The row holds :func:`psirl.metrics.evaluate_reward` of the headline reward (mixture mean for SIRL/DSIRL,
     posterior mean for BIRL), ``wall_time`` (seconds, compilation included), ``converged``, and for
     distributional methods ``evd_mean_draws`` / ``evd_l2_draws`` (EVD averaged over draws) and
-    ``cov_diag_max`` / ``cov_diag_mean``; the diagnostics' warning codes are under ``warnings``.
+    ``cov_diag_max`` / ``cov_diag_mean``; the diagnostics' warning codes are under ``warnings``. With
+    ``progress``, long methods report as they go on stderr (SIRL/DSIRL: a line per MCEM iteration; BIRL:
+    its sampling progress).
     """
     from psirl.diagnostics import check
     from psirl.metrics import evaluate_reward, evd_function, evd_of_rewards
@@ -286,9 +288,9 @@ def fit_method(name: str, key: jax.Array, world, demos, budget: Budget) -> Metho
     evd_of = evd_function(world.mdp, world.true_reward)  # V* once per fit, shared by every EVD below
     t0 = time.perf_counter()
     if name in ("sirl", "dsirl"):
-        fit = _mcem(name, key, world, demos, budget, evd_of)
+        fit = _mcem(name, key, world, demos, budget, evd_of, progress)
     elif name == "birl":
-        fit = _birl(key, world, demos, budget)
+        fit = _birl(key, world, demos, budget, progress)
     else:
         fit = _point(name, key, world, demos, budget)
     wall = time.perf_counter() - t0

@@ -118,7 +118,8 @@ def run_point(task: Task) -> list[dict]:
         names += list(config.reference)
     rows = []
     for name in names:
-        fit = fit_method(name, trial_key(config.seed, task.trial, 10 + s, task.point, name), world, demos, budget)
+        key = trial_key(config.seed, task.trial, 10 + s, task.point, name)
+        fit = fit_method(name, key, world, demos, budget, progress=task.progress)
         row = {"sweep": task.sweep, "point": task.point, "value": value, "trial": task.trial, **fit.row}
         row["key"] = f"{task.sweep}={value}"
         rows.append(row)

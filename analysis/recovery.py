@@ -83,7 +83,10 @@ def run_trial(task: Task) -> dict:
     maps = [{"label": "true", "reward": np.asarray(world.true_reward), "value": value, "policy": policy}]
     rows, trees = [], {}
     for name in config.methods:
-        fit = fit_method(name, trial_key(config.seed, task.trial, name), world, demos, config.budget)
+        say(f"trial {task.trial} {name:<16} fitting ...")
+        fit = fit_method(
+            name, trial_key(config.seed, task.trial, name), world, demos, config.budget, progress=task.progress
+        )
         row = {"trial": task.trial, **fit.row}
         rows.append(row)
         trees[name] = fit.tree

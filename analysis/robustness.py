@@ -82,7 +82,9 @@ def run_trial(task: Task) -> dict:
     evd_of = evd_function(world.mdp, world.true_reward)
     rows, trees, panels = [], {}, {}
     for name in config.methods:
-        fit = fit_method(name, trial_key(config.seed, task.trial, name), world, demos, config.budget)
+        fit = fit_method(
+            name, trial_key(config.seed, task.trial, name), world, demos, config.budget, progress=task.progress
+        )
 
         def evd_fn(w, fit=fit):
             return evd_of(fit.rewards_of(w, world.features).T).mean

@@ -85,7 +85,9 @@ def run_trial(task: Task) -> dict:
     if tests:
         maps.append((np.asarray(tests[0].true_reward), "test world 0: true reward"))
     for name in config.methods:
-        fit = fit_method(name, trial_key(config.seed, task.trial, name), world, demos, config.budget)
+        fit = fit_method(
+            name, trial_key(config.seed, task.trial, name), world, demos, config.budget, progress=task.progress
+        )
         trees[name] = fit.tree
         for j, test in enumerate(tests):
             reward = fit.reward_on(test.features)

@@ -480,3 +480,23 @@ def test_report_figures_must_stay_inside_the_results_folder(tmp_path, kind):
     with pytest.raises(ValueError, match="absolute|outside the results folder"):
         write_report(results)
     assert not (results / "report.html").exists() and not (results / "report.md").exists()
+
+
+# --------------------------------------------------------------------------------------------- progress
+
+
+def test_compare_reports_progress_within_a_long_method(capsys):
+    from psirl.analysis import recovery
+    from psirl.analysis.common import Budget
+
+    setting, _ = _tiny()
+    budget = Budget(sirl_max_iterations=2, sirl_n_max=40)
+    config = recovery.RecoveryConfig(setting=setting, budget=budget, methods=("sirl",), n_trials=1)
+    recovery.run_trial(recovery.Task(config, 0, True))
+    err = capsys.readouterr().err.splitlines()
+    start = err.index("[recovery] trial 0 sirl             fitting ...")
+    iterations = [line for line in err if line.startswith("[sirl] iter")]
+    assert len(iterations) == 2 and err.index(iterations[0]) > start
+    assert err[-1].startswith("[recovery] trial 0 sirl") and "EVD mean" in err[-1]
+    recovery.run_trial(recovery.Task(config, 0, False))
+    assert capsys.readouterr().err == ""  # silent without progress
