@@ -141,7 +141,9 @@ def bench_birl(repeats: int) -> None:
     with 1 warm-up step and 1 draw, and the last column divides ESS by the wall time minus that."""
     import arviz as az
 
-    from psirl.irl.birl import birl_datatree, fit_birl
+    from psirl.irl.birl import BIRLConfig, fit_birl
+    from psirl.irl.birl_io import birl_datatree
+    from psirl.models.birl import model
 
     del repeats
     world, demos = _paper_world_and_demos()
@@ -158,9 +160,20 @@ def bench_birl(repeats: int) -> None:
     for name, options in runs:
         t0 = time.perf_counter()
         fit_args = {**options, "num_warmup": 1, "num_samples": 1, "thinning": 1}
-        fit_birl(jax.random.key(0), world.mdp, world.features, demos, progress=False, **fit_args)
+        fit_birl(
+            jax.random.key(0),
+            world.mdp,
+            world.features,
+            demos,
+            model=model,
+            config=BIRLConfig(**fit_args),
+            progress=False,
+        )
         compile_s = time.perf_counter() - t0
-        result = fit_birl(jax.random.key(1), world.mdp, world.features, demos, progress=False, **options)
+        config = BIRLConfig(**options)
+        result = fit_birl(
+            jax.random.key(1), world.mdp, world.features, demos, model=model, config=config, progress=False
+        )
         tree = birl_datatree(result, demos, world.features)
         ess = np.asarray(az.ess(tree, var_names=["W"], method="bulk")["W"].values)
         rhat = float(np.max(az.rhat(tree, var_names=["W"])["W"].values))

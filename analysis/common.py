@@ -242,19 +242,17 @@ def _mcem(name: str, key, world, demos, budget: Budget, evd_of, progress: bool =
 
 
 def _birl(key, world, demos, budget: Budget, progress: bool = False) -> MethodFit:
-    from psirl.irl.birl import birl_datatree, fit_birl, mcmc_diagnostics
+    from psirl.irl.birl import BIRLConfig, fit_birl
+    from psirl.irl.birl_io import birl_datatree, mcmc_diagnostics
+    from psirl.models.birl import model as birl_model
 
-    result = fit_birl(
-        key,
-        world.mdp,
-        world.features,
-        demos,
+    config = BIRLConfig(
         sampler=budget.birl_sampler,
         num_chains=budget.birl_chains,
         num_warmup=budget.birl_warmup,
         num_samples=budget.birl_draws,
-        progress=progress,
     )
+    result = fit_birl(key, world.mdp, world.features, demos, model=birl_model, config=config, progress=progress)
     tree = birl_datatree(result, demos, world.features)
     w = np.asarray(result.W).reshape(-1, np.asarray(result.W).shape[-1])
     mean_w = w.mean(axis=0)

@@ -27,14 +27,11 @@ import jax.numpy as jnp
 import numpyro
 import numpyro.distributions as dist
 
-from psirl.irl.birl import PLANNING_TOL, planning_iterations
+from psirl.irl.birl import PLANNING_TOL, PRIORS, planning_iterations
 from psirl.mdp import Demos, TabularMDP
 from psirl.planning import value_iteration
 
 __all__ = ["PRIORS", "PLANNING_TOL", "planning_iterations", "weight_prior", "action_logits", "model"]
-
-#: Prior families over each reward weight.
-PRIORS = ("normal", "laplace")
 
 
 def weight_prior(n_features: int, *, prior: str = "normal", scale: float = 1.0) -> dist.Distribution:

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 
 from psirl import rewards
 from psirl.irl import sirl
-from psirl.irl.first_stage import _flat_spec, maxent_first_stage
+from psirl.irl.first_stage import maxent_first_stage
 from psirl.likelihood import trajectory_likelihood
 from psirl.mixture import GaussianMixture
 from psirl.models.mixture import reward_mixture
@@ -31,7 +31,7 @@ def reward_model(n_features: int, *, hidden=HIDDEN) -> rewards.RewardModel:
 def model(mdp, features, demos, theta2: GaussianMixture, *, hidden=HIDDEN, form: str = "maxent"):
     """Joint model: flattened MLP parameters from the mixture, the demos from the likelihood."""
     net = reward_model(jnp.shape(features)[1], hidden=hidden)
-    _, unravel = _flat_spec(net)
+    unravel = rewards.unraveler(net)
     theta = reward_mixture(theta2.weights, theta2.means, theta2.covariances, n=1)[0]
     trajectory_likelihood(mdp, net.apply(unravel(theta), jnp.asarray(features)), demos, form=form)
     return theta

@@ -378,7 +378,7 @@ def sirl_datatree(result, stage, demos: Demos, *, method: str = "sirl", seed=Non
     mixture log density; ``mixture``: alpha, mu, Sigma, and the rewards of the mixture mean and of each
     component mean; ``mcem``: the per-iteration history; ``observed_data``: the demos.
     """
-    from psirl.irl.sirl import mixture_mean
+    from psirl.irl.mcem import mixture_mean
     from psirl.mixture import log_prob
 
     mix = result.mixture
@@ -481,7 +481,7 @@ def save_checkpoint(path, state, rows: list[dict], config: dict, *, fingerprint:
 def _read_checkpoint(path):
     import jax
 
-    from psirl.irl.sirl import MCEMInfo, MCEMState
+    from psirl.irl.mcem import MCEMInfo, MCEMState
     from psirl.mixture import GaussianMixture
 
     ds = _open(path, "checkpoint")

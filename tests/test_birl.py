@@ -40,10 +40,18 @@ from psirl.cli import main
 from psirl.demos import optimal_policy, sample_demos
 from psirl.envs import gridworld
 from psirl.io import load_result, save_result
-from psirl.irl import birl
+from psirl.irl import birl, birl_io
 from psirl.mdp import Demos, from_dense, make_demos
 from psirl.metrics import evaluate_reward, evd
 from psirl.models import birl as model_birl
+
+
+def _fit_birl(key, mdp, features, demos, *, progress=None, **options):
+    """``fit_birl`` with the Ramachandran & Amir model and a :class:`BIRLConfig` of ``options``."""
+    return birl.fit_birl(
+        key, mdp, features, demos, model=model_birl.model, config=birl.BIRLConfig(**options), progress=progress
+    )
+
 
 # ------------------------------------------------------------------------------------------- planning K
 
@@ -324,20 +332,20 @@ def tiny():
 @pytest.fixture(scope="module")
 def tiny_nuts(tiny):
     world, demos = tiny
-    return birl.fit_birl(jax.random.key(0), world.mdp, world.features, demos, progress=False, **TINY_NUTS)
+    return _fit_birl(jax.random.key(0), world.mdp, world.features, demos, progress=False, **TINY_NUTS)
 
 
 @pytest.fixture(scope="module")
 def tiny_policywalk(tiny):
     world, demos = tiny
-    return birl.fit_birl(jax.random.key(0), world.mdp, world.features, demos, progress=False, **TINY_POLICYWALK)
+    return _fit_birl(jax.random.key(0), world.mdp, world.features, demos, progress=False, **TINY_POLICYWALK)
 
 
 def test_nuts_and_policywalk_agree(tiny, tiny_nuts, tiny_policywalk):
     world, demos = tiny
-    trees = [birl.birl_datatree(r, demos, world.features) for r in (tiny_nuts, tiny_policywalk)]
+    trees = [birl_io.birl_datatree(r, demos, world.features) for r in (tiny_nuts, tiny_policywalk)]
     for tree in trees:
-        diag = birl.mcmc_diagnostics(tree)
+        diag = birl_io.mcmc_diagnostics(tree)
         assert diag["rhat_max"] < 1.02 and diag["ess_bulk_min"] > 400 and diag["divergences"] == 0
     for method in ("mean", "sd"):
         draws = [tree["posterior"]["W"].values.reshape(-1, 2) for tree in trees]
@@ -350,7 +358,7 @@ def test_nuts_and_policywalk_agree(tiny, tiny_nuts, tiny_policywalk):
 
 def test_birl_datatree_layout_and_round_trip(tiny, tiny_nuts, tmp_path):
     world, demos = tiny
-    tree = birl.birl_datatree(tiny_nuts, demos, world.features, seed=0, log_likelihood=True)
+    tree = birl_io.birl_datatree(tiny_nuts, demos, world.features, seed=0, log_likelihood=True)
     post = tree["posterior"]
     assert post["W"].dims == ("chain", "draw", "weight") and post["W"].shape == (4, 1000, 2)
     assert post["reward"].dims == ("chain", "draw", "state") and post["reward"].shape == (4, 1000, 9)
@@ -371,7 +379,7 @@ def test_birl_datatree_layout_and_round_trip(tiny, tiny_nuts, tmp_path):
         for name, var in tree[group].data_vars.items():
             np.testing.assert_array_equal(loaded[group][name].values, var.values)
     np.testing.assert_array_equal(loaded["observed_data"]["states"].values, np.asarray(demos.states))
-    assert birl.config_from_tree(loaded) == birl.BIRLConfig(**tiny_nuts.config)
+    assert birl_io.config_from_tree(loaded) == birl.BIRLConfig(**tiny_nuts.config)
     assert json.loads(loaded.attrs["config"])["num_samples"] == 1000
     # ArviZ reads the loaded file directly
     assert az.rhat(loaded, var_names=["W"])["W"].shape == (2,)
@@ -383,7 +391,7 @@ def test_log_likelihood_group_masks_padding_and_adds_up_to_lp(random_problem):
     p = random_problem
     mdp = from_dense(p["T"], p["gamma"])
     demos = make_demos(p["states"], p["actions"], p["mask"])
-    result = birl.fit_birl(
+    result = _fit_birl(
         jax.random.key(0),
         mdp,
         p["F"],
@@ -395,7 +403,7 @@ def test_log_likelihood_group_masks_padding_and_adds_up_to_lp(random_problem):
         prior_scale=0.6,
         progress=False,
     )
-    tree = birl.birl_datatree(result, demos, p["F"], log_likelihood=True)
+    tree = birl_io.birl_datatree(result, demos, p["F"], log_likelihood=True)
     ll = tree["log_likelihood"]["actions"].values  # [chain, draw, demo, step]
     assert np.all(ll[:, :, ~p["mask"]] == 0) and np.all(ll[:, :, p["mask"]] < 0)
     prior = stats.norm(0.0, 0.6).logpdf(tree["posterior"]["W"].values).sum(-1)
@@ -405,12 +413,12 @@ def test_log_likelihood_group_masks_padding_and_adds_up_to_lp(random_problem):
 
 def test_same_seed_same_draws(tiny, tiny_nuts, tiny_policywalk):
     world, demos = tiny
-    again = birl.fit_birl(jax.random.key(0), world.mdp, world.features, demos, progress=False, **TINY_NUTS)
+    again = _fit_birl(jax.random.key(0), world.mdp, world.features, demos, progress=False, **TINY_NUTS)
     np.testing.assert_array_equal(again.W, tiny_nuts.W)
     small = {**TINY_POLICYWALK, "num_samples": 200}
-    a = birl.fit_birl(jax.random.key(5), world.mdp, world.features, demos, progress=False, **small)
-    b = birl.fit_birl(jax.random.key(5), world.mdp, world.features, demos, progress=False, **small)
-    c = birl.fit_birl(jax.random.key(6), world.mdp, world.features, demos, progress=False, **small)
+    a = _fit_birl(jax.random.key(5), world.mdp, world.features, demos, progress=False, **small)
+    b = _fit_birl(jax.random.key(5), world.mdp, world.features, demos, progress=False, **small)
+    c = _fit_birl(jax.random.key(6), world.mdp, world.features, demos, progress=False, **small)
     np.testing.assert_array_equal(a.W, b.W)
     assert not np.array_equal(a.W, c.W)
     # the walk stays on the grid delta * Z
@@ -419,7 +427,6 @@ def test_same_seed_same_draws(tiny, tiny_nuts, tiny_policywalk):
 
 def test_fit_birl_validation(tiny):
     world, demos = tiny
-    fit = functools.partial(birl.fit_birl, jax.random.key(0), world.mdp, world.features, demos)
     for bad in (
         dict(sampler="gibbs"),
         dict(num_chains=0),
@@ -430,17 +437,17 @@ def test_fit_birl_validation(tiny):
         dict(step_size=0.5, bound=0.1),
     ):
         with pytest.raises(ValueError, match="BIRLConfig"):
-            fit(**bad)
+            birl.BIRLConfig(**bad)
     with pytest.raises(ValueError, match="features"):
-        birl.fit_birl(jax.random.key(0), world.mdp, world.features[:4], demos)
+        _fit_birl(jax.random.key(0), world.mdp, world.features[:4], demos)
     bad_demos = make_demos(np.array([[0, 99]]), np.array([[0, 1]]))
     with pytest.raises(ValueError, match="state indices"):
-        birl.fit_birl(jax.random.key(0), world.mdp, world.features, bad_demos)
+        _fit_birl(jax.random.key(0), world.mdp, world.features, bad_demos)
 
 
 def test_laplace_prior_fit_runs(tiny):
     world, demos = tiny
-    r = birl.fit_birl(
+    r = _fit_birl(
         jax.random.key(0),
         world.mdp,
         world.features,

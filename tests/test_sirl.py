@@ -304,10 +304,10 @@ def test_relative_change_formula():
     old = jnp.asarray([1.5, 2.0, 0.001, -3.0])
     delta = 1e-3
     # 0.5 / 1.001, 0, 0.001 / 0.001 = 1, 1 / 4.001
-    assert sirl.relative_change(new, old, delta) == pytest.approx(1.0, rel=1e-5)
-    assert sirl.relative_change(new[:2], old[:2], delta) == pytest.approx(0.5 / 1.001, rel=1e-6)
-    assert sirl.relative_change(new[3:], old[3:], 0.5) == pytest.approx(1.0 / 4.5, rel=1e-6)
-    assert sirl.relative_change(new, new, delta) == 0.0
+    assert sirl.mcem_relative_change(new, old, delta) == pytest.approx(1.0, rel=1e-5)
+    assert sirl.mcem_relative_change(new[:2], old[:2], delta) == pytest.approx(0.5 / 1.001, rel=1e-6)
+    assert sirl.mcem_relative_change(new[3:], old[3:], 0.5) == pytest.approx(1.0 / 4.5, rel=1e-6)
+    assert sirl.mcem_relative_change(new, new, delta) == 0.0
 
 
 def test_step_counts_stable_iterations():
@@ -341,8 +341,10 @@ def test_stop_on_alpha_mu_reads_a_subset_of_theta():
     for a, b in zip(new_all.mixture, new_am.mixture, strict=True):
         np.testing.assert_array_equal(a, b)
     assert info_am.relative_change <= info_all.relative_change
-    expected = sirl.relative_change(
-        gmm.flatten_params(new_am.mixture, "alpha_mu"), gmm.flatten_params(state.mixture, "alpha_mu"), 1e-3
+    expected = float(  # a JAX scalar: step and the statistic do not sync to the host
+        sirl.mcem_relative_change(
+            gmm.flatten_params(new_am.mixture, "alpha_mu"), gmm.flatten_params(state.mixture, "alpha_mu"), 1e-3
+        )
     )
     assert info_am.relative_change == pytest.approx(expected, rel=1e-6)
 
@@ -371,11 +373,19 @@ def test_fit_runs_to_max_iterations_when_not_converged():
 # ------------------------------------------------------------------------------------ schedule, subsets
 
 
+def sample_schedule(config: sirl.SIRLConfig, n_iterations: int) -> list[int]:
+    """``N_t`` for ``t = 0..n_iterations-1`` by iterating :func:`sirl.next_sample_size` from ``N_0``."""
+    sizes = [config.n0]
+    while len(sizes) < n_iterations:
+        sizes.append(sirl.next_sample_size(sizes[-1], config))
+    return sizes[:n_iterations]
+
+
 def test_sample_schedule_doubles_and_caps():
-    assert sirl.sample_schedule(sirl.SIRLConfig(n0=10, n_max=40), 6) == [10, 20, 40, 40, 40, 40]
-    assert sirl.sample_schedule(sirl.SIRLConfig(n0=10, growth=3, n_max=100), 4) == [10, 30, 90, 100]
-    assert sirl.sample_schedule(sirl.SIRLConfig(n0=7, growth=1, n_max=7), 3) == [7, 7, 7]
-    default = sirl.sample_schedule(sirl.SIRLConfig(), 15)
+    assert sample_schedule(sirl.SIRLConfig(n0=10, n_max=40), 6) == [10, 20, 40, 40, 40, 40]
+    assert sample_schedule(sirl.SIRLConfig(n0=10, growth=3, n_max=100), 4) == [10, 30, 90, 100]
+    assert sample_schedule(sirl.SIRLConfig(n0=7, growth=1, n_max=7), 3) == [7, 7, 7]
+    default = sample_schedule(sirl.SIRLConfig(), 15)
     assert default[:10] == [10 * 2**t for t in range(10)] and default[9:] == [5120] * 6
 
 
@@ -383,7 +393,7 @@ def test_fit_history_follows_schedule():
     config = analytic_config(max_iterations=5, **SMALL_N)
     result = sirl.fit(jax.random.key(14), STAGE, config=config)
     np.testing.assert_array_equal(result.history["n_samples"], [10, 20, 40, 40, 40])
-    assert result.history["n_samples"].tolist() == sirl.sample_schedule(config, 5)
+    assert result.history["n_samples"].tolist() == sample_schedule(config, 5)
     assert result.state.n_samples == 40
 
 

@@ -1,0 +1,100 @@
+"""The ``psirl`` command: build worlds, sample demos, fit rewards, evaluate results.
+
+::
+
+    psirl world --preset sirl --grid-size 10 --n-objects 25 --seed 0 --out world.nc
+    psirl world --objects layout.json --grid-size 10 --out world.nc
+    psirl demos world.nc --n 20 --length 5 --expert optimal --seed 1 --out demos.nc
+    psirl fit maxent world.nc demos.nc --seed 2 --out maxent.nc
+    psirl evaluate world.nc maxent.nc --json
+    psirl diagnose maxent.nc --plots figures/ --world world.nc
+    psirl report results/compare            # report.md + self-contained report.html from report.json
+    psirl compare [--full]                  # the main job (added by analysis/, see below)
+    psirl experiment robustness [--full]    # recovery, robustness, hyperparameter, transfer
+
+Every command that draws takes ``--seed`` (default 0) and builds ``jax.random.key(seed)``; the seed is
+recorded in the files it writes. Errors are one line on stderr, ``psirl: error: ...``, with exit status 2
+for usage errors and 1 for everything else (missing or invalid files, settings rejected by the library).
+Progress messages go to stderr only when it is a terminal and ``--quiet`` is not given.
+
+Extending
+---------
+- A fit method is one entry of :data:`FIT_METHODS`: ``name -> FitMethod(help, add_arguments, run)``.
+  ``add_arguments(parser)`` adds the method's own options to ``psirl fit NAME`` (the positional world and
+  demos files, ``--seed`` and ``--out`` are added for every method); ``run(args, world, demos)`` returns the
+  result ``xarray.DataTree`` (:mod:`psirl.io` layout), which the command saves to ``--out``.
+- Other packages add commands through the entry-point group :data:`COMMAND_GROUP` (``psirl.commands``):
+  each entry is ``register(commands, parents)``; that is how analysis/ adds ``compare`` and ``experiment``
+  without psirl importing it.
+- ``FitMethod.evaluate(world, tree) -> dict``, optional, adds method-specific metrics to what
+  :func:`evaluate_result` reports for results whose ``method`` attribute is that name.
+
+Heavy modules (JAX and everything that imports it) are imported inside the commands so that ``psirl --help``
+stays fast.
+"""
+
+from __future__ import annotations
+
+import sys
+
+from psirl.cli.commands import FOUNDATION_METRICS, evaluate_result
+from psirl.cli.methods import (
+    BIRL_CHAIN_METHOD_CHOICES,
+    BIRL_PRIOR_CHOICES,
+    BIRL_SAMPLER_CHOICES,
+    FIT_METHODS,
+    OPTIMIZER_CHOICES,
+    FitMethod,
+)
+from psirl.cli.options import UsageError, _one_line
+from psirl.cli.parser import (
+    COMMAND_GROUP,
+    EXPERT_CHOICES,
+    FEATURE_CHOICES,
+    PRESET_CHOICES,
+    build_parser,
+)
+
+__all__ = [
+    "BIRL_CHAIN_METHOD_CHOICES",
+    "BIRL_PRIOR_CHOICES",
+    "BIRL_SAMPLER_CHOICES",
+    "COMMAND_GROUP",
+    "EXPERT_CHOICES",
+    "FEATURE_CHOICES",
+    "FIT_METHODS",
+    "FOUNDATION_METRICS",
+    "FitMethod",
+    "OPTIMIZER_CHOICES",
+    "PRESET_CHOICES",
+    "UsageError",
+    "build_parser",
+    "evaluate_result",
+    "main",
+]
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the ``psirl`` command with ``argv`` (default: ``sys.argv[1:]``); returns the exit status."""
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exit_:  # --help (0) or a usage error (2, already reported on one line)
+        return 0 if exit_.code is None else int(exit_.code)
+    try:
+        if args.command_name not in ("world", "report"):  # commands that compute: reuse compiled code across runs
+            from psirl.runtime import enable_compilation_cache
+
+            enable_compilation_cache()
+        return args.command(args)
+    except UsageError as err:
+        print(f"psirl: error: {err} (see '{parser.prog} {args.command_name} --help')", file=sys.stderr)
+        return 2
+    # ValueError covers json.JSONDecodeError, OSError covers FileNotFoundError; RuntimeError covers JAX's
+    # runtime failures (e.g. out of memory)
+    except (ValueError, OSError, KeyError, RuntimeError, ImportError) as err:
+        print(f"psirl: error: {_one_line(err)}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("psirl: interrupted", file=sys.stderr)
+        return 130

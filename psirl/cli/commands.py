@@ -1,0 +1,262 @@
+"""Handlers of the ``psirl`` commands: each ``_cmd_NAME(args) -> exit status`` (heavy imports inside)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+from psirl.cli.methods import FIT_METHODS, _stage_from_tree
+from psirl.cli.options import UsageError, _log
+
+__all__ = ["FOUNDATION_METRICS", "evaluate_result"]
+
+#: Order of the foundation metrics in the table printed by ``psirl evaluate``.
+FOUNDATION_METRICS = ("evd_mean", "evd_sum", "evd_l2", "reward_correlation", "misprediction")
+
+
+def _read_layout(path: Path) -> list:
+    """The object list of a layout JSON file (validated further by the objectworld builder)."""
+    try:
+        layout = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"layout file {path} is not valid JSON ({err})") from None
+    except FileNotFoundError:
+        raise FileNotFoundError(f"layout file not found: {path}") from None
+    if not isinstance(layout, list):
+        raise ValueError(f"layout file {path} must hold a JSON list of objects, got {type(layout).__name__}")
+    for i, obj in enumerate(layout):
+        if not isinstance(obj, dict | list):
+            raise ValueError(
+                f'layout file {path}: object {i} must be {{"x": .., "y": .., "inner": .., "outer": ..}} or '
+                f"[x, y, inner, outer], got {obj!r}"
+            )
+    return layout
+
+
+def _cmd_world(args: argparse.Namespace) -> int:
+    if args.objects is not None and args.n_objects is not None:
+        raise UsageError("give either --objects or --n-objects, not both")
+    import jax
+
+    from psirl.envs import objectworld, objectworld_from_objects
+    from psirl.io import save_world
+
+    options = dict(
+        preset=args.preset,
+        grid_size=args.grid_size,
+        n_colours=args.n_colours,
+        discount=args.discount,
+        features=args.features,
+        wind=args.wind,
+    )
+    if args.objects is not None:
+        world = objectworld_from_objects(_read_layout(args.objects), **options)
+    else:
+        n_objects = 25 if args.n_objects is None else args.n_objects
+        world = objectworld(jax.random.key(args.seed), n_objects=n_objects, **options)
+        world.settings["seed"] = args.seed
+    save_world(world, args.out)
+    _log(args, f"wrote {args.out}: {args.grid_size}x{args.grid_size} objectworld, {len(world.objects)} objects")
+    return 0
+
+
+def _cmd_demos(args: argparse.Namespace) -> int:
+    if args.temperature is not None and args.expert != "boltzmann":
+        raise UsageError("--temperature applies to --expert boltzmann only")
+    if args.epsilon is not None and args.expert != "noisy":
+        raise UsageError("--epsilon applies to --expert noisy only")
+    import jax
+
+    from psirl.demos import expert_policy, sample_demos
+    from psirl.io import load_world, save_demos
+
+    world = load_world(args.world)
+    options = {k: v for k, v in (("temperature", args.temperature), ("epsilon", args.epsilon)) if v is not None}
+    policy = expert_policy(world.mdp, world.true_reward, args.expert, **options)
+    demos = sample_demos(jax.random.key(args.seed), world.mdp, policy, n=args.n, length=args.length)
+    attrs = {
+        "seed": args.seed,
+        "expert": args.expert,
+        "expert_options": json.dumps(options),
+        "world_file": str(args.world),
+    }
+    save_demos(demos, args.out, attrs=attrs)
+    _log(args, f"wrote {args.out}: {args.n} demos of {args.length} steps ({args.expert} expert)")
+    return 0
+
+
+def _load_world_and_demos(world_path: Path, demos_path: Path):
+    from psirl.io import load_demos, load_world
+    from psirl.mdp import check_demos
+
+    world = load_world(world_path)
+    demos = load_demos(demos_path)
+    try:
+        demos = check_demos(demos, world.mdp)
+    except ValueError as err:
+        raise ValueError(f"demos {demos_path} do not fit world {world_path}: {err}") from None
+    return world, demos
+
+
+def _cmd_fit(args: argparse.Namespace) -> int:
+    from psirl.io import save_result
+
+    world, demos = _load_world_and_demos(args.world, args.demos)
+    _log(args, f"fitting {args.method} to {demos.n_demos} demos ...")
+    tree = args.fit_method.run(args, world, demos)
+    tree.attrs.update(world_file=str(args.world), demos_file=str(args.demos))
+    save_result(tree, args.out)
+    _log(args, f"wrote {args.out}")
+    return 0
+
+
+def evaluate_result(world, tree) -> dict:
+    """Metrics of a result DataTree's reward in ``world``.
+
+    The reward evaluated is the posterior mean of ``posterior["reward"]`` over ``(chain, draw)`` (the single
+    draw of a point fit). Returns the foundation keys :data:`FOUNDATION_METRICS` from
+    :func:`psirl.metrics.evaluate_reward`, plus whatever the result method's ``FitMethod.evaluate`` adds.
+    """
+    from psirl.metrics import evaluate_reward
+
+    posterior = tree["posterior"]
+    if "reward" not in posterior.data_vars:
+        raise ValueError("result has no posterior reward (variable posterior/reward)")
+    if "mixture" in tree.children:  # SIRL / DSIRL: the paper's headline is the mixture mean's reward
+        reward = tree["mixture"]["mean_reward"].values
+    else:
+        reward = posterior["reward"].mean(("chain", "draw")).values
+    if reward.shape != (world.mdp.n_states,):
+        raise ValueError(f"result reward has shape {reward.shape} but the world has {world.mdp.n_states} states")
+    metrics = evaluate_reward(world.mdp, world.true_reward, reward)
+    method = FIT_METHODS.get(tree.attrs.get("method"))
+    if method is not None and method.evaluate is not None:
+        metrics.update(method.evaluate(world, tree))
+    return metrics
+
+
+def _json_value(value):
+    """Plain JSON: NumPy scalars become Python numbers, NaN and infinities become ``null``."""
+    if hasattr(value, "item"):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from psirl.io import load_result, load_world
+
+    world = load_world(args.world)
+    tree = load_result(args.result)
+    metrics = evaluate_result(world, tree)
+    if args.json:
+        print(json.dumps({k: _json_value(v) for k, v in metrics.items()}, allow_nan=False))
+    else:
+        width = max(map(len, metrics))
+        for key, value in metrics.items():
+            text = f"{value:.6g}" if isinstance(value, float) else str(value)
+            print(f"{key:<{width}}  {text}")
+    return 0
+
+
+def _cmd_solutions(args: argparse.Namespace) -> int:
+    import jax
+    import numpy as np
+    import xarray as xr
+
+    from psirl.io import atomic_write, load_result, load_world
+    from psirl.irl.generative import solution_set
+    from psirl.metrics import evd_function
+    from psirl.mixture import GaussianMixture
+
+    world = load_world(args.world)
+    tree = load_result(args.result)
+    if "mixture" not in tree.children:
+        raise ValueError(f"{args.result} has no mixture group: solution sets need a SIRL or DSIRL result")
+    m = tree["mixture"]
+    mixture = GaussianMixture(*(jax.numpy.asarray(m[k].values) for k in ("weights", "means", "covariances")))
+    stage = _stage_from_tree(world, tree)
+    evd_of = evd_function(world.mdp, world.true_reward)
+    which = {"mean": 0, "sum": 1, "l2": 2}[args.aggregate]
+    result = solution_set(
+        jax.random.key(args.seed),
+        mixture,
+        lambda w: evd_of(stage.reward(w))[which],
+        size=args.n,
+        evd_below=args.evd_below,
+        min_distance=args.min_distance,
+        max_draws=args.max_draws,
+    )
+    rewards = (
+        np.asarray(stage.reward(jax.numpy.asarray(result.members))).T
+        if len(result.members)
+        else np.zeros((0, world.mdp.n_states))
+    )
+    ds = xr.Dataset(
+        {
+            "W": (("member", "weight"), result.members),
+            "reward": (("member", "state"), rewards),
+            "evd": (("member",), result.evds),
+        },
+        attrs={
+            "kind": "psirl.solutions",
+            "evd_aggregate": args.aggregate,
+            "evd_below": args.evd_below,
+            "min_distance": args.min_distance,
+            "n_requested": args.n,
+            "n_drawn": result.n_drawn,
+            "n_below_threshold": result.n_below_threshold,
+            "n_rejected_separation": result.n_rejected_separation,
+            "complete": int(result.complete),
+            "seed": args.seed,
+            "source": str(args.result),
+        },
+    )
+    atomic_write(args.out, lambda tmp: ds.to_netcdf(tmp, engine="h5netcdf"))
+    print(
+        f"{len(result.members)}/{args.n} members after {result.n_drawn} draws "
+        f"({result.n_below_threshold} below EVD {args.evd_below}, {result.n_rejected_separation} too close)"
+    )
+    return 0
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from psirl.report import write_report
+
+    for path in write_report(args.results):
+        print(path)
+    return 0
+
+
+def _cmd_diagnose(args: argparse.Namespace) -> int:
+    from psirl import diagnostics
+    from psirl.io import load_result, load_world
+
+    tree = load_result(args.result)
+    world = load_world(args.world) if args.world is not None else None
+    if args.json:
+        print(json.dumps(diagnostics.diagnose(tree), allow_nan=False))
+    else:
+        table = diagnostics.summary(tree)
+        shown = [c for c in table.columns if not c.startswith("mcse_")]
+        print(f"method: {tree.attrs.get('method', 'unknown')}")
+        print(table[shown].to_string(float_format=lambda v: f"{v:.4g}"))
+        found = diagnostics.check(tree)
+        print(f"warnings: {len(found)}" if found else "warnings: none")
+        for warning in found:
+            print(f"  [{warning.code}] {warning.message}")
+    if args.plots is not None:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        from psirl.plots import write_plots
+
+        for path in write_plots(tree, args.plots, world=world):
+            _log(args, f"wrote {path}")
+    return 0

@@ -1,0 +1,79 @@
+"""Shared pieces of the ``psirl`` command line: the parser class, option types and the one-line error text."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+__all__ = ["UsageError", "Parser", "int_at_least", "hidden_sizes", "add_seed", "add_out", "log", "one_line"]
+
+
+class UsageError(Exception):
+    """A bad combination of command-line options found after parsing (exit status 2)."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose usage errors are one line on stderr (exit status 2)."""
+
+    def error(self, message):
+        self.exit(2, f"psirl: error: {message} (see '{self.prog} --help')\n")
+
+
+def _int_at_least(lowest: int) -> Callable[[str], int]:
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < lowest:
+            raise argparse.ArgumentTypeError(f"must be an integer >= {lowest}, got {value}")
+        return value
+
+    return parse
+
+
+def _hidden_sizes(text: str) -> tuple[int, ...]:
+    """``"32,32"`` -> ``(32, 32)``: comma-separated positive layer widths."""
+    try:
+        sizes = tuple(int(part) for part in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers such as 32,32, got {text!r}") from None
+    if min(sizes) < 1:
+        raise argparse.ArgumentTypeError(f"layer widths must be integers >= 1, got {text!r}")
+    return sizes
+
+
+def _add_seed(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--seed",
+        type=_int_at_least(0),
+        default=0,
+        help="random seed: all randomness comes from jax.random.key(SEED) (default: 0)",
+    )
+
+
+def _add_out(parser: argparse.ArgumentParser, what: str) -> None:
+    parser.add_argument("--out", type=Path, required=True, metavar="FILE", help=f"{what} file to write (.nc)")
+
+
+def _log(args: argparse.Namespace, message: str) -> None:
+    """Print a progress message to stderr when it is a terminal and ``--quiet`` was not given."""
+    if not args.quiet and sys.stderr.isatty():
+        print(message, file=sys.stderr)
+
+
+def _one_line(err: BaseException) -> str:
+    """An exception as one line of text (``KeyError`` says which entry is missing)."""
+    text = f"missing entry {err}" if isinstance(err, KeyError) else str(err) or type(err).__name__
+    return " ".join(text.split())
+
+
+Parser = _Parser
+int_at_least = _int_at_least
+hidden_sizes = _hidden_sizes
+add_seed = _add_seed
+add_out = _add_out
+log = _log
+one_line = _one_line

@@ -1,0 +1,207 @@
+"""The ``psirl`` argument parser: every command, its options and its handler."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+from psirl.cli.commands import (
+    FOUNDATION_METRICS,
+    _cmd_demos,
+    _cmd_diagnose,
+    _cmd_evaluate,
+    _cmd_fit,
+    _cmd_report,
+    _cmd_solutions,
+    _cmd_world,
+)
+from psirl.cli.methods import FIT_METHODS
+from psirl.cli.options import _add_out, _add_seed, _int_at_least, _one_line, _Parser
+
+__all__ = ["COMMAND_GROUP", "build_parser"]
+
+# Choices offered by argparse; the library's own tables (imported lazily) are the source of truth and
+# tests/test_cli.py checks these agree with them.
+PRESET_CHOICES = ("sirl", "levine")  # psirl.envs.PRESETS
+FEATURE_CHOICES = ("continuous", "discrete")  # psirl.envs.objectworld.OBJECTWORLD_FEATURES
+EXPERT_CHOICES = ("optimal", "boltzmann", "noisy")  # psirl.demos.EXPERTS
+
+
+def build_parser() -> argparse.ArgumentParser:
+    # --quiet is accepted before or after the command; SUPPRESS keeps a subcommand from resetting it
+    quiet = _Parser(add_help=False)
+    quiet.add_argument("-q", "--quiet", action="store_true", default=argparse.SUPPRESS, help="no progress messages")
+
+    parser = _Parser(
+        prog="psirl",
+        description="Stochastic inverse reinforcement learning on tabular MDPs.",
+        epilog="Run 'psirl COMMAND --help' for a command's options.",
+    )
+    parser.add_argument("-q", "--quiet", action="store_true", default=False, help="no progress messages")
+    commands = parser.add_subparsers(dest="command_name", metavar="COMMAND", required=True)
+
+    world = commands.add_parser(
+        "world",
+        parents=[quiet],
+        help="build an objectworld and save it",
+        description="Build an objectworld (random, or from an explicit object layout) and save it.",
+    )
+    world.add_argument("--preset", choices=PRESET_CHOICES, default="sirl", help="objectworld preset (default: sirl)")
+    world.add_argument("--grid-size", type=_int_at_least(2), default=10, help="grid side N (default: 10)")
+    world.add_argument(
+        "--n-objects",
+        type=_int_at_least(0),
+        default=None,
+        help="number of random objects, preset sirl (default: 25; not with --objects)",
+    )
+    world.add_argument("--n-colours", type=_int_at_least(2), default=2, help="number of colours (default: 2)")
+    world.add_argument(
+        "--features", choices=FEATURE_CHOICES, default="continuous", help="feature kind (default: continuous)"
+    )
+    world.add_argument("--discount", type=float, default=0.9, help="discount gamma in [0, 1) (default: 0.9)")
+    world.add_argument("--wind", type=float, default=None, help="wind in [0, 1] (default: the preset's, 0.3)")
+    world.add_argument(
+        "--objects",
+        type=Path,
+        default=None,
+        metavar="LAYOUT.json",
+        help='explicit layout: a JSON list of {"x": .., "y": .., "inner": .., "outer": ..} or of '
+        "[x, y, inner, outer] (replaces the random objects)",
+    )
+    _add_seed(world)
+    _add_out(world, "world")
+    world.set_defaults(command=_cmd_world)
+
+    demos = commands.add_parser(
+        "demos",
+        parents=[quiet],
+        help="sample expert demonstrations in a world",
+        description="Sample expert demonstrations from a policy over the world's true reward.",
+    )
+    demos.add_argument("world", type=Path, help="world file")
+    demos.add_argument("--n", type=_int_at_least(1), default=20, help="number of demos (default: 20)")
+    demos.add_argument("--length", type=_int_at_least(1), default=5, help="steps per demo (default: 5)")
+    demos.add_argument("--expert", choices=EXPERT_CHOICES, default="optimal", help="expert policy (default: optimal)")
+    demos.add_argument(
+        "--temperature",
+        type=float,
+        default=None,
+        help="Boltzmann temperature (--expert boltzmann; default: 1.0)",
+    )
+    demos.add_argument(
+        "--epsilon", type=float, default=None, help="random-action probability (--expert noisy; default: 0.1)"
+    )
+    _add_seed(demos)
+    _add_out(demos, "demos")
+    demos.set_defaults(command=_cmd_demos)
+
+    fit = commands.add_parser(
+        "fit",
+        parents=[quiet],
+        help="fit a reward to demos",
+        description="Fit a reward to demonstrations and save the result (a DataTree) as netCDF.",
+    )
+    methods = fit.add_subparsers(dest="method", metavar="METHOD", required=True)
+    for name, method in FIT_METHODS.items():
+        sub = methods.add_parser(name, parents=[quiet], help=method.help, description=method.help)
+        sub.add_argument("world", type=Path, help="world file")
+        sub.add_argument("demos", type=Path, help="demos file")
+        _add_seed(sub)
+        _add_out(sub, "result")
+        method.add_arguments(sub)
+        sub.set_defaults(command=_cmd_fit, fit_method=method)
+
+    evaluate = commands.add_parser(
+        "evaluate",
+        parents=[quiet],
+        help="evaluate a result's reward in a world",
+        description="Evaluate the posterior-mean reward of a result against the world's true reward "
+        f"({', '.join(FOUNDATION_METRICS)}).",
+    )
+    evaluate.add_argument("world", type=Path, help="world file")
+    evaluate.add_argument("result", type=Path, help="result file (from psirl fit)")
+    evaluate.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    evaluate.set_defaults(command=_cmd_evaluate)
+
+    solutions = commands.add_parser(
+        "solutions",
+        parents=[quiet],
+        help="robust solution set from a SIRL/DSIRL result (paper Algorithm 2)",
+        description="Draw weights from a fitted mixture; keep those with EVD below a threshold that are "
+        "farther than a minimum distance from every member kept so far.",
+    )
+    solutions.add_argument("world", type=Path, help="world file")
+    solutions.add_argument("result", type=Path, help="SIRL or DSIRL result file")
+    solutions.add_argument("--n", type=_int_at_least(1), default=5, help="members wanted (default: 5)")
+    solutions.add_argument("--evd-below", type=float, required=True, help="EVD threshold (aggregate below)")
+    solutions.add_argument(
+        "--aggregate", choices=("mean", "sum", "l2"), default="mean", help="EVD aggregate (default: mean)"
+    )
+    solutions.add_argument(
+        "--min-distance", type=float, required=True, help="minimum Frobenius distance between members"
+    )
+    solutions.add_argument("--max-draws", type=_int_at_least(1), default=10_000, help="draw budget (default: 10000)")
+    _add_seed(solutions)
+    _add_out(solutions, "solution set")
+    solutions.set_defaults(command=_cmd_solutions)
+
+    diagnose = commands.add_parser(
+        "diagnose",
+        parents=[quiet],
+        help="diagnostics of a result: summary of W, warnings, plots",
+        description="Print an ArviZ summary of a result's reward weights W and the diagnostics' warnings "
+        "(R-hat, ESS, divergences, chains; MCEM convergence, empty/collapsed/near-singular components; "
+        "optimiser convergence; non-finite values). See psirl.diagnostics.",
+    )
+    diagnose.add_argument("result", type=Path, help="result file (from psirl fit)")
+    diagnose.add_argument(
+        "--json", action="store_true", help="print one JSON object with keys method, summary, warnings"
+    )
+    diagnose.add_argument(
+        "--plots",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="write the method's PNGs into DIR (trace, mcem, mixture, optimization, reward)",
+    )
+    diagnose.add_argument(
+        "--world",
+        type=Path,
+        default=None,
+        metavar="WORLD.nc",
+        help="world file: grid size and true reward for the reward heat map of --plots",
+    )
+    diagnose.set_defaults(command=_cmd_diagnose)
+
+    report = commands.add_parser(
+        "report",
+        parents=[quiet],
+        help="render a results folder's report (report.md and a self-contained report.html)",
+        description="Render RESULTS_DIR/report.json (written by every experiment) as report.md and report.html "
+        "(figures embedded, no external resources). A folder of experiment folders gets one combined report.",
+    )
+    report.add_argument("results", type=Path, metavar="RESULTS_DIR", help="an experiment's output folder")
+    report.set_defaults(command=_cmd_report)
+
+    for register in _plugin_commands():
+        register(commands, [quiet])
+    return parser
+
+
+#: Entry-point group through which other packages add commands (``register(commands, parents)``); the
+#: experiments in analysis/ add ``compare`` and ``experiment`` this way (psirl does not import analysis/).
+COMMAND_GROUP = "psirl.commands"
+
+
+def _plugin_commands() -> list[Callable]:
+    from importlib.metadata import entry_points
+
+    found = []
+    for entry in sorted(entry_points(group=COMMAND_GROUP), key=lambda e: e.name):
+        try:
+            found.append(entry.load())
+        except ImportError as err:  # an installed plugin that cannot load must not break the other commands
+            print(f"psirl: warning: command {entry.name!r} unavailable: {_one_line(err)}", file=sys.stderr)
+    return found

@@ -1,0 +1,303 @@
+"""MCEM for SIRL as pure kernels, one function per equation of the paper (paper Section 3, Algorithm 1;
+design.md section 7).
+
+The reward weights ``W`` follow a Gaussian mixture ``h(W | Theta2)``. Each MCEM iteration ``t``
+(:func:`step`):
+
+1. draws ``W_i ~ h(. | Theta2^t)``, ``i = 1..N_t`` (:mod:`psirl.mixture`), and for each ``i`` a uniform
+   random subset ``O_i`` of ``ceil(eps * n)`` demos (:func:`subset_size`, :func:`draw_subsets`);
+2. first stage, :func:`first_stage_ascent`: ``W_i^m``, ``m`` gradient-ascent steps of rate ``lambda`` on
+   ``log g(O_i | W)`` for all ``i`` at once;
+3. second stage, :func:`fit_em`: EM fit of the K-component mixture to ``{W_i^m}``, warm-started from
+   ``Theta2^t``;
+4. the stopping statistic, :func:`mcem_relative_change`:
+   ``max_j |Theta^t_j - Theta^{t-1}_j| / (|Theta^t_j| + delta)``;
+5. the next sample size, :func:`next_sample_size`: ``N_{t+1} = min(growth * N_t, n_max)``.
+
+MCEM stops when the statistic is below ``eps_mcem`` ``n_consecutive`` (3) times in a row (Booth & Hobert
+1999), or after ``max_iterations`` (flagged not converged). ``Theta`` is the concatenation of (alpha, mu,
+Sigma) — or (alpha, mu) with ``stop_on="alpha_mu"`` — in the fixed component order. Label switching: EM is
+warm-started from the previous mixture, so component ``k`` keeps its identity from one iteration to the next;
+no relabelling is done, and the rule compares components index by index.
+
+:func:`init` and :func:`step` are pure: no clock, no host synchronisation; :class:`MCEMInfo`'s numbers are
+JAX scalars and its two timing fields are NaN. The driver :func:`psirl.irl.sirl.fit` runs the loop and owns
+the timing, progress display, checkpoint I/O and the EVD hook.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from psirl import mixture as gmm
+from psirl.irl.first_stage import Ascent, FirstStage
+
+__all__ = [
+    "SIRLConfig",
+    "MCEMState",
+    "MCEMInfo",
+    "init",
+    "step",
+    "first_stage_ascent",
+    "fit_em",
+    "mcem_relative_change",
+    "next_sample_size",
+    "subset_size",
+    "draw_subsets",
+    "mixture_mean",
+]
+
+
+@dataclasses.dataclass(frozen=True)
+class SIRLConfig:
+    """MCEM hyperparameters. Paper defaults: N_0 = 10 doubling, m = 20, lambda = 0.01, eps = 0.95, K = 3,
+    at most 1000 EM iterations. Not given by the paper (design.md section 7): delta = 1e-3, eps_mcem = 1e-2,
+    n_max = 5120, max_iterations = 15, EM tolerance 1e-6, covariance regularisation 1e-6.
+    """
+
+    n_components: int = 3
+    n0: int = 10
+    growth: int = 2
+    n_max: int = 5120
+    m_steps: int = 20
+    learning_rate: float = 0.01
+    eps: float = 0.95
+    max_em_iter: int = 1000
+    em_tol: float = 1e-6
+    reg_covar: float = 1e-6
+    covariance_type: str = "full"
+    delta: float = 1e-3
+    eps_mcem: float = 1e-2
+    n_consecutive: int = 3
+    max_iterations: int = 15
+    stop_on: str = "all"
+    init_scale: float = 1.0
+    n_draws: int = 1000
+
+    def __post_init__(self):
+        checks = [
+            (self.n_components >= 1, "n_components must be >= 1"),
+            (self.n0 >= 1, "n0 must be >= 1"),
+            (self.growth >= 1, "growth must be >= 1"),
+            (self.n_max >= self.n0, "n_max must be >= n0"),
+            (self.m_steps >= 1, "m_steps must be >= 1"),
+            (self.learning_rate > 0, "learning_rate must be > 0"),
+            (0 < self.eps <= 1, "eps must be in (0, 1]"),
+            (self.max_em_iter >= 1, "max_em_iter must be >= 1"),
+            (self.em_tol > 0, "em_tol must be > 0"),
+            (self.reg_covar >= 0, "reg_covar must be >= 0"),
+            (self.covariance_type in ("full", "diag"), "covariance_type must be 'full' or 'diag'"),
+            (self.delta > 0, "delta must be > 0"),
+            (self.eps_mcem > 0, "eps_mcem must be > 0"),
+            (self.n_consecutive >= 1, "n_consecutive must be >= 1"),
+            (self.max_iterations >= 1, "max_iterations must be >= 1"),
+            (self.stop_on in ("all", "alpha_mu"), "stop_on must be 'all' or 'alpha_mu'"),
+            (self.init_scale > 0, "init_scale must be > 0"),
+            (self.n_draws >= 1, "n_draws must be >= 1"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise ValueError(f"SIRLConfig: {message}")
+
+
+class MCEMState(NamedTuple):
+    """The resumable state of the MCEM loop (it carries its own key)."""
+
+    key: jax.Array
+    mixture: gmm.GaussianMixture  # Theta2^t
+    n_samples: int  # N_t
+    iteration: int  # t
+    stable_count: int  # consecutive iterations under eps_mcem
+    converged: bool
+
+
+class MCEMInfo(NamedTuple):
+    """What one MCEM iteration measured (trouble reported as data)."""
+
+    n_samples: int
+    relative_change: float
+    mean_log_likelihood: float
+    em_iterations: int
+    em_converged: bool
+    n_empty: int
+    n_nonfinite: int
+    wall_time: float
+    first_stage_time: float  # seconds in the m-step ascent (part of wall_time)
+
+
+def subset_size(n_demos: int, eps: float) -> int:
+    """``ceil(eps * n)`` demos per representative subset (at least 1, at most n)."""
+    return min(n_demos, max(1, math.ceil(eps * n_demos - 1e-9)))
+
+
+def draw_subsets(key: jax.Array, n_demos: int, n_samples: int, size: int) -> jax.Array:
+    """0/1 demo weights ``[n_demos, n_samples]``: per sample, a uniform random subset of ``size`` demos."""
+    u = jax.random.uniform(key, (n_samples, n_demos))
+    ranks = jnp.argsort(jnp.argsort(u, axis=1), axis=1)
+    return (ranks < size).T.astype(jnp.float32)
+
+
+def next_sample_size(n_samples: int, config: SIRLConfig) -> int:
+    """``N_{t+1} = min(growth * N_t, n_max)``: the Monte Carlo sample size of the next iteration."""
+    return min(int(n_samples) * config.growth, config.n_max)
+
+
+def mcem_relative_change(new, old, delta: float, *, stop_on: str = "all") -> jax.Array:
+    """``max_j |new_j - old_j| / (|new_j| + delta)``: the MCEM stopping statistic.
+
+    ``new`` and ``old`` are parameter vectors, or two :class:`~psirl.mixture.GaussianMixture` whose
+    parameters (alpha, mu, Sigma; ``stop_on="alpha_mu"``: alpha, mu) are flattened in component order.
+    Returns a JAX scalar (no host synchronisation).
+    """
+    if isinstance(new, gmm.GaussianMixture):
+        return _mixture_change(new, old, stop_on, float(delta))
+    return _vector_change(jnp.asarray(new), jnp.asarray(old), float(delta))
+
+
+@functools.partial(jax.jit, static_argnums=2)
+def _vector_change(new, old, delta):
+    return jnp.max(jnp.abs(new - old) / (jnp.abs(new) + delta))
+
+
+@functools.partial(jax.jit, static_argnums=(2, 3))
+def _mixture_change(new, old, stop_on, delta):
+    flat_new, flat_old = gmm.flatten_params(new, stop_on), gmm.flatten_params(old, stop_on)
+    return jnp.max(jnp.abs(flat_new - flat_old) / (jnp.abs(flat_new) + delta))
+
+
+def first_stage_ascent(
+    stage: FirstStage,
+    params: jax.Array,
+    demo_weights: jax.Array,
+    *,
+    m_steps: int,
+    learning_rate: float,
+    ascent: Any = None,
+):
+    """The first stage ``W_i^m``: ``m`` steps ``W <- W + lambda * grad log g(O_i | W)`` from each ``W_i^0``.
+
+    Parameters
+    ----------
+    stage : FirstStage
+        The batched likelihood gradient.
+    params : float[N, P]
+        The starts ``W_i^0`` (draws from the current mixture).
+    demo_weights : float[n, N]
+        0/1 indicators of each sample's demo subset ``O_i``.
+    m_steps, learning_rate
+        ``m`` and ``lambda``.
+    ascent : Ascent, optional
+        The compiled ascent for ``(stage, m_steps, learning_rate)`` (a loop passes the same one each call to
+        avoid recompiling); built here when not given.
+
+    Returns ``(W^m[N, P], log_g[N], n_nonfinite)``; ``log_g`` is the log-likelihood at the start of the last
+    step.
+    """
+    if ascent is None:
+        with Ascent(stage, m_steps=m_steps, learning_rate=learning_rate) as owned:
+            return owned(params, demo_weights)
+    return ascent(params, demo_weights)
+
+
+def fit_em(samples: jax.Array, sample_weight: jax.Array, init_mixture: gmm.GaussianMixture, config: SIRLConfig):
+    """The second stage: EM fit of the K-component mixture to the weighted samples ``W^m``, warm-started from
+    ``init_mixture`` (``Theta2^t``), with the config's covariance type, iteration cap, tolerance and
+    regularisation. Rows of weight 0 (padding, non-finite samples) do not count. Returns
+    ``(mixture, EMInfo)`` (:func:`psirl.mixture.fit_em`)."""
+    return gmm.fit_em(
+        samples,
+        init_mixture,
+        covariance_type=config.covariance_type,
+        max_iter=config.max_em_iter,
+        tol=config.em_tol,
+        reg_covar=config.reg_covar,
+        sample_weight=sample_weight,
+    )
+
+
+def init(key: jax.Array, *, n_params: int, config: SIRLConfig = SIRLConfig()) -> MCEMState:
+    """``Theta2^0``: alpha uniform, ``mu_k ~ N(0, s0^2 I)``, ``Sigma_k = s0^2 I``; ``N_0`` samples."""
+    key, k_init = jax.random.split(key)
+    mix = gmm.init_mixture(
+        k_init, n_components=config.n_components, n_features=int(n_params), init_scale=config.init_scale
+    )
+    return MCEMState(key, mix, int(config.n0), 0, 0, False)
+
+
+@jax.jit
+def _usable(w_m, n):
+    """Rows to fit: the first ``n`` (the rest pad the block) that are finite. Non-finite rows are zeroed,
+    because a zero weight does not cancel a NaN. Returns ``(x, weight, n_nonfinite among the first n)``."""
+    valid = jnp.arange(w_m.shape[0]) < n
+    finite = jnp.all(jnp.isfinite(w_m), axis=1)
+    x = jnp.where(finite[:, None], w_m, 0.0)
+    return x, (valid & finite).astype(w_m.dtype), jnp.sum(valid & ~finite)
+
+
+@functools.partial(jax.jit, static_argnums=(2, 3, 4))
+def _draw(key, mixture, size, n_demos, subset):
+    """``size`` weight draws from the mixture and a demo subset for each (one compiled call)."""
+    k_draw, k_subset = jax.random.split(key)
+    return gmm.sample(k_draw, mixture, size), draw_subsets(k_subset, n_demos, size, subset)
+
+
+@jax.jit
+def _mean_log_likelihood(log_g, weight):
+    valid = weight > 0
+    return jnp.sum(jnp.where(valid, log_g, 0.0)) / jnp.sum(valid)
+
+
+def step(
+    state: MCEMState, stage: FirstStage, *, config: SIRLConfig = SIRLConfig(), ascent: Any = None
+) -> tuple[MCEMState, MCEMInfo]:
+    """One MCEM iteration: draws, :func:`first_stage_ascent`, :func:`fit_em`, :func:`mcem_relative_change`,
+    :func:`next_sample_size`.
+
+    Pure: it reads no clock and does not wait for the device, so the returned state's ``stable_count`` and
+    ``converged`` and the info's numbers are JAX scalars (the info's ``wall_time`` and ``first_stage_time``
+    are NaN: the driver :func:`psirl.irl.sirl.fit` measures them). ``ascent`` is the compiled first stage;
+    pass the same one on every call (``fit`` does) to avoid recompiling. ``state.n_samples`` stays a Python
+    int: it fixes array shapes.
+    """
+    owned = ascent is None
+    if owned:
+        ascent = Ascent(stage, m_steps=config.m_steps, learning_rate=config.learning_rate)
+    key, k_step = jax.random.split(state.key)
+    n = int(state.n_samples)
+    padded = ascent.padded_size(n)  # draw whole blocks: the padding samples are real draws, never used
+    w, weights = _draw(k_step, state.mixture, padded, stage.n_demos, subset_size(stage.n_demos, config.eps))
+    w_m, log_g, _ = first_stage_ascent(
+        stage, w, weights, m_steps=config.m_steps, learning_rate=config.learning_rate, ascent=ascent
+    )
+    if owned:
+        ascent.close()  # its worker threads (the results are already computed: Ascent waits for its blocks)
+    x, weight, n_bad = _usable(w_m, n)
+    new_mixture, em_info = fit_em(x, weight, state.mixture, config)
+    change = mcem_relative_change(new_mixture, state.mixture, config.delta, stop_on=config.stop_on)
+    stable = jnp.where(change < config.eps_mcem, state.stable_count + 1, 0)
+    info = MCEMInfo(
+        n_samples=n,
+        relative_change=change,
+        mean_log_likelihood=_mean_log_likelihood(log_g, weight),
+        em_iterations=em_info.n_iter,
+        em_converged=em_info.converged,
+        n_empty=em_info.n_empty,
+        n_nonfinite=n_bad + em_info.n_nonfinite,
+        wall_time=math.nan,
+        first_stage_time=math.nan,
+    )
+    new_state = MCEMState(
+        key, new_mixture, next_sample_size(n, config), state.iteration + 1, stable, stable >= config.n_consecutive
+    )
+    return new_state, info
+
+
+def mixture_mean(mixture: gmm.GaussianMixture) -> jax.Array:
+    """``E[W] = sum_k alpha_k mu_k`` of the mixture."""
+    return jnp.einsum("k,kp->p", mixture.weights, mixture.means)

@@ -1,0 +1,156 @@
+"""The import structure of the package: no import cycle anywhere, and the layering rule.
+
+Every import statement of every module under ``psirl/``, ``models/`` and ``analysis/`` counts, including the
+ones inside functions (a lazy import is still a dependency); imports under ``if TYPE_CHECKING:`` do not.
+The layering rule (docs/design.md section 2): the library (``psirl.*``) never imports the model definitions
+(``psirl.models``) or the experiments (``psirl.analysis``), except the command line (``psirl.cli``, the top of
+the house, which chooses the default models); ``psirl.models`` never imports ``psirl.analysis``.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+#: Source folder -> the package it installs as (pyproject.toml's package-dir).
+FOLDERS = {"psirl": "psirl", "models": "psirl.models", "analysis": "psirl.analysis"}
+
+
+def _modules() -> dict[str, Path]:
+    found = {}
+    for folder, package in FOLDERS.items():
+        for path in sorted((ROOT / folder).rglob("*.py")):
+            parts = list(path.relative_to(ROOT / folder).with_suffix("").parts)
+            if parts[-1] == "__init__":
+                parts = parts[:-1]
+            found[".".join([package, *parts])] = path
+    return found
+
+
+MODULES = _modules()
+
+
+def _is_type_checking(node: ast.If) -> bool:
+    test = node.test
+    return (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or (
+        isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING"
+    )
+
+
+def _imported_names(tree: ast.AST) -> list[str]:
+    """Dotted names imported anywhere in ``tree`` (``from a import b`` gives ``a.b``, which may be a module)."""
+    names: list[str] = []
+
+    def visit(node):
+        if isinstance(node, ast.If) and _is_type_checking(node):
+            for child in node.orelse:
+                visit(child)
+            return
+        if isinstance(node, ast.Import):
+            names.extend(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names.append(node.module)
+            names.extend(f"{node.module}.{alias.name}" for alias in node.names)
+        for child in ast.iter_child_nodes(node):
+            visit(child)
+
+    visit(tree)
+    return names
+
+
+def _internal(name: str) -> str | None:
+    """The package module that importing ``name`` loads (its longest known prefix), or None if external."""
+    parts = name.split(".")
+    for end in range(len(parts), 0, -1):
+        candidate = ".".join(parts[:end])
+        if candidate in MODULES:
+            return candidate
+    return None
+
+
+def _graph() -> dict[str, set[str]]:
+    graph = {}
+    for module, path in MODULES.items():
+        targets = {_internal(n) for n in _imported_names(ast.parse(path.read_text(), str(path)))}
+        graph[module] = {t for t in targets if t is not None and t != module}
+    return graph
+
+
+GRAPH = _graph()
+
+
+def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """Strongly connected components with more than one module (Tarjan)."""
+    index, low, stack, on_stack, out = {}, {}, [], set(), []
+
+    def connect(v):
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                connect(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                component.append(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                out.append(sorted(component))
+
+    for v in sorted(graph):
+        if v not in index:
+            connect(v)
+    return out
+
+
+def test_the_walk_sees_the_package():
+    # the walker itself: it finds the modules and the edges it must (a broken walk would pass vacuously)
+    assert {"psirl.cli", "psirl.irl.sirl", "psirl.irl.mcem", "psirl.models.birl", "psirl.analysis.common"} <= set(
+        MODULES
+    )
+    assert "psirl.irl.birl" in GRAPH["psirl.models.birl"]
+    assert "psirl.irl.mcem" in GRAPH["psirl.irl.sirl"] and "psirl.io" in GRAPH["psirl.irl.sirl"]
+    assert "psirl.models.birl" in GRAPH["psirl.cli.methods"]  # a lazy import inside a function counts
+    assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+
+
+def test_no_import_cycle():
+    assert _cycles(GRAPH) == []
+
+
+@pytest.mark.parametrize("module", sorted(MODULES))
+def test_layering(module):
+    targets = GRAPH[module]
+    if module.startswith("psirl.analysis"):
+        return
+    if module.startswith("psirl.models"):
+        assert not {t for t in targets if t.startswith("psirl.analysis")}
+        return
+    if module == "psirl.cli" or module.startswith("psirl.cli."):
+        assert not {t for t in targets if t.startswith("psirl.analysis")}  # analysis/ adds commands by entry point
+        return
+    upward = {t for t in targets if t.startswith(("psirl.models", "psirl.analysis"))}
+    assert not upward, f"library module {module} imports {sorted(upward)}"
+
+
+def test_no_private_imports_across_packages():
+    """``from psirl.X import _name`` only inside the same package as psirl.X (models/dsirl.py once imported the
+    first stage's private ``_flat_spec``)."""
+    offenders = []
+    for module, path in MODULES.items():
+        if not module.startswith("psirl.models"):
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("psirl."):
+                offenders += [f"{module}: {node.module}.{a.name}" for a in node.names if a.name.startswith("_")]
+    assert offenders == []
