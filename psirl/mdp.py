@@ -16,6 +16,7 @@ Validation happens eagerly at public boundaries (:func:`make_mdp`, :func:`make_d
 
 from __future__ import annotations
 
+import numbers
 from typing import Any, NamedTuple
 
 import jax.numpy as jnp
@@ -347,11 +348,45 @@ def check_world(world: World) -> World:
         if grid * grid != n_states:
             raise ValueError(f"grid_size {grid} does not match the state count: {grid}x{grid} != {n_states} states")
         if objects.size:
-            from psirl.envs.objectworld import _check_objects
-
             n_colours = int(settings.get("n_colours", int(objects[:, 2:].max()) + 1))
-            _check_objects(objects.reshape(-1, 4).tolist(), grid, n_colours)
+            check_objects(objects.reshape(-1, 4).tolist(), grid, n_colours)
     return world
+
+
+_OBJECT_KEYS = ("x", "y", "inner", "outer")
+
+
+def check_objects(objects, n: int, n_colours: int) -> np.ndarray:
+    """Validate an object list of an ``n x n`` grid world with ``n_colours`` colours (each object
+    ``{"x", "y", "inner", "outer"}`` or ``(x, y, inner, outer)``, on distinct cells) and return it as int32
+    ``[n_objects, 4]``."""
+    rows = []
+    for i, obj in enumerate(objects):
+        if isinstance(obj, dict):
+            missing = [k for k in _OBJECT_KEYS if k not in obj]
+            if missing:
+                raise ValueError(f"object {i} lacks key(s) {missing}; objects need keys {_OBJECT_KEYS}")
+            obj = [obj[k] for k in _OBJECT_KEYS]
+        obj = list(np.asarray(obj).reshape(-1)) if isinstance(obj, np.ndarray) else list(obj)
+        if len(obj) != 4:
+            raise ValueError(f"object {i} must be (x, y, inner, outer), got {obj!r}")
+        for v in obj:
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral):
+                raise ValueError(f"object {i} must hold integers (x, y, inner, outer), got {obj!r}")
+        x, y, inner, outer = (int(v) for v in obj)
+        if not (0 <= x < n and 0 <= y < n):
+            raise ValueError(f"object {i} at cell ({x}, {y}) is outside the {n}x{n} grid")
+        for name, col in (("inner", inner), ("outer", outer)):
+            if not (0 <= col < n_colours):
+                raise ValueError(f"object {i} has {name} colour {col}, not in [0, {n_colours})")
+        rows.append((x, y, inner, outer))
+    objs = np.asarray(rows, dtype=np.int32).reshape(-1, 4)
+    cells = objs[:, 0] + n * objs[:, 1]
+    uniq, counts = np.unique(cells, return_counts=True)
+    if (counts > 1).any():
+        dup = int(uniq[counts > 1][0])
+        raise ValueError(f"duplicate cells: more than one object at cell ({dup % n}, {dup // n})")
+    return objs
 
 
 def check_features(features, n_states: int) -> np.ndarray:

@@ -24,6 +24,7 @@ import numpy as np
 
 from psirl.envs.gridworld import cell_coords, check_grid_size, check_wind, grid_transitions
 from psirl.mdp import World, make_mdp
+from psirl.mdp import check_objects as _check_objects
 
 #: Settings of each preset.
 #:
@@ -247,37 +248,3 @@ def _check_n_colours(n_colours) -> int:
     if isinstance(n_colours, bool) or not isinstance(n_colours, numbers.Integral) or n_colours < 2:
         raise ValueError(f"n_colours must be an integer >= 2 (the reward uses colours 0 and 1), got {n_colours!r}")
     return int(n_colours)
-
-
-_OBJECT_KEYS = ("x", "y", "inner", "outer")
-
-
-def _check_objects(objects, n: int, n_colours: int) -> np.ndarray:
-    """Validate an object list and return it as int32 ``[n_objects, 4]``."""
-    rows = []
-    for i, obj in enumerate(objects):
-        if isinstance(obj, dict):
-            missing = [k for k in _OBJECT_KEYS if k not in obj]
-            if missing:
-                raise ValueError(f"object {i} lacks key(s) {missing}; objects need keys {_OBJECT_KEYS}")
-            obj = [obj[k] for k in _OBJECT_KEYS]
-        obj = list(np.asarray(obj).reshape(-1)) if isinstance(obj, np.ndarray) else list(obj)
-        if len(obj) != 4:
-            raise ValueError(f"object {i} must be (x, y, inner, outer), got {obj!r}")
-        for v in obj:
-            if isinstance(v, bool) or not isinstance(v, numbers.Integral):
-                raise ValueError(f"object {i} must hold integers (x, y, inner, outer), got {obj!r}")
-        x, y, inner, outer = (int(v) for v in obj)
-        if not (0 <= x < n and 0 <= y < n):
-            raise ValueError(f"object {i} at cell ({x}, {y}) is outside the {n}x{n} grid")
-        for name, col in (("inner", inner), ("outer", outer)):
-            if not (0 <= col < n_colours):
-                raise ValueError(f"object {i} has {name} colour {col}, not in [0, {n_colours})")
-        rows.append((x, y, inner, outer))
-    objs = np.asarray(rows, dtype=np.int32).reshape(-1, 4)
-    cells = objs[:, 0] + n * objs[:, 1]
-    uniq, counts = np.unique(cells, return_counts=True)
-    if (counts > 1).any():
-        dup = int(uniq[counts > 1][0])
-        raise ValueError(f"duplicate cells: more than one object at cell ({dup % n}, {dup // n})")
-    return objs
