@@ -49,6 +49,7 @@ __all__ = [
     "resume_checkpoint",
     "RESULT_GROUPS",
     "check_result",
+    "nonfinite_parameters",
     "remove_stale_temporaries",
 ]
 
@@ -337,6 +338,29 @@ RESULT_GROUPS = {
     "dsirl": ("mixture", "mcem"),
     "birl": ("sample_stats",),
 }
+
+
+#: The headline parameters of a result: ``(group, variable)`` pairs checked by :func:`nonfinite_parameters`.
+HEADLINE_VARIABLES = (
+    ("posterior", "W"),
+    ("mixture", "weights"),
+    ("mixture", "means"),
+    ("mixture", "covariances"),
+)
+
+
+def nonfinite_parameters(tree: xr.DataTree) -> str | None:
+    """``None`` if the headline parameters of a result (:data:`HEADLINE_VARIABLES` present in it) are all
+    finite, else a description of the NaN / inf values found, e.g. ``"posterior/W: 4 of 4 values"``."""
+    found = []
+    for group, name in HEADLINE_VARIABLES:
+        if group in tree.children and name in tree[group].data_vars:
+            values = np.asarray(tree[group][name].values)
+            if np.issubdtype(values.dtype, np.number):
+                bad = int(np.sum(~np.isfinite(values)))
+                if bad:
+                    found.append(f"{group}/{name}: {bad} of {values.size} values")
+    return "; ".join(found) if found else None
 
 
 def check_result(tree: xr.DataTree) -> xr.DataTree:

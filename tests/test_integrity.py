@@ -500,3 +500,34 @@ def test_compare_reports_progress_within_a_long_method(capsys):
     assert err[-1].startswith("[recovery] trial 0 sirl") and "EVD mean" in err[-1]
     recovery.run_trial(recovery.Task(config, 0, False))
     assert capsys.readouterr().err == ""  # silent without progress
+
+
+# ------------------------------------------------------------------------------------- same-file checks
+
+
+def test_same_file_sees_through_dots_symlinks_and_hard_links(tmp_path):
+    from psirl.paths import check_outputs, same_file
+
+    a = tmp_path / "a.nc"
+    a.write_text("x")
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "link.nc").symlink_to(a)
+    os.link(a, tmp_path / "hard.nc")
+    for alias in (a, tmp_path / "sub" / ".." / "a.nc", tmp_path / "link.nc", tmp_path / "hard.nc"):
+        assert same_file(alias, a)
+    assert not same_file(tmp_path / "b.nc", a) and not same_file(tmp_path / "sub", a)
+    with pytest.raises(ValueError, match=r"--out .*link.nc is the same file as WORLD .*a.nc: refusing"):
+        check_outputs({"--out": tmp_path / "link.nc"}, {"WORLD": a, "DEMOS": None})
+    check_outputs({"--out": tmp_path / "b.nc", "--plots": None}, {"WORLD": a})
+
+
+def test_nonfinite_parameters_names_the_variables(problem):
+    from psirl.io import nonfinite_parameters, point_fit_datatree
+    from psirl.irl.maxent import PointFitConfig, fit_maxent
+
+    world, demos = problem
+    result = fit_maxent(jax.random.key(0), world.mdp, world.features, demos, config=PointFitConfig(epochs=2))
+    tree = point_fit_datatree(result, demos)
+    assert nonfinite_parameters(tree) is None
+    tree["posterior"]["W"] = tree["posterior"]["W"].copy(data=np.full((1, 1, 4), np.nan))
+    assert nonfinite_parameters(tree) == "posterior/W: 4 of 4 values"
