@@ -36,6 +36,7 @@ stays fast.
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 from psirl.cli.commands import FOUNDATION_METRICS, evaluate_result
 from psirl.cli.methods import (
@@ -69,9 +70,40 @@ __all__ = [
     "PRESET_CHOICES",
     "UsageError",
     "build_parser",
+    "check_paths",
     "evaluate_result",
     "main",
 ]
+
+
+#: Parsed options that name files a command reads, and those that name what it writes (``dest -> label``). A
+#: command may write none of its inputs: :func:`check_paths` refuses, before anything is read or written. A
+#: ``--checkpoint`` is read and written, so it may not be ``--out`` nor any other input.
+INPUT_OPTIONS = {
+    "world": "WORLD",
+    "demos": "DEMOS",
+    "result": "RESULT",
+    "objects": "--objects",
+    "checkpoint": "--checkpoint",
+}
+OUTPUT_OPTIONS = {"out": "--out", "plots": "--plots", "checkpoint": "--checkpoint"}
+
+
+def check_paths(args) -> None:
+    """Raise ``ValueError`` if an output path of the parsed command is one of its input paths (the same file
+    once resolved, through symbolic links or hard links: :func:`psirl.paths.same_file`)."""
+    from psirl.paths import check_outputs
+
+    def given(table):
+        return {label: getattr(args, dest, None) for dest, label in table.items()}
+
+    outputs, inputs = given(OUTPUT_OPTIONS), given(INPUT_OPTIONS)
+    if isinstance(outputs.get("--out"), Path) and args.command_name in ("compare", "experiment"):
+        return  # a results folder; these commands read no file
+    check_outputs(
+        {k: v for k, v in outputs.items() if isinstance(v, Path)},
+        {k: v for k, v in inputs.items() if isinstance(v, Path)},
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -81,6 +113,11 @@ def main(argv: list[str] | None = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as exit_:  # --help (0) or a usage error (2, already reported on one line)
         return 0 if exit_.code is None else int(exit_.code)
+    try:
+        check_paths(args)
+    except ValueError as err:
+        print(f"psirl: error: {_one_line(err)}", file=sys.stderr)
+        return 2
     try:
         if args.command_name not in ("world", "report"):  # commands that compute: reuse compiled code across runs
             from psirl.runtime import enable_compilation_cache

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 from pathlib import Path
 
 from psirl.cli.methods import FIT_METHODS, _stage_from_tree
@@ -26,6 +27,10 @@ def _read_layout(path: Path) -> list:
         raise FileNotFoundError(f"layout file not found: {path}") from None
     if not isinstance(layout, list):
         raise ValueError(f"layout file {path} must hold a JSON list of objects, got {type(layout).__name__}")
+    if not layout:
+        raise ValueError(
+            f"layout file {path} holds no objects: the true reward would be 0 in every state (nothing to learn)"
+        )
     for i, obj in enumerate(layout):
         if not isinstance(obj, dict | list):
             raise ValueError(
@@ -57,6 +62,14 @@ def _cmd_world(args: argparse.Namespace) -> int:
         n_objects = 25 if args.n_objects is None else args.n_objects
         world = objectworld(jax.random.key(args.seed), n_objects=n_objects, **options)
         world.settings["seed"] = args.seed
+    import numpy as np
+
+    if np.ptp(np.asarray(world.true_reward)) == 0:
+        print(
+            f"psirl: warning: the world's true reward is {float(world.true_reward[0]):g} in every state "
+            f"({len(world.objects)} objects): demos and EVD carry no information about it",
+            file=sys.stderr,
+        )
     save_world(world, args.out)
     _log(args, f"wrote {args.out}: {args.grid_size}x{args.grid_size} objectworld, {len(world.objects)} objects")
     return 0
@@ -88,24 +101,48 @@ def _cmd_demos(args: argparse.Namespace) -> int:
 
 
 def _load_world_and_demos(world_path: Path, demos_path: Path):
+    """The world and the demos, checked against it: indices in range, every step possible under its
+    dynamics (:func:`psirl.mdp.check_demo_dynamics`)."""
     from psirl.io import load_demos, load_world
-    from psirl.mdp import check_demos
+    from psirl.mdp import check_demo_dynamics
 
     world = load_world(world_path)
     demos = load_demos(demos_path)
     try:
-        demos = check_demos(demos, world.mdp)
+        demos = check_demo_dynamics(demos, world.mdp)
     except ValueError as err:
         raise ValueError(f"demos {demos_path} do not fit world {world_path}: {err}") from None
     return world, demos
 
 
+#: What to try when a method's fit diverges to NaN / inf.
+NONFINITE_HINTS = {
+    "maxent": "the gradient ascent diverged: try a smaller --lr or --optimizer adam",
+    "deepmaxent": "the gradient ascent diverged: try a smaller --lr or --optimizer adam",
+    "sirl": "the MCEM mixture diverged: try a smaller --init-scale or --lr",
+    "dsirl": "the MCEM mixture diverged: try a smaller --init-scale or --lr",
+    "birl": "the sampler diverged: try a smaller --prior-scale or --step-size",
+}
+
+
 def _cmd_fit(args: argparse.Namespace) -> int:
-    from psirl.io import save_result
+    from psirl.io import nonfinite_parameters, save_result
 
     world, demos = _load_world_and_demos(args.world, args.demos)
     _log(args, f"fitting {args.method} to {demos.n_demos} demos ...")
     tree = args.fit_method.run(args, world, demos)
+    bad = nonfinite_parameters(tree)
+    if bad is not None:
+        hint = NONFINITE_HINTS.get(args.method, "the fit diverged")
+        if not getattr(args, "keep_nonfinite", False):
+            raise ValueError(
+                f"fit {args.method}: the fitted parameters are not finite (NaN or inf in {bad}); {hint}. Nothing "
+                f"was written to {args.out} (--keep-nonfinite writes it anyway)"
+            )
+        print(
+            f"psirl: warning: fit {args.method}: NaN or inf in {bad} ({hint}); writing it (--keep-nonfinite)",
+            file=sys.stderr,
+        )
     tree.attrs.update(world_file=str(args.world), demos_file=str(args.demos))
     save_result(tree, args.out)
     _log(args, f"wrote {args.out}")
@@ -162,6 +199,20 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_world_fits_result(world, tree, world_path, result_path) -> None:
+    """Refuse a world whose state count differs from the result's rewards (the result was fitted elsewhere)."""
+    sizes = {}
+    for group in ("posterior", "mixture"):
+        if group in tree.children and "state" in tree[group].sizes:
+            sizes[group] = int(tree[group].sizes["state"])
+    for n in sizes.values():
+        if n != world.mdp.n_states:
+            raise ValueError(
+                f"world {world_path} has {world.mdp.n_states} states but result {result_path} has rewards over {n} "
+                "states: it was fitted on another world"
+            )
+
+
 def _cmd_solutions(args: argparse.Namespace) -> int:
     import jax
     import numpy as np
@@ -177,8 +228,14 @@ def _cmd_solutions(args: argparse.Namespace) -> int:
     if "mixture" not in tree.children:
         raise ValueError(f"{args.result} has no mixture group: solution sets need a SIRL or DSIRL result")
     m = tree["mixture"]
+    _check_world_fits_result(world, tree, args.world, args.result)
     mixture = GaussianMixture(*(jax.numpy.asarray(m[k].values) for k in ("weights", "means", "covariances")))
     stage = _stage_from_tree(world, tree)
+    if stage.n_params != m["means"].shape[1]:
+        raise ValueError(
+            f"world {args.world} has {world.features.shape[1]} features, giving {stage.n_params} reward "
+            f"parameters, but result {args.result} has {m['means'].shape[1]}: it was fitted on another world"
+        )
     evd_of = evd_function(world.mdp, world.true_reward)
     which = {"mean": 0, "sum": 1, "l2": 2}[args.aggregate]
     result = solution_set(

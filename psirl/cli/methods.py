@@ -180,6 +180,12 @@ def _run_mcem(args, world, demos, *, hidden=None):
         evd_fn=lambda w: evd_of(stage.reward(w[None]))[0][0],
         progress=not args.quiet and sys.stderr.isatty(),
         checkpoint=args.checkpoint,
+        identity={
+            "world": (world.mdp, world.features),
+            "demos": demos,
+            "model": "linear" if hidden is None else f"mlp{list(hidden)}",
+        },
+        notify=None if args.quiet else lambda message: print(f"psirl: {message}", file=sys.stderr),
     )
     extra = {"reward_model": "linear" if hidden is None else "mlp", "hidden": json.dumps(list(hidden or []))}
     return sirl_datatree(result, stage, demos, method=args.method, seed=args.seed, extra_attrs=extra)

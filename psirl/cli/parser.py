@@ -110,6 +110,11 @@ def build_parser() -> argparse.ArgumentParser:
         sub.add_argument("demos", type=Path, help="demos file")
         _add_seed(sub)
         _add_out(sub, "result")
+        sub.add_argument(
+            "--keep-nonfinite",
+            action="store_true",
+            help="write the result even if its parameters are NaN or infinite (default: refuse, write nothing)",
+        )
         method.add_arguments(sub)
         sub.set_defaults(command=_cmd_fit, fit_method=method)
 

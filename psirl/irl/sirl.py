@@ -128,6 +128,7 @@ def fit(
     callback: Any = None,
     checkpoint: Any = None,
     identity: dict | None = None,
+    notify: Any = None,
     memory_budget: int | str | None = None,
 ) -> SIRLResult:
     """Run MCEM to the stopping rule or ``max_iterations``.
@@ -156,6 +157,9 @@ def fit(
     identity : dict, optional
         Named parts of what determines the run beyond the first stage's arrays, config and key (e.g. the
         world, the demos and a model description), added to the checkpoint's fingerprint.
+    notify : callable, optional
+        ``notify(message)`` receives one-line notices such as resuming (and extending) a checkpoint; by
+        default they are printed to stderr with the progress lines.
     memory_budget : int or str, optional
         Bytes (or ``"4GiB"``) the first stage's sample blocks may use (:class:`~psirl.irl.first_stage.Ascent`;
         default half the available memory). It sets the block size, not the result: draws are made in whole
@@ -176,9 +180,12 @@ def fit(
         run_id = fingerprint(**{**parts, **(identity or {})})
     if checkpoint is not None and Path(checkpoint).exists():
         state, rows, notes = resume_checkpoint(checkpoint, config=config_dict, fingerprint=run_id)
-        if progress or (progress is None and sys.stderr.isatty()):
-            extra = f" ({'; '.join(notes)})" if notes else ""
-            print(f"[sirl] resuming {checkpoint} at iteration {state.iteration}{extra}", file=sys.stderr)
+        extra = f" ({'; '.join(notes)})" if notes else ""
+        message = f"resuming {checkpoint} at iteration {state.iteration}{extra}"
+        if notify is not None:
+            notify(message)
+        elif progress or (progress is None and sys.stderr.isatty()):
+            print(f"[sirl] {message}", file=sys.stderr)
     elif state is None:
         state = init(k_init, n_params=stage.n_params, config=config)
     show = _progress(progress)
