@@ -24,7 +24,12 @@ and a comparison of two reward distributions on the same world.
   ``near_singular_covariance``    condition number of ``Sigma_k`` > :data:`COND_MAX` (or not       SIRL/DSIRL
                                   positive definite)
   ``nonfinite_samples``           first-stage samples were non-finite (``mcem/n_nonfinite``)       SIRL/DSIRL
+  ``first_stage_diverging``       log g fell during some samples' m-step ascent                    SIRL/DSIRL
+                                  (``mcem/n_falling > 0``): the step is too large
+  ``degenerate_component``        EM refused a covariance update (not positive definite in        SIRL/DSIRL
+                                  float32; ``mcem/em_degenerate > 0`` after the first iteration)
   ``optimizer_not_converged``     ``optimization`` attrs ``converged=0``                           MaxEnt
+  ``optimizer_diverging``         the log-likelihood trace ends below where it started             MaxEnt
   ``nonfinite_values``            NaN/inf in posterior, mixture or optimization arrays             all
   ==============================  ==============================================================  ==========
 
@@ -333,6 +338,7 @@ def _check_mcem(tree: xr.DataTree, config: dict) -> list[Warning]:
                 None if max_em is None else float(max_em),
             )
         )
+    remedy = _remedy(config)
     n_nonfinite = np.asarray(mcem["n_nonfinite"].values) if "n_nonfinite" in mcem.data_vars else np.zeros(0)
     if np.sum(n_nonfinite) > 0:
         iters = np.flatnonzero(n_nonfinite > 0) + 1
@@ -340,12 +346,52 @@ def _check_mcem(tree: xr.DataTree, config: dict) -> list[Warning]:
             Warning(
                 "nonfinite_samples",
                 f"{int(np.sum(n_nonfinite))} non-finite first-stage sample(s) were dropped from EM "
-                f"(iterations {', '.join(map(str, iters[:10]))}{' ...' if len(iters) > 10 else ''}): "
-                "lower the learning rate",
+                f"(iterations {_iterations(iters)}): the ascent diverged; {remedy}",
+                0.0,
+            )
+        )
+    n_falling = np.asarray(mcem["n_falling"].values) if "n_falling" in mcem.data_vars else np.zeros(0)
+    if np.sum(n_falling) > 0:
+        iters = np.flatnonzero(n_falling > 0) + 1
+        n_samples = np.asarray(mcem["n_samples"].values) if "n_samples" in mcem.data_vars else None
+        worst = int(np.argmax(n_falling))
+        of = f" of {int(n_samples[worst])}" if n_samples is not None else ""
+        out.append(
+            Warning(
+                "first_stage_diverging",
+                f"log g fell during the m-step ascent of up to {int(n_falling[worst])}{of} samples (iteration "
+                f"{worst + 1}; iterations {_iterations(iters)}): the learning rate is too large for the "
+                f"gradient scale ({config.get('gradient_scale', 'sum')!r}); {remedy}",
+                0.0,
+            )
+        )
+    degenerate = np.asarray(mcem["em_degenerate"].values) if "em_degenerate" in mcem.data_vars else np.zeros(0)
+    # the first iteration fits K components to N_0 = 10 draws: too few points per component is expected there
+    if np.sum(degenerate[1:]) > 0:
+        iters = np.flatnonzero(degenerate[1:] > 0) + 2
+        out.append(
+            Warning(
+                "degenerate_component",
+                f"EM refused the covariance update of a component (not positive definite in float32; it kept "
+                f"its previous mean and covariance) at iterations {_iterations(iters)}: too few or too "
+                "spread-out first-stage samples per component; consider fewer components, diagonal covariances "
+                f"or a larger N_t; if the samples diverge, {remedy}",
                 0.0,
             )
         )
     return out
+
+
+def _iterations(iters: np.ndarray, limit: int = 10) -> str:
+    return f"{', '.join(map(str, iters[:limit]))}{' ...' if len(iters) > limit else ''}"
+
+
+def _remedy(config: dict) -> str:
+    """What to try against a diverging ascent, for the gradient scale the result was fitted on (results
+    written before the option existed were on the sum scale)."""
+    if config.get("gradient_scale", "sum") == "sum":
+        return "use --gradient-scale mean (a step on the average per-demonstration log-likelihood) or a smaller --lr"
+    return "use a smaller --lr"
 
 
 def _check_mixture(tree: xr.DataTree, config: dict) -> list[Warning]:
@@ -422,17 +468,31 @@ def _check_mixture(tree: xr.DataTree, config: dict) -> list[Warning]:
 
 def _check_optimization(tree: xr.DataTree, config: dict) -> list[Warning]:
     opt = _group(tree, "optimization")
-    if opt is None or "converged" not in opt.attrs or int(opt.attrs["converged"]):
+    if opt is None:
         return []
+    out = []
+    ll = np.asarray(opt["log_likelihood"].values, dtype=float) if "log_likelihood" in opt.data_vars else np.zeros(0)
+    if ll.size >= 2 and np.isfinite(ll[0]) and not ll[-1] >= ll[0] - 1e-4 * abs(ll[0]) - 1e-6:
+        out.append(
+            Warning(
+                "optimizer_diverging",
+                f"the log-likelihood fell from {_fmt(ll[0])} to {_fmt(ll[-1])} over {ll.size} epochs (gradient "
+                f"scale {config.get('gradient_scale', 'sum')!r}): the steps are too large; {_remedy(config)}",
+                None,
+            )
+        )
+    if "converged" not in opt.attrs or int(opt.attrs["converged"]):
+        return out
     grad = _last(opt, "grad_norm")
     tol = config.get("grad_tol")
     return [
+        *out,
         Warning(
             "optimizer_not_converged",
             f"the optimiser stopped after {opt.sizes.get('epoch', '?')} epochs with gradient norm "
             f"{_fmt(grad)} per demo step, above grad_tol={_fmt(tol)}: more epochs or a larger rate",
             None if tol is None else float(tol),
-        )
+        ),
     ]
 
 

@@ -295,6 +295,7 @@ def point_fit_datatree(result, demos: Demos, *, seed=None) -> xr.DataTree:
         },
         attrs={"converged": int(result.converged), "wall_time": float(result.wall_time)},
     )
+    optimization["log_likelihood"].attrs["scale"] = _likelihood_scale(result.config)
     attrs = _root_attrs(result.method, result.config, seed, {"reward_model": result.reward_model})
     return xr.DataTree.from_dict(
         {
@@ -304,6 +305,13 @@ def point_fit_datatree(result, demos: Demos, *, seed=None) -> xr.DataTree:
             "observed_data": demos_dataset(demos),
         }
     )
+
+
+def _likelihood_scale(config: dict) -> str:
+    """The scale a fit's reported log g is on (``gradient_scale`` of its config; older fits: the sum)."""
+    from psirl.likelihood import scale_description
+
+    return scale_description(config.get("gradient_scale", "sum"))
 
 
 def save_result(tree: xr.DataTree, path) -> Path:
@@ -427,6 +435,8 @@ def sirl_datatree(result, stage, demos: Demos, *, method: str = "sirl", seed=Non
         }
     )
     mcem = xr.Dataset({k: (("iteration",), np.asarray(v)) for k, v in result.history.items()})
+    if "mean_log_likelihood" in mcem.data_vars:
+        mcem["mean_log_likelihood"].attrs["scale"] = _likelihood_scale(result.config)
     mcem.attrs.update({"converged": int(result.converged), "n_iterations": int(result.state.iteration)})
     attrs = _root_attrs(method, result.config, seed, extra_attrs)
     attrs["converged"] = int(result.converged)

@@ -11,6 +11,14 @@ horizon-``H`` recursion (the dynamics are time-homogeneous), so ragged demos sha
 
 Demo subsets (SIRL's representative trajectory class) enter as non-negative demo weights ``w[n, b]``: sample
 ``b`` scores ``sum_i w[i, b] log g_i``.
+
+Gradient scale (design.md section 6). The fits ascend ``(1/|O|) log g(O | W)``, the **average
+per-demonstration** log-likelihood, by default (``gradient_scale="mean"``), or the sum ``log g(O | W)``
+(``"sum"``). The functions here compute the sum; :func:`demo_scale` gives the factor ``1/|O_b|`` (or 1) of
+each sample, by which the optimisers multiply both the gradient and the reported ``log g``. On the mean scale
+a fixed learning rate is the same step at every number of demos, as in the widely used NumPy MaxEnt that the
+paper's objectworld baselines follow (it divides the expert feature expectations and the expected visitation
+by the number of trajectories); on the sum scale the step grows with the number (and length) of the demos.
 """
 
 from __future__ import annotations
@@ -27,6 +35,10 @@ from psirl.mdp import Demos, TabularMDP
 from psirl.planning import expected_next, finite_horizon_backups, propagate, soft_value_iteration
 
 __all__ = [
+    "GRADIENT_SCALES",
+    "check_gradient_scale",
+    "demo_scale",
+    "scale_description",
     "DemoCounts",
     "demo_counts",
     "weighted_counts",
@@ -35,6 +47,37 @@ __all__ = [
     "maxent_reward_gradient",
     "trajectory_likelihood",
 ]
+
+
+#: The gradient scales: ``"mean"`` (default) ascends ``(1/|O|) log g(O | W)``, ``"sum"`` ascends ``log g(O | W)``.
+GRADIENT_SCALES = ("mean", "sum")
+
+
+def check_gradient_scale(gradient_scale: str) -> str:
+    """``gradient_scale`` if it is one of :data:`GRADIENT_SCALES`, else a ``ValueError`` naming the choices."""
+    if gradient_scale not in GRADIENT_SCALES:
+        raise ValueError(
+            f"gradient_scale must be one of {', '.join(repr(g) for g in GRADIENT_SCALES)}, got {gradient_scale!r}"
+        )
+    return gradient_scale
+
+
+def scale_description(gradient_scale: str) -> str:
+    """What a reported ``log g`` is on ``gradient_scale`` (stored beside every reported likelihood)."""
+    if check_gradient_scale(gradient_scale) == "mean":
+        return "mean: (1/|O|) log g(O | W), the average per-demonstration log-likelihood"
+    return "sum: log g(O | W), summed over the demonstrations"
+
+
+def demo_scale(demo_weights: jax.Array, gradient_scale: str) -> jax.Array:
+    """Per-sample factor ``[B]`` that puts the sum ``sum_i w[i, b] log g_i`` (and its gradient) on
+    ``gradient_scale``: ``1 / sum_i w[i, b]`` (``1/|O_b|`` for 0/1 subset indicators) for ``"mean"``, 1 for
+    ``"sum"``. A sample with no demo weight gets 0 on the mean scale (its gradient is 0 anyway)."""
+    check_gradient_scale(gradient_scale)
+    total = jnp.sum(demo_weights, axis=0)
+    if gradient_scale == "sum":
+        return jnp.ones_like(total)
+    return jnp.where(total > 0, 1.0 / jnp.where(total > 0, total, 1.0), 0.0)
 
 
 class DemoCounts(NamedTuple):

@@ -22,7 +22,14 @@ Conventions:
   mean and covariance; its weight takes the M-step value (about 0, kept positive by the ``10 * eps``
   guard) so that the weights stay a probability vector. Empty components are counted in
   :attr:`EMInfo.n_empty`.
-- Nothing under ``jit`` raises: trouble (empty components, non-finite values) is reported in
+- Full covariances get, besides ``reg_covar``, a round-off floor ``D eps max_j (S_k)_jj`` (see :func:`m_step`):
+  with about as few points in a component as there are dimensions (SIRL's first iteration: ``N_0 = 10``
+  draws, 3 components in 4 dimensions) the float32 scatter is rank-deficient and its round-off can exceed
+  ``reg_covar``, which made EM return NaN weights, means and covariances. A *degenerate* component whose
+  M-step covariance still fails to factor (or whose parameters are not finite) keeps its previous mean and
+  covariance, like an empty one, and is counted in :attr:`EMInfo.n_degenerate`. So finite data and a finite,
+  positive-definite start never give non-finite parameters.
+- Nothing under ``jit`` raises: trouble (empty or degenerate components, non-finite values) is reported in
   :class:`EMInfo`.
 """
 
@@ -89,7 +96,12 @@ class EMInfo(NamedTuple):
     n_empty : int32
         Number of components that were empty (see :data:`EMPTY_COMPONENT_THRESHOLD`) at the last M step.
     n_nonfinite : int32
-        Number of non-finite entries in the returned parameters (0 for a healthy fit).
+        Number of non-finite entries in the returned parameters (0 for a healthy fit; always 0 for finite
+        data and a finite positive-definite start).
+    n_degenerate : int32
+        Number of components whose M-step update was refused at some iteration (covariance not positive
+        definite in the working precision, or non-finite parameters): they kept their previous mean and
+        covariance there.
     """
 
     n_iter: Any
@@ -97,6 +109,7 @@ class EMInfo(NamedTuple):
     log_likelihood: Any
     n_empty: Any
     n_nonfinite: Any
+    n_degenerate: Any = 0
 
 
 def init_mixture(
@@ -208,8 +221,11 @@ def _m_step(
     diff = x[:, None, :] - means[None, :, :]  # [N, K, D]
     eye = jnp.eye(n_features, dtype=x.dtype)
     if covariance_type == "full":
-        covariances = jnp.einsum("nk,nkd,nke->kde", wresp, diff, diff) / nk[:, None, None]
-        covariances = covariances + reg_covar * eye
+        scatter = jnp.einsum("nk,nkd,nke->kde", wresp, diff, diff) / nk[:, None, None]
+        # reg_covar plus a round-off floor D * eps * max_j S_jj: a rank-deficient scatter computed in float32
+        # has round-off of that size, which reg_covar alone may not cover (negligible in float64)
+        floor = n_features * jnp.finfo(x.dtype).eps * jnp.max(jnp.diagonal(scatter, axis1=-2, axis2=-1), axis=-1)
+        covariances = scatter + (reg_covar + floor)[:, None, None] * eye
     else:
         var = jnp.einsum("nk,nkd->kd", wresp, diff**2) / nk[:, None] + reg_covar
         covariances = var[:, :, None] * eye
@@ -236,8 +252,11 @@ def m_step(
     """M step: maximise the expected complete-data log-likelihood given responsibilities.
 
     With ``n_k = sum_i w_i r_ik + 10 eps`` (scikit-learn's guard), ``alpha_k = n_k / sum_j n_j``,
-    ``mu_k = sum_i w_i r_ik x_i / n_k`` and ``Sigma_k = sum_i w_i r_ik (x_i - mu_k)(x_i - mu_k)^T / n_k +
-    reg_covar * I`` (only the diagonal of it for ``"diag"``). ``w_i = 1`` without ``sample_weight``.
+    ``mu_k = sum_i w_i r_ik x_i / n_k`` and ``Sigma_k = S_k + reg_covar * I`` with the scatter ``S_k = sum_i
+    w_i r_ik (x_i - mu_k)(x_i - mu_k)^T / n_k`` (only its diagonal for ``"diag"``). ``w_i = 1`` without
+    ``sample_weight``. Full covariances also get a round-off floor ``D eps max_j (S_k)_jj`` on the diagonal
+    (``eps`` of the data's dtype: about ``5e-7`` times the largest variance in float32 with D = 4, negligible in
+    float64), so that a rank-deficient scatter stays positive definite in the working precision.
 
     Parameters
     ----------
@@ -347,28 +366,62 @@ def _fit_em(
     neg_inf = jnp.asarray(-jnp.inf, dtype=x.dtype)
 
     def cond(carry):
-        n_iter, _, lower_bound, converged, _ = carry
+        n_iter, _, lower_bound, converged, _, _ = carry
         healthy = jnp.isfinite(lower_bound) | (n_iter == 0)
         return (n_iter < max_iter) & ~converged & healthy
 
     def body(carry):
-        n_iter, mixture, prev_lower_bound, _, _ = carry
-        resp, lower_bound = _e_step(mixture, x, sample_weight, diag=diag)
+        n_iter, previous, prev_lower_bound, _, _, degenerate_ever = carry
+        resp, lower_bound = _e_step(previous, x, sample_weight, diag=diag)
         mixture, empty = _m_step(
             x,
             resp,
             covariance_type=covariance_type,
             reg_covar=reg_covar,
             sample_weight=sample_weight,
-            previous=mixture,
+            previous=previous,
         )
+        degenerate = _degenerate(mixture, diag=diag)
+        mixture = GaussianMixture(
+            jnp.where(jnp.all(jnp.isfinite(mixture.weights)), mixture.weights, previous.weights),
+            jnp.where(degenerate[:, None], previous.means, mixture.means),
+            jnp.where(degenerate[:, None, None], previous.covariances, mixture.covariances),
+        )
+        # a non-finite E step (e.g. a start that is not positive definite) keeps the previous parameters
+        keep = jnp.isfinite(lower_bound)
+        mixture = jax.tree.map(lambda new, old: jnp.where(keep, new, old), mixture, previous)
         converged = jnp.abs(lower_bound - prev_lower_bound) < tol
-        return n_iter + 1, mixture, lower_bound, converged, jnp.sum(empty).astype(jnp.int32)
+        return (
+            n_iter + 1,
+            mixture,
+            lower_bound,
+            converged,
+            jnp.sum(empty).astype(jnp.int32),
+            degenerate_ever | (degenerate & keep),
+        )
 
-    carry = (jnp.int32(0), init, neg_inf, jnp.bool_(False), jnp.int32(0))
-    n_iter, mixture, lower_bound, converged, n_empty = jax.lax.while_loop(cond, body, carry)
-    info = EMInfo(n_iter, converged, lower_bound, n_empty, _count_nonfinite(mixture))
+    n_comp = init.means.shape[0]
+    carry = (jnp.int32(0), init, neg_inf, jnp.bool_(False), jnp.int32(0), jnp.zeros((n_comp,), bool))
+    n_iter, mixture, lower_bound, converged, n_empty, degenerate = jax.lax.while_loop(cond, body, carry)
+    info = EMInfo(
+        n_iter, converged, lower_bound, n_empty, _count_nonfinite(mixture), jnp.sum(degenerate).astype(jnp.int32)
+    )
     return mixture, info
+
+
+def _degenerate(mixture: GaussianMixture, *, diag: bool) -> jax.Array:
+    """Components ``[K]`` whose parameters are not finite or whose covariance is not positive definite in the
+    working precision (its Cholesky factorisation fails; for diagonal covariances, a variance <= 0)."""
+    cov = mixture.covariances
+    n_features = cov.shape[-1]
+    finite = jnp.all(jnp.isfinite(mixture.means), axis=-1) & jnp.all(jnp.isfinite(cov), axis=(-2, -1))
+    if diag:
+        pd = jnp.all(jnp.diagonal(cov, axis1=-2, axis2=-1) > 0, axis=-1)
+    else:
+        safe = jnp.where(finite[:, None, None], cov, jnp.eye(n_features, dtype=cov.dtype))
+        pivots = jnp.diagonal(jnp.linalg.cholesky(safe), axis1=-2, axis2=-1)
+        pd = jnp.all(jnp.isfinite(pivots) & (pivots > 0), axis=-1)
+    return ~(finite & pd)
 
 
 def as_distribution(mixture: GaussianMixture) -> dist.MixtureSameFamily:

@@ -116,7 +116,9 @@ def test_sgd_log_likelihood_increases(maxent_fit):
     ll = np.asarray(maxent_fit.log_likelihood)
     assert np.isfinite(ll).all()
     assert np.mean(np.diff(ll) >= 0) >= 0.9  # (mostly) monotone for small-step gradient ascent
-    assert ll[-1] > ll[0] + 100.0  # and it moves a lot (from about -640 to -240 here)
+    # and it moves a lot: per demo (the default mean scale) from about -12.9 to -8.1 here (the sum scale's
+    # -640 to -240 over the 50 demos, at 50 times the step)
+    assert ll[-1] > ll[0] + 2.0
     gn = np.asarray(maxent_fit.grad_norm)
     assert gn[-1] < gn[0]
 
@@ -124,10 +126,14 @@ def test_sgd_log_likelihood_increases(maxent_fit):
 # ----------------------------------------------------------------------------- the exact update
 
 
-def test_linear_sgd_steps_are_feature_count_differences(problem):
-    """fit_point with sgd takes ``w <- w + lr F^T (empirical - expected)``, checked step by step in NumPy."""
+@pytest.mark.parametrize("scale", ["sum", "mean"])
+def test_linear_sgd_steps_are_feature_count_differences(problem, scale):
+    """fit_point with sgd takes ``w <- w + lr c F^T (empirical - expected)``, ``c = 1`` on the sum scale and
+    ``1/n`` on the mean scale (as the NumPy MaxEnt that divides by the number of trajectories), and records
+    ``c log g``: checked step by step in NumPy."""
     gw, demos, coords = problem
-    config = PointFitConfig(epochs=3, learning_rate=0.01, optimizer="sgd")
+    config = PointFitConfig(epochs=3, learning_rate=0.01, optimizer="sgd", gradient_scale=scale)
+    c = 1.0 if scale == "sum" else 1.0 / N_DEMOS
     model = rewards.linear(coords.shape[1], init_scale=config.init_scale)
     fit = fit_point(jax.random.key(12), gw.mdp, coords, demos, model, config=config)
     w = np.asarray(rewards.flat(model, jax.random.key(12))[0], np.float64)
@@ -137,9 +143,9 @@ def test_linear_sgd_steps_are_feature_count_differences(problem):
     for epoch in range(config.epochs):
         log_g, grad = np_maxent_step(t, f, demos, w)
         # float32 fit vs float64 NumPy: relative agreement ~1e-6; 1e-4 leaves room for the sums over 400 steps
-        assert float(fit.log_likelihood[epoch]) == pytest.approx(log_g, rel=1e-4)
+        assert float(fit.log_likelihood[epoch]) == pytest.approx(c * log_g, rel=1e-4)
         assert float(fit.grad_norm[epoch]) == pytest.approx(np.linalg.norm(grad) / n_steps, rel=1e-4)
-        w = w + config.learning_rate * grad
+        w = w + config.learning_rate * c * grad
     np.testing.assert_allclose(np.asarray(fit.params), w, rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(np.asarray(fit.reward), f @ w, rtol=1e-4, atol=1e-5)
 
@@ -201,6 +207,7 @@ def test_point_fit_datatree_round_trip(problem, maxent_fit, tmp_path):
             "optimizer": "sgd",
             "init_scale": 1.0,
             "grad_tol": 1e-3,
+            "gradient_scale": "mean",
         }
     )
     assert int(attrs["seed"]) == 10 and attrs["reward_model"] == "linear"

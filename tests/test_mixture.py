@@ -215,10 +215,70 @@ def test_empty_component_keeps_its_parameters(x64):
 def test_nonfinite_data_is_reported_not_raised(x64):
     x = planted_data(2)
     x[5, 0] = np.nan
-    fit, info = mx.fit_em(jnp.asarray(x), random_start(x))
-    assert int(info.n_nonfinite) > 0
+    init = random_start(x)
+    fit, info = mx.fit_em(jnp.asarray(x), init)
+    assert not np.isfinite(float(info.log_likelihood))  # reported as data
     assert not bool(info.converged)
     assert int(info.n_iter) == 1  # the loop stops at the first non-finite log-likelihood
+    # ... and the NaN does not leak into the parameters: the start is kept
+    assert int(info.n_nonfinite) == 0
+    for leaf, start in zip(fit, init, strict=True):
+        np.testing.assert_array_equal(leaf, start)
+
+
+def test_rank_deficient_components_in_float32_stay_positive_definite():
+    """SIRL's first MCEM iteration at init scale 10 (issue 12 item 2): 10 finite draws, 3 full-covariance
+    components in 4 dimensions. A component holding ~3 points has a rank-2 scatter; in float32 its round-off
+    (~1e-7 x |Sigma| ~ 1e-5) exceeded reg_covar = 1e-6, the covariance was not positive definite, and EM
+    returned NaN weights, means and covariances (at its 4th iteration, measured before the fix). The M step's
+    round-off floor keeps every covariance positive definite, also in exact (float64) arithmetic."""
+    x = np.array(
+        [
+            [1.579, -14.111, -5.276, 14.562],
+            [-1.583, 0.666, -0.676, 1.317],
+            [-17.665, 16.196, -11.294, 13.547],
+            [0.115, -5.579, 5.371, 0.062],
+            [-26.327, -18.605, -12.239, -5.786],
+            [-7.803, -2.436, -7.809, 1.012],
+            [-14.451, -9.839, -3.183, -7.313],
+            [-24.533, -13.532, 5.032, 14.391],
+            [-11.662, -14.870, 0.480, 0.033],
+            [-6.459, 3.647, -5.133, 6.336],
+        ],
+        dtype=np.float32,
+    )
+    init = mx.init_mixture(jax.random.key(3), n_components=3, n_features=4, init_scale=10.0)
+    fit, info = mx.fit_em(jnp.asarray(x), init, max_iter=1000)
+    assert int(info.n_nonfinite) == 0 and np.isfinite(float(info.log_likelihood))
+    for leaf in fit:
+        assert np.all(np.isfinite(np.asarray(leaf)))
+    np.testing.assert_allclose(float(np.sum(fit.weights)), 1.0, rtol=1e-5)
+    assert np.all(np.linalg.eigvalsh(np.asarray(fit.covariances, dtype=np.float64)) > 0)
+    # each component holds 3-4 of the 10 points: rank-deficient scatters, so the floor is what keeps them PD
+    resp, _ = mx.e_step(fit, jnp.asarray(x))
+    assert np.all(np.asarray(resp).sum(axis=0) < 4.5)
+
+
+def test_overflowing_component_keeps_its_parameters():
+    """Finite float32 data whose scatter overflows (values ~1e20: a diverged first stage) used to give inf/NaN
+    parameters; the degenerate component keeps its previous mean and covariance instead."""
+    rng = np.random.default_rng(0)
+    far = 1e19 * (1.0 + 2.0 * rng.standard_normal((10, 2)))  # squared deviations ~4e38 sum past float32's 3.4e38
+    x = np.concatenate([rng.standard_normal((40, 2)), far]).astype(np.float32)
+    init = mx.GaussianMixture(
+        jnp.asarray([0.5, 0.5]),
+        jnp.asarray([[0.0, 0.0], [1e19, 1e19]]),
+        jnp.asarray([np.eye(2), 1e38 * np.eye(2)]),  # the far component's start covers its points: a finite E step
+    )
+    fit, info = mx.fit_em(jnp.asarray(x), init, max_iter=50)
+    assert np.isfinite(float(info.log_likelihood))
+    assert int(info.n_nonfinite) == 0 and int(info.n_degenerate) >= 1
+    for leaf in fit:
+        assert np.all(np.isfinite(np.asarray(leaf)))
+    np.testing.assert_allclose(float(np.sum(fit.weights)), 1.0, rtol=1e-5)
+    # negative control: well-conditioned data never trips the guard
+    _, healthy = mx.fit_em(jnp.asarray(planted_data(2), dtype=jnp.float32), random_start(planted_data(2)))
+    assert int(healthy.n_degenerate) == 0
 
 
 def test_float32_default_fits_close_to_float64():

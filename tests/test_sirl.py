@@ -112,6 +112,7 @@ def analytic_config(**kwargs) -> sirl.SIRLConfig:
         max_iterations=12,
         eps_mcem=1e-12,  # never stops early
         n_draws=64,
+        gradient_scale="sum",  # the stand-in log g is not a sum over demos: ascend it as it is
     )
     base.update(kwargs)
     return sirl.SIRLConfig(**base)
@@ -179,7 +180,7 @@ def test_numpyro_first_stage_one_step_is_the_analytic_gradient():
     """One ascent step is ``W + lam * grad`` with ``grad = -a (W - c_O)``; log_g is evaluated at W."""
     w = jax.random.normal(jax.random.key(0), (7, D)) * 3.0
     subsets = sirl.draw_subsets(jax.random.key(1), N_DEMOS, 7, K_SUB)
-    w_1, log_g, n_bad = ascend(STAGE, w, subsets, m_steps=1, learning_rate=0.5)
+    w_1, log_g, n_bad, _ = ascend(STAGE, w, subsets, m_steps=1, learning_rate=0.5, gradient_scale="sum")
     c_o = np.asarray(subsets, np.float64).T @ C_NP / K_SUB
     diff = np.asarray(w, np.float64) - c_o
     np.testing.assert_allclose((np.asarray(w_1) - np.asarray(w)) / 0.5, -CURVATURE * diff, atol=1e-5)
@@ -212,10 +213,10 @@ def test_ascent_matches_closed_form():
     w_prev, _ = closed_form(w, subsets, m_steps=M_STEPS - 1)
     expected_log_g = -0.5 * CURVATURE * np.sum((w_prev - c_o) ** 2, axis=1)
     for ascent in (
-        Ascent(STAGE, m_steps=M_STEPS, learning_rate=LAM),  # the default chunk, as fit uses
-        Ascent(STAGE, m_steps=M_STEPS, learning_rate=LAM, chunk=16),
+        Ascent(STAGE, m_steps=M_STEPS, learning_rate=LAM, gradient_scale="sum"),  # the default chunk, as fit uses
+        Ascent(STAGE, m_steps=M_STEPS, learning_rate=LAM, chunk=16, gradient_scale="sum"),
     ):
-        w_m, log_g, n_bad = ascent(w, subsets)
+        w_m, log_g, n_bad, _ = ascent(w, subsets)
         assert w_m.shape == (n, D) and log_g.shape == (n,)
         np.testing.assert_allclose(w_m, expected, rtol=0, atol=2e-5)
         np.testing.assert_allclose(log_g, expected_log_g, rtol=1e-4, atol=1e-6)
@@ -225,7 +226,7 @@ def test_ascent_matches_closed_form():
 def test_ascend_other_rate_and_steps():
     w = jnp.asarray([[10.0, -10.0], [0.0, 0.0], [1.0, 2.0], [-3.0, 0.5]])
     subsets = sirl.draw_subsets(jax.random.key(1), N_DEMOS, 4, 19)
-    w_m, _, _ = ascend(STAGE, w, subsets, m_steps=7, learning_rate=0.1)
+    w_m, *_ = ascend(STAGE, w, subsets, m_steps=7, learning_rate=0.1, gradient_scale="sum")
     expected, _ = closed_form(w, subsets, m_steps=7, lam=0.1)
     np.testing.assert_allclose(w_m, expected, atol=2e-5)
 
@@ -451,8 +452,11 @@ def test_same_seed_same_result_analytic():
 
 #: Fast-test budget on the paper's world (the slow tests use the full defaults). One sample size for all
 #: iterations: every new N_t costs a round of compilations, and on this world 256 samples from the start
-#: give the same mixture-mean EVDs as the paper's 10, 20, ..., 320 (measured on worlds 0-2).
-FAST_CONFIG = sirl.SIRLConfig(n0=256, growth=1, n_max=256, max_iterations=6)
+#: give the same mixture-mean EVDs as the paper's 10, 20, ..., 320 (measured on worlds 0-2). 10 iterations:
+#: on the default (mean) gradient scale each iteration moves W by 1/19 of the sum scale's step, and on world
+#: 0 the mixture mean needs 8 iterations to settle (EVD 11.5, 11.5, 10.8, 7.3, 2.6, 0.98, 0.90, 0.60, 0.60,
+#: 0.56; sum scale: 0.39 after 6).
+FAST_CONFIG = sirl.SIRLConfig(n0=256, growth=1, n_max=256, max_iterations=10)
 
 
 def paper_world(seed: int):
@@ -504,11 +508,12 @@ def test_same_seed_same_result_models_sirl(paper):
     assert not np.array_equal(a.draws, c.draws)
 
 
-# Measured (key 100 + world seed): SIRL mixture-mean EVD after FAST_CONFIG's 6 iterations, worlds 0 / 1 / 2:
-# 0.394 / 0.108 / 0.191 (0.38 / 0.11 / 0.19 with the paper's doubling 10..320); with the full defaults (15
-# iterations, N_t up to 5120, not converged on any of the three, as design.md section 7 predicts): 0.381 /
-# 0.108 / 0.240. The mean EVD of 200 draws from Theta2^0: 4.64 / 4.34 / 4.71 (25% quantiles 1.02 / 0.54 /
-# 0.89). The ratio asked for, 0.2, leaves a factor 2.4 of room on world 0 (ratio 0.085) and more elsewhere.
+# Measured (key 100 + world seed), default (mean) gradient scale: SIRL mixture-mean EVD after FAST_CONFIG's 10
+# iterations, worlds 0 / 1 / 2: 0.563 / 0.096 / 0.216; with the full defaults (15 iterations, N_t up to 5120, not
+# converged on any of the three, as design.md section 7 predicts): 0.528 / 0.106 / 0.216. On the sum scale
+# (6 iterations of 256 / full defaults): 0.394 / 0.108 / 0.191 and 0.381 / 0.108 / 0.240. The mean EVD of 200
+# draws from Theta2^0: 4.64 / 4.34 / 4.71 (25% quantiles 1.02 / 0.54 / 0.89). The ratio asked for, 0.2, leaves
+# a factor 1.6 of room on world 0 (ratio 0.12) and more elsewhere.
 EVD_RATIO = 0.2
 
 

@@ -14,6 +14,10 @@ function serves every Monte Carlo sample size ``N_t``. The block size comes from
 stage's per-sample footprint (:mod:`psirl.memory`): for the maxent stage ``H x S x A`` floats per sample,
 the time-dependent policies that the backward pass hands to the forward pass. An :class:`Ascent` owns its
 compiled function and its thread pool; close it (or use it as a context manager) to release the threads.
+
+``grad`` is that of ``(1/|O_i|) log g(O_i | W)`` (``gradient_scale="mean"``, the default: the average
+per-demonstration log-likelihood) or of ``log g(O_i | W)`` (``"sum"``). A stage computes the sum and the
+ascent applies the scale per sample, so any stage (also a user's NumPyro likelihood) gets both.
 """
 
 from __future__ import annotations
@@ -32,10 +36,19 @@ import numpy as np
 from numpyro.infer.util import log_density
 
 from psirl import memory, rewards
-from psirl.likelihood import demo_counts, maxent_reward_gradient, weighted_counts
+from psirl.likelihood import check_gradient_scale, demo_counts, demo_scale, maxent_reward_gradient, weighted_counts
 from psirl.mdp import Demos, TabularMDP, check_demos, check_features
 
-__all__ = ["FirstStage", "maxent_first_stage", "numpyro_first_stage", "maxent_footprint", "ascend", "DEFAULT_CHUNK"]
+__all__ = [
+    "FirstStage",
+    "Ascent",
+    "AscentResult",
+    "maxent_first_stage",
+    "numpyro_first_stage",
+    "maxent_footprint",
+    "ascend",
+    "DEFAULT_CHUNK",
+]
 
 #: The largest number of samples per compiled first-stage call (:data:`psirl.memory.MAX_BLOCK`); smaller
 #: blocks are used when the memory budget requires it. MCEM draws samples in whole blocks of this size.
@@ -159,29 +172,52 @@ def numpyro_first_stage(
 
 
 @functools.lru_cache(maxsize=64)
-def _ascent_fn(gradient: Callable, prepare: Callable | None, m_steps: int, learning_rate: float):
+def _ascent_fn(gradient: Callable, prepare: Callable | None, m_steps: int, learning_rate: float, gradient_scale: str):
     def run(data, params, demo_weights):
         context = demo_weights if prepare is None else prepare(data, demo_weights)
+        # per-sample 1/|O_i| (mean scale) or 1 (sum): the step is lr * scale * grad of the sum log g
+        scale = demo_scale(demo_weights, gradient_scale)
+        rate = learning_rate * scale[:, None]
 
         def body(_, p):
-            return p + learning_rate * gradient(data, p, context)[0]
+            return p + rate * gradient(data, p, context)[0]
 
-        # log g is only reported for the last step: leaving it out of the loop lets XLA drop its computation
-        p = jax.lax.fori_loop(0, m_steps - 1, body, params)
+        # log g is computed at the first and the last step only (a falling log g flags a diverging ascent);
+        # leaving it out of the loop lets XLA drop its computation there
+        g, log_g_start = gradient(data, params, context)
+        if m_steps == 1:
+            return params + rate * g, log_g_start * scale, log_g_start * scale
+        p = jax.lax.fori_loop(0, m_steps - 2, body, params + rate * g)
         g, log_g = gradient(data, p, context)
-        return p + learning_rate * g, log_g
+        return p + rate * g, log_g * scale, log_g_start * scale
 
     return jax.jit(run)
 
 
+class AscentResult(NamedTuple):
+    """What one m-step ascent returns (trouble reported as data).
+
+    ``log_g`` and ``log_g_start`` are on the ascent's gradient scale (``(1/|O_i|) log g`` for ``"mean"``).
+    """
+
+    params: jax.Array  # W^m [N, P]
+    log_g: jax.Array  # [N], at the start of the m-th (last) step
+    n_nonfinite: jax.Array  # samples with a non-finite entry in W^m
+    log_g_start: jax.Array  # [N], at the start W^0 of the ascent
+
+
 class Ascent:
-    """Compiled m-step ascent for one (stage, m, lr): call it on any number of samples.
+    """Compiled m-step ascent for one (stage, m, lr, gradient scale): call it on any number of samples.
 
     Parameters
     ----------
     stage : FirstStage
     m_steps, learning_rate
         ``m`` and ``lambda`` of the paper's first stage.
+    gradient_scale : {"mean", "sum"}
+        ``"mean"`` (default) ascends ``(1/|O_i|) log g(O_i | W)``: sample ``i`` steps by ``lr / |O_i| * grad``
+        with ``|O_i| = sum_n demo_weights[n, i]``; ``"sum"`` ascends ``log g(O_i | W)`` itself (see
+        :mod:`psirl.likelihood`).
     chunk : int, optional
         Samples per compiled call on each device. Default: the largest power of two ``<= DEFAULT_CHUNK``
         whose working memory (``stage.footprint`` per sample) fits ``memory_budget``.
@@ -201,8 +237,10 @@ class Ascent:
         learning_rate: float,
         chunk: int | None = None,
         memory_budget: int | str | None = None,
+        gradient_scale: str = "mean",
     ):
         self.stage = stage
+        self.gradient_scale = check_gradient_scale(gradient_scale)
         self.memory_budget = memory.default_budget() if memory_budget is None else memory.parse_bytes(memory_budget)
         per_sample = stage.footprint or 1
         max_workers = _cpu_workers()
@@ -216,9 +254,9 @@ class Ascent:
             block = int(chunk)
             workers = max(1, min(max_workers, self.memory_budget // max(1, block * per_sample * jax.device_count())))
         self.chunk, self.workers = block, workers
-        # compiled functions are cached per (gradient, prepare, m, lr): one compilation per shape serves
+        # compiled functions are cached per (gradient, prepare, m, lr, scale): one compilation per shape serves
         # every Ascent and every world
-        self._run = _ascent_fn(stage.gradient, stage.prepare, int(m_steps), float(learning_rate))
+        self._run = _ascent_fn(stage.gradient, stage.prepare, int(m_steps), float(learning_rate), gradient_scale)
         self._pool: ThreadPoolExecutor | None = None
         self._lock = threading.Lock()
         self._closed = False
@@ -258,12 +296,14 @@ class Ascent:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def __call__(self, params: jax.Array, demo_weights: jax.Array):
-        """``params[N, P]``, ``demo_weights[n, N]`` -> ``(W^m[N, P], log_g[N], n_nonfinite)``.
+    def __call__(self, params: jax.Array, demo_weights: jax.Array) -> AscentResult:
+        """``params[N, P]``, ``demo_weights[n, N]`` -> :class:`AscentResult` ``(W^m[N, P], log_g[N],
+        n_nonfinite, log_g_start[N])``.
 
         Samples run in blocks of :attr:`block` (the last one padded), so the ascent compiles once for every
         ``N``; callers that pass ``N = padded_size(N)`` avoid the padding copies. ``log_g`` is the
-        log-likelihood at the start of the m-th (last) ascent step. The result does not depend on the thread
+        log-likelihood at the start of the m-th (last) ascent step, ``log_g_start`` at ``W^0``, both on the
+        gradient scale. The result does not depend on the thread
         schedule (blocks are independent and joined in order).
         """
         if self._closed:
@@ -282,8 +322,10 @@ class Ascent:
         n_blocks = padded // size
         pool = self._executor() if n_blocks > 1 else None
         outs = list(pool.map(run_block, range(n_blocks))) if pool else [run_block(i) for i in range(n_blocks)]
-        p, log_g, n_bad = _join(tuple(o[0] for o in outs), tuple(o[1] for o in outs), n)
-        return p, log_g, n_bad
+        p, log_g, n_bad, log_g_start = _join(
+            tuple(o[0] for o in outs), tuple(o[1] for o in outs), tuple(o[2] for o in outs), n
+        )
+        return AscentResult(p, log_g, n_bad, log_g_start)
 
 
 @functools.partial(jax.jit, static_argnums=2)
@@ -300,10 +342,11 @@ def _block(x, i, size, axis):
     return jax.lax.slice_in_dim(x, i * size, (i + 1) * size, axis=axis)
 
 
-@functools.partial(jax.jit, static_argnums=2)
-def _join(params, log_g, n):
+@functools.partial(jax.jit, static_argnums=3)
+def _join(params, log_g, log_g_start, n):
     p = jnp.concatenate(params)[:n]
-    return p, jnp.concatenate(log_g)[:n], jnp.sum(~jnp.all(jnp.isfinite(p), axis=1))
+    n_bad = jnp.sum(~jnp.all(jnp.isfinite(p), axis=1))
+    return p, jnp.concatenate(log_g)[:n], n_bad, jnp.concatenate(log_g_start)[:n]
 
 
 def _cpu_workers() -> int:
@@ -342,7 +385,9 @@ def ascend(
     learning_rate: float,
     chunk: int | None = None,
     memory_budget: int | str | None = None,
-):
+    gradient_scale: str = "mean",
+) -> AscentResult:
     """One-off convenience wrapper of :class:`Ascent` (loops should keep one Ascent)."""
-    with Ascent(stage, m_steps=m_steps, learning_rate=learning_rate, chunk=chunk, memory_budget=memory_budget) as a:
+    options = dict(chunk=chunk, memory_budget=memory_budget, gradient_scale=gradient_scale)
+    with Ascent(stage, m_steps=m_steps, learning_rate=learning_rate, **options) as a:
         return a(params, demo_weights)

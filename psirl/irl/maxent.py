@@ -4,6 +4,11 @@ Both maximise the maxent-form trajectory likelihood (psirl.likelihood) by gradie
 in the reward model: linear in the features for MaxEnt, an MLP (two sigmoid hidden layers by default) for
 Deep MaxEnt. The reward gradient is the analytic visitation difference, pulled back through the reward model
 by a vector-Jacobian product (for a linear model this is the classic feature-count difference).
+
+Both ascend ``(1/n) log g(O | W)``, the average per-demonstration log-likelihood, by default
+(``gradient_scale="mean"``, as the widely used NumPy MaxEnt that the paper's baselines follow: it divides the
+expert feature expectations and the expected visitation by the number of trajectories), or ``log g(O | W)``
+(``"sum"``); the recorded ``log_likelihood`` trace is on that scale (design.md section 6).
 """
 
 from __future__ import annotations
@@ -18,7 +23,7 @@ import jax.numpy as jnp
 import optax
 
 from psirl import rewards
-from psirl.likelihood import demo_counts, maxent_reward_gradient, weighted_counts
+from psirl.likelihood import check_gradient_scale, demo_counts, demo_scale, maxent_reward_gradient, weighted_counts
 from psirl.mdp import Demos, TabularMDP, check_demos, check_features
 
 __all__ = ["PointFitConfig", "PointFitResult", "fit_point", "fit_maxent", "fit_deep_maxent", "make_optimizer"]
@@ -29,7 +34,9 @@ class PointFitConfig:
     """Hyperparameters of a MaxEnt-style fit (recorded in the result's attrs).
 
     The defaults are the paper's budget for its baselines (20 epochs, rate 0.01, plain gradient ascent);
-    ``grad_tol`` is the per-demo-step gradient norm below which the fit counts as converged.
+    ``grad_tol`` is the per-demo-step gradient norm below which the fit counts as converged (the norm of the
+    summed gradient over the number of demo steps, the same on either scale). ``gradient_scale``: ascend
+    ``(1/n) log g`` (``"mean"``, default) or ``log g`` (``"sum"``).
     """
 
     epochs: int = 20
@@ -37,6 +44,7 @@ class PointFitConfig:
     optimizer: str = "sgd"
     init_scale: float = 1.0
     grad_tol: float = 1e-3
+    gradient_scale: str = "mean"
 
     def __post_init__(self):
         if int(self.epochs) < 1:
@@ -47,6 +55,7 @@ class PointFitConfig:
             raise ValueError(f"unknown optimizer {self.optimizer!r}; expected one of {', '.join(OPTIMIZERS)}")
         if not self.init_scale > 0:
             raise ValueError(f"init_scale must be > 0, got {self.init_scale}")
+        check_gradient_scale(self.gradient_scale)
 
 
 OPTIMIZERS = {"sgd": optax.sgd, "adam": optax.adam}
@@ -63,7 +72,7 @@ class PointFitResult(NamedTuple):
     method: str
     params: jax.Array  # flat parameter vector [P]
     reward: jax.Array  # r[S]
-    log_likelihood: jax.Array  # [epochs], before each update
+    log_likelihood: jax.Array  # [epochs], before each update, on config.gradient_scale
     grad_norm: jax.Array  # [epochs], per demo step
     converged: bool
     config: dict
@@ -81,15 +90,18 @@ def fit_point(
     config: PointFitConfig = PointFitConfig(),
     method: str = "maxent",
 ) -> PointFitResult:
-    """Gradient ascent on the maxent-form likelihood of ``demos`` over the parameters of ``model``."""
+    """Gradient ascent on the maxent-form likelihood of ``demos`` over the parameters of ``model``
+    (``(1/n) log g`` or ``log g``, by ``config.gradient_scale``)."""
     features = jnp.asarray(check_features(features, mdp.n_states))
     demos = check_demos(demos, mdp)
     counts = demo_counts(demos, mdp.n_states, dtype=features.dtype)
-    empirical, starts = weighted_counts(counts, jnp.ones((demos.n_demos, 1), features.dtype))
+    ones = jnp.ones((demos.n_demos, 1), features.dtype)
+    empirical, starts = weighted_counts(counts, ones)
+    scale = demo_scale(ones, config.gradient_scale)[0]  # 1/n or 1
     params0, unravel = rewards.flat(model, key)
     t0 = time.perf_counter()
     params, ll, gn = jax.block_until_ready(
-        _ascend(model, unravel, config, mdp, features, empirical, starts, params0, float(demos.mask.sum()))
+        _ascend(model, unravel, config, mdp, features, empirical, starts, params0, float(demos.mask.sum()), scale)
     )
     wall = time.perf_counter() - t0
     reward = model.apply(unravel(params), features)
@@ -107,8 +119,8 @@ def fit_point(
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 2))
-def _ascend(model, unravel, config, mdp, features, empirical, starts, params0, n_steps):
-    """``config.epochs`` optimiser steps on the maxent likelihood (compiled once per model and config)."""
+def _ascend(model, unravel, config, mdp, features, empirical, starts, params0, n_steps, scale):
+    """``config.epochs`` optimiser steps on ``scale * log g`` (compiled once per model and config)."""
     opt = make_optimizer(config.optimizer, config.learning_rate)
 
     def reward_of(p):
@@ -119,8 +131,8 @@ def _ascend(model, unravel, config, mdp, features, empirical, starts, params0, n
         r, pullback = jax.vjp(reward_of, p)
         g_r, log_g = maxent_reward_gradient(mdp, r, empirical, starts)
         (g,) = pullback(g_r)
-        updates, opt_state = opt.update(-g, opt_state, p)  # ascent
-        return (optax.apply_updates(p, updates), opt_state), (log_g[0], jnp.linalg.norm(g) / n_steps)
+        updates, opt_state = opt.update(-scale * g, opt_state, p)  # ascent
+        return (optax.apply_updates(p, updates), opt_state), (scale * log_g[0], jnp.linalg.norm(g) / n_steps)
 
     (p, _), (ll, gn) = jax.lax.scan(epoch, (params0, opt.init(params0)), None, length=config.epochs)
     return p, ll, gn

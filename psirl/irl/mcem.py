@@ -7,7 +7,8 @@ The reward weights ``W`` follow a Gaussian mixture ``h(W | Theta2)``. Each MCEM 
 1. draws ``W_i ~ h(. | Theta2^t)``, ``i = 1..N_t`` (:mod:`psirl.mixture`), and for each ``i`` a uniform
    random subset ``O_i`` of ``ceil(eps * n)`` demos (:func:`subset_size`, :func:`draw_subsets`);
 2. first stage, :func:`first_stage_ascent`: ``W_i^m``, ``m`` gradient-ascent steps of rate ``lambda`` on
-   ``log g(O_i | W)`` for all ``i`` at once;
+   ``(1/|O_i|) log g(O_i | W)``, the average per-demonstration log-likelihood (``gradient_scale="mean"``, the
+   default; ``"sum"``: on ``log g(O_i | W)``, design.md section 6) for all ``i`` at once;
 3. second stage, :func:`fit_em`: EM fit of the K-component mixture to ``{W_i^m}``, warm-started from
    ``Theta2^t``;
 4. the stopping statistic, :func:`mcem_relative_change`:
@@ -23,6 +24,12 @@ no relabelling is done, and the rule compares components index by index.
 :func:`init` and :func:`step` are pure: no clock, no host synchronisation; :class:`MCEMInfo`'s numbers are
 JAX scalars and its two timing fields are NaN. The driver :func:`psirl.irl.sirl.fit` runs the loop and owns
 the timing, progress display, checkpoint I/O and the EVD hook.
+
+Divergence is reported as data in :class:`MCEMInfo`: ``n_nonfinite`` first-stage samples (dropped from EM),
+``n_falling`` samples whose ``log g`` fell during their m-step ascent (the step is too large for the
+likelihood), ``em_degenerate`` components whose covariance update EM refused, and EM's own log-likelihood
+``em_log_likelihood`` (non-finite when the samples lie far outside every component). The driver stops at the
+first iteration whose mixture is non-finite or whose samples cannot be fitted.
 """
 
 from __future__ import annotations
@@ -37,6 +44,7 @@ import jax.numpy as jnp
 
 from psirl import mixture as gmm
 from psirl.irl.first_stage import Ascent, FirstStage
+from psirl.likelihood import GRADIENT_SCALES
 
 __all__ = [
     "SIRLConfig",
@@ -45,6 +53,7 @@ __all__ = [
     "init",
     "step",
     "first_stage_ascent",
+    "count_falling",
     "fit_em",
     "mcem_relative_change",
     "next_sample_size",
@@ -59,6 +68,8 @@ class SIRLConfig:
     """MCEM hyperparameters. Paper defaults: N_0 = 10 doubling, m = 20, lambda = 0.01, eps = 0.95, K = 3,
     at most 1000 EM iterations. Not given by the paper (design.md section 7): delta = 1e-3, eps_mcem = 1e-2,
     n_max = 5120, max_iterations = 15, EM tolerance 1e-6, covariance regularisation 1e-6.
+    ``gradient_scale``: the first stage ascends ``(1/|O_i|) log g(O_i | W)`` (``"mean"``, default) or
+    ``log g(O_i | W)`` (``"sum"``), design.md section 6; ``mean_log_likelihood`` is reported on that scale.
     """
 
     n_components: int = 3
@@ -79,6 +90,7 @@ class SIRLConfig:
     stop_on: str = "all"
     init_scale: float = 1.0
     n_draws: int = 1000
+    gradient_scale: str = "mean"
 
     def __post_init__(self):
         checks = [
@@ -100,6 +112,7 @@ class SIRLConfig:
             (self.stop_on in ("all", "alpha_mu"), "stop_on must be 'all' or 'alpha_mu'"),
             (self.init_scale > 0, "init_scale must be > 0"),
             (self.n_draws >= 1, "n_draws must be >= 1"),
+            (self.gradient_scale in GRADIENT_SCALES, f"gradient_scale must be one of {', '.join(GRADIENT_SCALES)}"),
         ]
         for ok, message in checks:
             if not ok:
@@ -118,7 +131,16 @@ class MCEMState(NamedTuple):
 
 
 class MCEMInfo(NamedTuple):
-    """What one MCEM iteration measured (trouble reported as data)."""
+    """What one MCEM iteration measured (trouble reported as data).
+
+    ``mean_log_likelihood`` is the mean over the (finite) samples of ``log g`` at the start of their last
+    ascent step, on the config's gradient scale (per demonstration for ``"mean"``). ``n_nonfinite``: samples
+    with a non-finite ``W^m`` (dropped from EM) plus non-finite mixture entries; ``n_falling``: finite samples
+    whose ``log g`` fell during the ascent (a diverging ascent: the step is too large); ``em_degenerate``:
+    components whose covariance update EM refused (not positive definite in float32; they kept their previous
+    parameters); ``em_log_likelihood``: EM's mean log-likelihood of the samples (non-finite when the samples
+    lie far outside every component: EM then keeps the previous mixture).
+    """
 
     n_samples: int
     relative_change: float
@@ -129,6 +151,14 @@ class MCEMInfo(NamedTuple):
     n_nonfinite: int
     wall_time: float
     first_stage_time: float  # seconds in the m-step ascent (part of wall_time)
+    n_falling: int = 0
+    em_degenerate: int = 0
+    em_log_likelihood: float = math.nan
+
+
+#: A sample's ascent counts as falling when its log g dropped by more than this fraction of |log g| plus
+#: 1e-3 (an absolute floor for log g near 0): float32 round-off of a converged ascent stays far below it.
+FALLING_TOLERANCE = 1e-4
 
 
 def subset_size(n_demos: int, eps: float) -> int:
@@ -178,9 +208,11 @@ def first_stage_ascent(
     *,
     m_steps: int,
     learning_rate: float,
+    gradient_scale: str = "mean",
     ascent: Any = None,
 ):
-    """The first stage ``W_i^m``: ``m`` steps ``W <- W + lambda * grad log g(O_i | W)`` from each ``W_i^0``.
+    """The first stage ``W_i^m``: ``m`` steps ``W <- W + lambda * grad c_i log g(O_i | W)`` from each
+    ``W_i^0``, with ``c_i = 1/|O_i|`` (``gradient_scale="mean"``) or 1 (``"sum"``).
 
     Parameters
     ----------
@@ -192,15 +224,19 @@ def first_stage_ascent(
         0/1 indicators of each sample's demo subset ``O_i``.
     m_steps, learning_rate
         ``m`` and ``lambda``.
+    gradient_scale : {"mean", "sum"}
+        The scale of the ascended log-likelihood.
     ascent : Ascent, optional
-        The compiled ascent for ``(stage, m_steps, learning_rate)`` (a loop passes the same one each call to
-        avoid recompiling); built here when not given.
+        The compiled ascent for ``(stage, m_steps, learning_rate, gradient_scale)`` (a loop passes the same one
+        each call to avoid recompiling); built here when not given.
 
-    Returns ``(W^m[N, P], log_g[N], n_nonfinite)``; ``log_g`` is the log-likelihood at the start of the last
-    step.
+    Returns an :class:`~psirl.irl.first_stage.AscentResult` ``(W^m[N, P], log_g[N], n_nonfinite,
+    log_g_start[N])``; ``log_g`` is the log-likelihood at the start of the last step, ``log_g_start`` at
+    ``W^0``, both on the gradient scale.
     """
     if ascent is None:
-        with Ascent(stage, m_steps=m_steps, learning_rate=learning_rate) as owned:
+        options = dict(m_steps=m_steps, learning_rate=learning_rate, gradient_scale=gradient_scale)
+        with Ascent(stage, **options) as owned:
             return owned(params, demo_weights)
     return ascent(params, demo_weights)
 
@@ -228,6 +264,15 @@ def init(key: jax.Array, *, n_params: int, config: SIRLConfig = SIRLConfig()) ->
         k_init, n_components=config.n_components, n_features=int(n_params), init_scale=config.init_scale
     )
     return MCEMState(key, mix, int(config.n0), 0, 0, False)
+
+
+@jax.jit
+def count_falling(log_g, log_g_start, valid):
+    """Valid samples whose log g fell during the ascent, from ``log_g_start`` to ``log_g``, by more than the
+    round-off tolerance ``FALLING_TOLERANCE |log_g_start| + 1e-3`` (a JAX scalar)."""
+    drop = log_g_start - log_g
+    tol = FALLING_TOLERANCE * jnp.abs(log_g_start) + 1e-3
+    return jnp.sum(valid & jnp.isfinite(log_g_start) & ~(drop <= tol))
 
 
 @jax.jit
@@ -267,13 +312,21 @@ def step(
     """
     owned = ascent is None
     if owned:
-        ascent = Ascent(stage, m_steps=config.m_steps, learning_rate=config.learning_rate)
+        ascent = Ascent(
+            stage, m_steps=config.m_steps, learning_rate=config.learning_rate, gradient_scale=config.gradient_scale
+        )
     key, k_step = jax.random.split(state.key)
     n = int(state.n_samples)
     padded = ascent.padded_size(n)  # draw whole blocks: the padding samples are real draws, never used
     w, weights = _draw(k_step, state.mixture, padded, stage.n_demos, subset_size(stage.n_demos, config.eps))
-    w_m, log_g, _ = first_stage_ascent(
-        stage, w, weights, m_steps=config.m_steps, learning_rate=config.learning_rate, ascent=ascent
+    w_m, log_g, _, log_g_start = first_stage_ascent(
+        stage,
+        w,
+        weights,
+        m_steps=config.m_steps,
+        learning_rate=config.learning_rate,
+        gradient_scale=config.gradient_scale,
+        ascent=ascent,
     )
     if owned:
         ascent.close()  # its worker threads (the results are already computed: Ascent waits for its blocks)
@@ -291,6 +344,9 @@ def step(
         n_nonfinite=n_bad + em_info.n_nonfinite,
         wall_time=math.nan,
         first_stage_time=math.nan,
+        n_falling=count_falling(log_g, log_g_start, weight > 0),
+        em_degenerate=em_info.n_degenerate,
+        em_log_likelihood=em_info.log_likelihood,
     )
     new_state = MCEMState(
         key, new_mixture, next_sample_size(n, config), state.iteration + 1, stable, stable >= config.n_consecutive

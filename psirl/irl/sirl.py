@@ -5,17 +5,24 @@ equation — :func:`first_stage_ascent` (``W^m``), :func:`fit_em` (second stage)
 (stopping statistic), :func:`next_sample_size` (``N_t``) — and :func:`init` / :func:`step` over
 :class:`MCEMState` (which carries its key). :func:`fit` is the driver: the loop to the stopping rule, the
 timing of each iteration, the progress display, checkpoint I/O, the EVD hook and the history.
+
+Divergence: the kernels report it as data (:class:`MCEMInfo` ``n_nonfinite``, ``n_falling``,
+``em_degenerate``, ``em_log_likelihood``); :func:`fit` stops with a :class:`DivergenceError` (naming the
+iteration, the likely cause and the remedy) at the first iteration whose mixture is non-finite, whose
+first-stage samples are all non-finite or which EM cannot fit; the checkpoint keeps the last good state.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import sys
 import time
 from pathlib import Path
 from typing import Any, NamedTuple
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from psirl import mixture as gmm
@@ -38,6 +45,7 @@ from psirl.irl.mcem import (
 
 __all__ = [
     "SIRLConfig",
+    "DivergenceError",
     "MCEMState",
     "MCEMInfo",
     "SIRLResult",
@@ -63,6 +71,62 @@ class SIRLResult(NamedTuple):
     draws: jax.Array  # W draws [n_draws, P] from the final mixture
     state: MCEMState
     config: dict
+
+
+class DivergenceError(ValueError):
+    """MCEM stopped because an iteration produced a non-finite mixture, only non-finite first-stage samples,
+    or samples EM could not fit.
+
+    ``iteration`` is the failing iteration (1-based), ``info`` its :class:`MCEMInfo`, ``state`` the last good
+    state and ``history`` the rows of the good iterations before it (the data, kept for inspection).
+    """
+
+    def __init__(self, message: str, *, iteration: int, info: MCEMInfo, state: MCEMState, history: list[dict]):
+        super().__init__(message)
+        self.iteration, self.info, self.state, self.history = iteration, info, state, history
+
+
+def remedy(gradient_scale: str) -> str:
+    """What to try against a diverging first stage, for a run on ``gradient_scale``."""
+    if gradient_scale == "sum":
+        return (
+            "use gradient_scale='mean' (--gradient-scale mean: a step on the average per-demonstration "
+            "log-likelihood) or a smaller learning rate (--lr)"
+        )
+    return "use a smaller learning rate (--lr) or fewer ascent steps (--m-steps), or a smaller --init-scale"
+
+
+def _divergence(state: MCEMState, info: MCEMInfo, config: SIRLConfig) -> str | None:
+    """The message of a diverged iteration, else None."""
+    mix_finite = all(bool(jnp.all(jnp.isfinite(leaf))) for leaf in state.mixture)
+    all_bad = mix_finite and info.n_nonfinite >= info.n_samples
+    em_failed = mix_finite and not all_bad and not math.isfinite(info.em_log_likelihood)
+    if mix_finite and not all_bad and not em_failed:
+        return None
+    if all_bad:
+        what = "every first-stage sample was non-finite"
+    elif em_failed:
+        what = (
+            f"EM could not fit the first-stage samples (log-likelihood {info.em_log_likelihood}: they lie far "
+            "outside every mixture component)"
+        )
+    else:
+        what = "the mixture became non-finite (NaN or inf)"
+    cause = []
+    if info.n_falling:
+        cause.append(f"log g fell during the ascent for {info.n_falling} of {info.n_samples} samples")
+    if mix_finite and info.n_nonfinite:
+        cause.append(f"{info.n_nonfinite} of {info.n_samples} first-stage samples were non-finite")
+    likely = (
+        "the first-stage gradient ascent diverged (" + "; ".join(cause) + ")"
+        if cause
+        else "the first-stage samples are too spread out for EM in float32"
+    )
+    return (
+        f"SIRL stopped at MCEM iteration {state.iteration} (N_t={info.n_samples}): {what}. Likely cause: "
+        f"{likely}, e.g. a learning rate {config.learning_rate} too large for gradient_scale={config.gradient_scale!r} "
+        f"or an init scale {config.init_scale} too wide. Remedy: {remedy(config.gradient_scale)}."
+    )
 
 
 class _TimedAscent:
@@ -97,20 +161,25 @@ def _on_host(state: MCEMState, info: MCEMInfo, t0: float, first_stage_time: floa
         n_nonfinite=int(info.n_nonfinite),
         first_stage_time=float(first_stage_time),
         wall_time=0.0,
+        n_falling=int(info.n_falling),
+        em_degenerate=int(info.em_degenerate),
+        em_log_likelihood=float(info.em_log_likelihood),
     )
     return state, info._replace(wall_time=time.perf_counter() - t0)
 
 
-def _progress(enabled: bool | None):
+def _progress(enabled: bool | None, gradient_scale: str = "mean"):
     if enabled is None:
         enabled = sys.stderr.isatty()
     if not enabled:
         return lambda *_: None
+    label = "log g/demo" if gradient_scale == "mean" else "log g"
 
     def show(t, info: MCEMInfo, extra: str):
+        falling = f"  falling={info.n_falling}" if info.n_falling else ""
         print(
             f"[sirl] iter {t:3d}  N_t={info.n_samples:5d}  change={info.relative_change:9.3g}  "
-            f"log g={info.mean_log_likelihood:10.4g}{extra}  ({info.wall_time:.2f}s)",
+            f"{label}={info.mean_log_likelihood:10.4g}{falling}{extra}  ({info.wall_time:.2f}s)",
             file=sys.stderr,
         )
 
@@ -188,15 +257,23 @@ def fit(
             print(f"[sirl] {message}", file=sys.stderr)
     elif state is None:
         state = init(k_init, n_params=stage.n_params, config=config)
-    show = _progress(progress)
+    show = _progress(progress, config.gradient_scale)
     with Ascent(
-        stage, m_steps=config.m_steps, learning_rate=config.learning_rate, memory_budget=memory_budget
+        stage,
+        m_steps=config.m_steps,
+        learning_rate=config.learning_rate,
+        gradient_scale=config.gradient_scale,
+        memory_budget=memory_budget,
     ) as compiled:
         ascent = _TimedAscent(compiled)
         while not state.converged and state.iteration < config.max_iterations:
             t0 = time.perf_counter()
+            previous = state
             state, info = step(state, stage, config=config, ascent=ascent)
             state, info = _on_host(state, info, t0, ascent.seconds)
+            trouble = _divergence(state, info, config)
+            if trouble is not None:  # stop at the first non-finite mixture; the checkpoint keeps the last good one
+                raise DivergenceError(trouble, iteration=state.iteration, info=info, state=previous, history=rows)
             row = info._asdict()
             row["evd_mixture_mean"] = float(evd_fn(mixture_mean(state.mixture))) if evd_fn is not None else np.nan
             row["stable_count"] = state.stable_count

@@ -1,0 +1,109 @@
+"""Divergence reported as data, never a numpyro traceback (issue 9 item 3, issue 12 item 2's SIRL part).
+
+- ``psirl fit sirl world.nc demos.nc --init-scale 10`` (the CLI's default world and demos) used to run on a
+  NaN mixture from its first iteration (EM returned NaN from finite draws) and fail after the last one with
+  numpyro's "CategoricalProbs distribution got invalid probs parameter"; it must now finish with a finite
+  mixture.
+- A first stage that diverges (a huge learning rate on the sum scale) stops MCEM at that iteration with a
+  :class:`psirl.irl.sirl.DivergenceError` naming the iteration, the likely cause and the remedy; no checkpoint
+  of the bad state is written.
+- A falling log g during the ascent is counted (``mcem/n_falling``) and flagged by the diagnostics, with the
+  negative control that the paper's defaults on the mean scale raise nothing.
+"""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+import xarray as xr
+
+from psirl import diagnostics
+from psirl.cli import main
+from psirl.demos import optimal_policy, sample_demos
+from psirl.envs.objectworld import objectworld
+from psirl.io import point_fit_datatree, sirl_datatree
+from psirl.irl import sirl
+from psirl.irl.maxent import PointFitConfig, fit_maxent
+from psirl.irl.mcem import count_falling
+from psirl.models import sirl as model_sirl
+
+
+@pytest.fixture(scope="module")
+def paper():
+    k_world, k_demos = jax.random.split(jax.random.key(0))
+    world = objectworld(k_world, grid_size=10, n_objects=25, n_colours=2)
+    demos = sample_demos(k_demos, world.mdp, optimal_policy(world.mdp, world.true_reward), n=20, length=5)
+    return world, demos, model_sirl.first_stage(world.mdp, world.features, demos)
+
+
+def test_cli_init_scale_10_gives_a_finite_mixture(tmp_path, capsys):
+    """The issue's command, capped at 3 iterations (EM went NaN at iteration 1 before the fix)."""
+    world, demos, out = tmp_path / "world.nc", tmp_path / "demos.nc", tmp_path / "s.nc"
+    assert main(["world", "--out", str(world)]) == 0
+    assert main(["demos", str(world), "--out", str(demos)]) == 0
+    code = main(
+        ["fit", "sirl", str(world), str(demos), "--init-scale", "10", "--max-iterations", "3", "--out", str(out)]
+    )
+    _, err = capsys.readouterr()
+    assert code == 0, err
+    tree = xr.open_datatree(out)
+    for name in ("weights", "means", "covariances"):
+        assert np.all(np.isfinite(tree["mixture"][name].values)), name
+    assert np.all(tree["mcem"]["n_nonfinite"].values == 0)
+    assert not [w for w in diagnostics.check(tree) if w.code == "nonfinite_values"]
+
+
+def test_diverging_first_stage_stops_with_a_clear_error(paper, tmp_path):
+    world, demos, stage = paper
+    config = sirl.SIRLConfig(n0=64, growth=1, n_max=64, max_iterations=3, learning_rate=1e30, gradient_scale="sum")
+    checkpoint = tmp_path / "ck.nc"
+    with pytest.raises(sirl.DivergenceError) as caught:
+        sirl.fit(jax.random.key(1), stage, config=config, checkpoint=checkpoint)
+    err = caught.value
+    message = str(err)
+    assert "MCEM iteration 1" in message and err.iteration == 1
+    assert "--gradient-scale mean" in message and "--lr" in message
+    assert "log g fell during the ascent for 64 of 64 samples" in message
+    assert err.info.n_falling == 64 and err.state.iteration == 0 and err.history == []
+    assert not checkpoint.exists()  # the bad state is never checkpointed
+    assert isinstance(err, ValueError)  # the CLI reports it as one line
+
+
+def test_falling_log_g_is_counted_and_flagged(paper):
+    world, demos, stage = paper
+    base = dict(n0=64, growth=1, n_max=64, max_iterations=2, n_draws=50)
+    # sum scale at rate 0.2: 20 steps of 0.2 x a 20-demo gradient overshoot (measured: 64 and 22 of 64 fall)
+    fast = sirl.fit(jax.random.key(1), stage, config=sirl.SIRLConfig(learning_rate=0.2, gradient_scale="sum", **base))
+    assert fast.history["n_falling"].sum() > 0
+    codes = {w.code: w for w in diagnostics.check(sirl_datatree(fast, stage, demos))}
+    assert "first_stage_diverging" in codes
+    assert "--gradient-scale mean" in codes["first_stage_diverging"].message
+    # negative control: the paper's rate on the default (mean) scale: log g rises for every sample
+    ok = sirl.fit(jax.random.key(1), stage, config=sirl.SIRLConfig(**base))
+    assert ok.history["n_falling"].sum() == 0
+    assert "first_stage_diverging" not in {w.code for w in diagnostics.check(sirl_datatree(ok, stage, demos))}
+
+
+def test_falling_count_tolerates_round_off():
+    log_g_start = np.array([-100.0, -100.0, -100.0, -1e-6, np.nan])
+    log_g = np.array([-100.005, -100.5, -90.0, -1e-4, -1.0])  # round-off, a real fall, a rise, tiny, unknown
+    valid = np.array([True, True, True, True, True])
+    assert int(count_falling(log_g, log_g_start, valid)) == 1
+
+
+def test_maxent_falling_log_likelihood_is_flagged(paper):
+    world, demos, _ = paper
+    bad = fit_maxent(
+        jax.random.key(0),
+        world.mdp,
+        world.features,
+        demos,
+        config=PointFitConfig(learning_rate=1.0, gradient_scale="sum"),
+    )
+    ll = np.asarray(bad.log_likelihood)
+    assert ll[-1] < ll[0]  # the planted failure: 20 steps of rate 1 on the summed gradient
+    codes = {w.code: w for w in diagnostics.check(point_fit_datatree(bad, demos))}
+    assert "optimizer_diverging" in codes and "--gradient-scale mean" in codes["optimizer_diverging"].message
+    good = fit_maxent(jax.random.key(0), world.mdp, world.features, demos)
+    assert "optimizer_diverging" not in {w.code for w in diagnostics.check(point_fit_datatree(good, demos))}
