@@ -531,3 +531,37 @@ def test_nonfinite_parameters_names_the_variables(problem):
     assert nonfinite_parameters(tree) is None
     tree["posterior"]["W"] = tree["posterior"]["W"].copy(data=np.full((1, 1, 4), np.nan))
     assert nonfinite_parameters(tree) == "posterior/W: 4 of 4 values"
+
+
+@pytest.mark.parametrize("chain_method", ["mapped", "sequential"])
+def test_birl_reports_progress_per_chain_and_its_draws_do_not_depend_on_it(capsys, chain_method):
+    from psirl.envs import gridworld
+    from psirl.irl import birl
+    from psirl.models import birl as model_birl
+
+    world = gridworld(3, goal=(2, 2), features="coords", discount=0.5)
+    demos = sample_demos(jax.random.key(1), world.mdp, optimal_policy(world.mdp, world.true_reward), n=5, length=4)
+    config = birl.BIRLConfig(
+        sampler="policywalk", num_chains=2, num_warmup=20, num_samples=40, chain_method=chain_method
+    )
+
+    def fit(progress):
+        return birl.fit_birl(
+            jax.random.key(0),
+            world.mdp,
+            world.features,
+            demos,
+            model=model_birl.model,
+            config=config,
+            progress=progress,
+        )
+
+    quiet = fit(False)
+    assert capsys.readouterr().err == ""
+    loud = fit(True)
+    err = capsys.readouterr().err
+    np.testing.assert_array_equal(quiet.W, loud.W)
+    assert "[birl] policywalk: 2 chain(s) x (20 warm-up + 40) steps" in err and "[birl] sampled 2 chain(s)" in err
+    if chain_method == "mapped":  # no NumPyro bar in this mode: one line per chain, in order
+        lines = [line for line in err.splitlines() if "done (" in line]
+        assert [line.split()[2] for line in lines] == ["1/2", "2/2"]

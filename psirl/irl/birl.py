@@ -89,6 +89,22 @@ def _mapped(run_one_chain):
     return lambda per_chain_inputs: jax.lax.map(run_one_chain, per_chain_inputs)
 
 
+def _mapped_reporting(n_chains: int, done: Callable[[int], None]):
+    """:func:`_mapped` that calls ``done(chain_index)`` on the host as each chain finishes (a
+    ``jax.debug.callback`` fed by the chain's output, so it runs after it; the draws are unchanged)."""
+
+    def chain_method(run_one_chain):
+        def body(inputs):
+            index, chain_inputs = inputs
+            out = run_one_chain(chain_inputs)
+            jax.debug.callback(lambda i, _: done(int(i)), index, jax.tree.leaves(out)[0], ordered=True)
+            return out
+
+        return lambda per_chain_inputs: jax.lax.map(body, (jnp.arange(n_chains), per_chain_inputs))
+
+    return chain_method
+
+
 #: Default ``gamma^K`` bound that fixes the number of value-iteration backups ``K`` per potential evaluation.
 PLANNING_TOL = 1e-6
 
@@ -202,7 +218,9 @@ def fit_birl(
         docstring), the posterior (``beta``, ``prior``, ``prior_scale``, ``planning_tol``), NUTS's and
         PolicyWalk's settings.
     progress : bool, optional
-        NumPyro progress bars (default: only when stderr is a terminal).
+        Progress on stderr (default: only when stderr is a terminal): a line when sampling starts and when it
+        ends, NumPyro's progress bars, and with several ``"mapped"`` chains (which have no bar) a line as
+        each chain finishes. The draws do not depend on it.
     """
     if not isinstance(config, BIRLConfig):
         raise TypeError(f"config must be a BIRLConfig, got {type(config).__name__}")
@@ -223,18 +241,36 @@ def fit_birl(
         extra_fields = ("potential_energy", "accept_prob", "accepted", "diverging")
     progress = sys.stderr.isatty() if progress is None else bool(progress)
     mapped = config.chain_method == "mapped"
+    t0 = time.perf_counter()
+
+    def say(message: str) -> None:
+        if progress:
+            print(f"[birl] {message}", file=sys.stderr, flush=True)
+
+    def chain_done(index: int) -> None:
+        say(f"chain {index + 1}/{config.num_chains} done ({time.perf_counter() - t0:.1f}s)")
+
+    chain_method = config.chain_method
+    if mapped:
+        many = progress and config.num_chains > 1
+        chain_method = _mapped_reporting(config.num_chains, chain_done) if many else _mapped
     mcmc = MCMC(
         kernel,
         num_warmup=config.num_warmup,
         num_samples=config.num_samples,
         num_chains=config.num_chains,
         thinning=config.thinning,
-        chain_method=_mapped if mapped else config.chain_method,
-        # NumPyro has no progress bar for a callable chain method with several chains
+        chain_method=chain_method,
+        # NumPyro has no progress bar for a callable chain method with several chains: a line per chain instead
         progress_bar=progress and not (mapped and config.num_chains > 1),
     )
-    t0 = time.perf_counter()
+    say(
+        f"{config.sampler}: {config.num_chains} chain(s) x ({config.num_warmup} warm-up + {config.num_samples}) "
+        f"steps, chain method {config.chain_method}; compiling, then sampling ..."
+    )
     mcmc.run(key, mdp, features, demos, extra_fields=extra_fields, **model_kwargs)
     samples = mcmc.get_samples(group_by_chain=True)
     w = np.asarray(jax.block_until_ready(samples["W"]))
-    return BIRLResult(mcmc, w, dataclasses.asdict(config), n_iter, time.perf_counter() - t0)
+    wall = time.perf_counter() - t0
+    say(f"sampled {config.num_chains} chain(s) in {wall:.1f}s")
+    return BIRLResult(mcmc, w, dataclasses.asdict(config), n_iter, wall)
