@@ -327,9 +327,7 @@ def check_world(world: World) -> World:
     ``[0, n_colours)``; ``settings["grid_size"]`` (when present) equal to ``grid_size``. Returns the world.
     """
     n_states = world.mdp.n_states
-    features = check_features(world.features, n_states)
-    if features.shape[1] == 0:
-        raise ValueError(f"features have no columns (shape {features.shape}): a reward cannot depend on them")
+    check_features(world.features, n_states)
     reward = np.asarray(world.true_reward)
     if reward.shape != (n_states,):
         raise ValueError(f"true_reward must have shape ({n_states},), got {reward.shape}")
@@ -390,10 +388,12 @@ def check_objects(objects, n: int, n_colours: int) -> np.ndarray:
 
 
 def check_features(features, n_states: int) -> np.ndarray:
-    """Validate ``features[s, d]``: two-dimensional, one row per state, finite."""
+    """Validate ``features[s, d]``: two-dimensional, one row per state, at least one column, finite."""
     f = np.asarray(features)
     if f.ndim != 2 or f.shape[0] != n_states:
         raise ValueError(f"features must have shape [{n_states}, D], got {f.shape}")
+    if f.shape[1] == 0:
+        raise ValueError(f"features have no columns (shape {f.shape}): a reward cannot depend on them")
     if not np.all(np.isfinite(f)):
         raise ValueError("features contain NaN or inf")
     return f

@@ -565,3 +565,14 @@ def test_birl_reports_progress_per_chain_and_its_draws_do_not_depend_on_it(capsy
     if chain_method == "mapped":  # no NumPyro bar in this mode: one line per chain, in order
         lines = [line for line in err.splitlines() if "done (" in line]
         assert [line.split()[2] for line in lines] == ["1/2", "2/2"]
+
+
+def test_zero_feature_columns_are_refused_by_every_fit(problem):
+    from psirl.irl.maxent import PointFitConfig, fit_maxent
+
+    world, demos = problem
+    empty = np.zeros((25, 0), np.float32)
+    with pytest.raises(ValueError, match="features have no columns"):
+        fit_maxent(jax.random.key(0), world.mdp, empty, demos, config=PointFitConfig(epochs=2))
+    with pytest.raises(ValueError, match="features have no columns"):
+        linear_sirl.fit(jax.random.key(0), world.mdp, empty, demos, config=CONFIG)
