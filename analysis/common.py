@@ -69,7 +69,9 @@ class Setting:
 
 @dataclasses.dataclass(frozen=True)
 class Budget:
-    """How long each method runs (see the module docstring). ``eps`` is SIRL/DSIRL's subset portion."""
+    """How long each method runs (see the module docstring). ``eps`` is SIRL/DSIRL's subset portion;
+    ``gradient_scale`` is the likelihood scale every gradient-based method ascends (MaxEnt, Deep MaxEnt, the
+    SIRL/DSIRL first stage): ``"mean"`` (default, ``(1/|O|) log g``) or ``"sum"`` (design.md section 6)."""
 
     long_epochs: int = 2000
     long_lr: float = 0.05
@@ -83,6 +85,12 @@ class Budget:
     birl_draws: int = 1000
     #: EVD over draws uses at most this many draws (evenly spaced) per fit.
     evd_draws: int = 1000
+    gradient_scale: str = "mean"
+
+    def __post_init__(self):
+        from psirl.likelihood import check_gradient_scale
+
+        check_gradient_scale(self.gradient_scale)
 
 
 class MethodFit(NamedTuple):
@@ -177,9 +185,11 @@ def _point(name: str, key, world, demos, budget: Budget) -> MethodFit:
     deep = name.startswith("deep")
     if name.endswith("_long"):
         lr = budget.deep_long_lr if deep else budget.long_lr
-        config = PointFitConfig(epochs=budget.long_epochs, optimizer="adam", learning_rate=lr)
+        config = PointFitConfig(
+            epochs=budget.long_epochs, optimizer="adam", learning_rate=lr, gradient_scale=budget.gradient_scale
+        )
     else:
-        config = PointFitConfig()
+        config = PointFitConfig(gradient_scale=budget.gradient_scale)
     result = (fit_deep_maxent if deep else fit_maxent)(key, world.mdp, world.features, demos, config=config)
     model = reward_model(name, world.features.shape[1])
     if model.name != result.reward_model:
@@ -202,7 +212,11 @@ def _mcem(name: str, key, world, demos, budget: Budget, evd_of, progress: bool =
 
     module = deep_sirl if name == "dsirl" else linear_sirl
     config = dataclasses.replace(
-        module.CONFIG, max_iterations=budget.sirl_max_iterations, n_max=budget.sirl_n_max, eps=budget.eps
+        module.CONFIG,
+        max_iterations=budget.sirl_max_iterations,
+        n_max=budget.sirl_n_max,
+        eps=budget.eps,
+        gradient_scale=budget.gradient_scale,
     )
     stage = module.first_stage(world.mdp, world.features, demos)
     result = module.fit(
@@ -369,6 +383,16 @@ def progress_printer(enabled: bool, prefix: str):
 def fairness_text(budget: Budget, methods=ALL_METHODS) -> list[str]:
     """The fairness statement (for the methods run) and the EVD-aggregate statement every report carries."""
     parts = ["**Fairness.** Every method sees the same worlds and the same demonstrations."]
+    if any(m in methods for m in ("maxent", "maxent_long", "deepmaxent", "deepmaxent_long", "sirl", "dsirl")):
+        scale = (
+            "the average per-demonstration log-likelihood (1/|O|) log g (gradient scale 'mean')"
+            if budget.gradient_scale == "mean"
+            else "the summed log-likelihood log g over the demonstrations (gradient scale 'sum')"
+        )
+        parts.append(
+            f"Every gradient-based method (MaxEnt, Deep MaxEnt, the SIRL/DSIRL first stage) ascends {scale}, so "
+            "a learning rate means the same step for each of them."
+        )
     baselines = [m for m in ("maxent", "maxent_long", "deepmaxent", "deepmaxent_long") if m in methods]
     if baselines:
         parts.append(
@@ -456,6 +480,59 @@ def evd_table(summary: dict, methods, *, caption: str, paper: bool = True) -> di
             row.append(str(PAPER_EVD[m]) if m in PAPER_EVD else "")
         rows.append(row)
     return {"type": "table", "caption": caption, "columns": columns, "rows": rows}
+
+
+#: The baseline of the paired comparisons: MaxEnt at the paper's budget.
+PAIRED_BASELINE = "maxent"
+
+
+def paired_differences(rows: list[dict], *, baseline: str = PAIRED_BASELINE, metric: str = "evd_mean", by="trial"):
+    """Per method, the paired differences ``metric(method) - metric(baseline)`` over the worlds both were fitted
+    on (rows matched by ``by``): :func:`mean_se` of them (mean, s.e., 95% t-interval, n), ``wins`` (worlds where
+    the method's value is lower, i.e. better for an EVD) and ``differences`` themselves. Every method sees the
+    same worlds, so the pairs remove the between-world spread that unpaired intervals carry. ``{}`` when the
+    baseline was not run."""
+    base = {r[by]: r[metric] for r in rows if r["method"] == baseline}
+    if not base:
+        return {}
+    out = {}
+    for method in dict.fromkeys(r["method"] for r in rows):
+        if method == baseline:
+            continue
+        pairs = [(r[by], r[metric] - base[r[by]]) for r in rows if r["method"] == method and r[by] in base]
+        if not pairs:
+            continue
+        diffs = [d for _, d in pairs]
+        out[method] = {
+            **mean_se(diffs),
+            "wins": int(sum(d < 0 for d in diffs)),
+            "differences": {str(k): float(d) for k, d in pairs},
+        }
+    return out
+
+
+def paired_table(paired: dict, methods, *, baseline: str = PAIRED_BASELINE) -> dict:
+    """A report table of :func:`paired_differences` (EVD mean): per method, mean ± s.e. of the per-world
+    difference to the baseline, its 95% t-interval and wins / worlds."""
+    label = METHOD_LABELS.get(baseline, baseline)
+    rows = [
+        [
+            METHOD_LABELS.get(m, m),
+            fmt(paired[m], 4),
+            fmt_ci(paired[m], 4),
+            f"{paired[m]['wins']}/{paired[m]['n']}",
+        ]
+        for m in methods
+        if m in paired
+    ]
+    return {
+        "type": "table",
+        "caption": f"Paired differences in EVD mean against {label}, world by world: mean ± s.e. of (method − "
+        f"{label}), its 95% t-interval, and the worlds where the method's EVD is lower (wins / worlds). Negative "
+        "means better than the baseline.",
+        "columns": ["method", f"EVD mean − {label}", "95% CI", "wins / worlds"],
+        "rows": rows,
+    }
 
 
 def runtime_table(summary: dict, methods) -> dict:

@@ -17,13 +17,21 @@ from psirl.analysis.executor import add_executor_arguments, executor_from_args
 def add_arguments(
     parser: argparse.ArgumentParser, *, out: str, full_help: str, methods=None, quiet: bool = True
 ) -> None:
-    """``--full``, ``--trials``, ``--seed``, ``--methods`` (when ``methods`` lists the choices), ``--out``,
-    ``--quiet`` (unless the caller has it: ``quiet=False``) and the executor options."""
+    """``--full``, ``--trials``, ``--seed``, ``--methods`` (when ``methods`` lists the choices),
+    ``--gradient-scale``, ``--out``, ``--quiet`` (unless the caller has it: ``quiet=False``) and the executor
+    options."""
     parser.add_argument("--full", action="store_true", help=full_help)
     parser.add_argument("--trials", type=int, default=None, help="number of trials (random worlds)")
     parser.add_argument("--seed", type=int, default=0, help="base seed; every trial's seed derives from it")
     if methods is not None:
         parser.add_argument("--methods", default=None, help=f"comma-separated subset of {','.join(methods)}")
+    parser.add_argument(
+        "--gradient-scale",
+        choices=("mean", "sum"),
+        default=None,
+        help="likelihood scale every gradient-based method ascends: the average per-demonstration (1/|O|) log g "
+        "(mean, default) or the sum log g (sum); see docs/design.md",
+    )
     parser.add_argument("--out", type=Path, default=Path(out), help=f"output folder (default: {out})")
     if quiet:
         parser.add_argument("--quiet", action="store_true", help="no progress lines")
@@ -35,7 +43,9 @@ def split_list(text: str) -> tuple[str, ...]:
 
 
 def config_from_args(args, *, quick, full):
-    """``full`` with ``--full``, else ``quick``, with ``--seed``, ``--trials`` and ``--methods`` applied."""
+    """``full`` with ``--full``, else ``quick``, with ``--seed``, ``--trials``, ``--methods`` and
+    ``--gradient-scale`` (into the config's ``budget``) applied."""
+    base = full if args.full else quick
     changes: dict = {"seed": args.seed}
     if args.trials is not None:
         if args.trials < 1:
@@ -43,7 +53,9 @@ def config_from_args(args, *, quick, full):
         changes["n_trials"] = args.trials
     if getattr(args, "methods", None):
         changes["methods"] = split_list(args.methods)
-    return dataclasses.replace(full if args.full else quick, **changes)
+    if getattr(args, "gradient_scale", None) is not None:
+        changes["budget"] = dataclasses.replace(base.budget, gradient_scale=args.gradient_scale)
+    return dataclasses.replace(base, **changes)
 
 
 def main_from_args(args, run, config) -> int:

@@ -28,6 +28,7 @@ from psirl.analysis.common import (
     ALL_METHODS,
     DISTRIBUTIONAL,
     METHOD_LABELS,
+    PAIRED_BASELINE,
     Budget,
     Setting,
     config_block,
@@ -37,6 +38,8 @@ from psirl.analysis.common import (
     fit_method,
     fmt,
     make_trial,
+    paired_differences,
+    paired_table,
     policy_and_value,
     prepare_output,
     progress_printer,
@@ -128,20 +131,45 @@ def run(config: RecoveryConfig, out, *, executor: Executor | None = None, progre
     summary = summarise(rows)
     extra_keys = ("evd_mean_draws", "evd_l2_draws", "evd_mean_heaviest_component", "cov_diag_max", "cov_diag_mean")
     distributional = summarise([r for r in rows if r["method"] in DISTRIBUTIONAL], keys=extra_keys)
+    paired = paired_differences(rows)
     payload = {
         "experiment": "recovery",
         "config": dataclasses.asdict(config),
         "rows": rows,
         "summary": summary,
         "distributional": distributional,
+        "paired": paired,
     }
     write_json(out / "summary.json", payload)
-    save_manifest(out, "Recovery (paper Fig. 1)", _blocks(config, summary, distributional, rows))
+    save_manifest(out, "Recovery (paper Fig. 1)", _blocks(config, summary, distributional, rows, paired))
     write_report(out)
     return payload
 
 
-def _blocks(config: RecoveryConfig, summary: dict, distributional: dict, rows: list[dict]) -> list[dict]:
+def _paired_blocks(config: RecoveryConfig, paired: dict) -> list[dict]:
+    heading = {"type": "heading", "text": "Paired comparisons", "level": 2}
+    if PAIRED_BASELINE not in config.methods:
+        return [
+            heading,
+            {
+                "type": "text",
+                "text": f"No paired comparisons: the baseline {METHOD_LABELS[PAIRED_BASELINE]} was not run "
+                "(add it to --methods).",
+            },
+        ]
+    methods = [m for m in config.methods if m != PAIRED_BASELINE]
+    text = (
+        "Every method sees the same worlds, so each world gives a pair of EVDs; the differences remove the spread "
+        "between worlds that the unpaired intervals above carry."
+    )
+    if config.n_trials < 2:
+        text += " With one world there is no interval."
+    return [heading, {"type": "text", "text": text}, paired_table(paired, methods)]
+
+
+def _blocks(
+    config: RecoveryConfig, summary: dict, distributional: dict, rows: list[dict], paired: dict | None = None
+) -> list[dict]:
     s = config.setting
     methods = [m for m in config.methods if m in summary]
     dist_rows = []
@@ -171,6 +199,7 @@ def _blocks(config: RecoveryConfig, summary: dict, distributional: dict, rows: l
         *[{"type": "text", "text": t} for t in fairness_text(config.budget, config.methods)],
         {"type": "heading", "text": "Expected value difference", "level": 2},
         evd_table(summary, methods, caption="EVD of the headline reward: mean ± s.e. over worlds, 95% t-interval"),
+        *_paired_blocks(config, paired if paired is not None else paired_differences(rows)),
         {"type": "heading", "text": "Distributional methods", "level": 2},
         {
             "type": "text",

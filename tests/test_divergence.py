@@ -107,3 +107,47 @@ def test_maxent_falling_log_likelihood_is_flagged(paper):
     assert "optimizer_diverging" in codes and "--gradient-scale mean" in codes["optimizer_diverging"].message
     good = fit_maxent(jax.random.key(0), world.mdp, world.features, demos)
     assert "optimizer_diverging" not in {w.code for w in diagnostics.check(point_fit_datatree(good, demos))}
+
+
+@pytest.fixture(scope="module")
+def cli_files(tmp_path_factory):
+    d = tmp_path_factory.mktemp("divergence_cli")
+    world, demos = d / "world.nc", d / "demos.nc"
+    assert main(["world", "--out", str(world)]) == 0
+    assert main(["demos", str(world), "--out", str(demos)]) == 0
+    return d, world, demos
+
+
+def test_cli_diverging_sirl_is_one_clear_line_and_writes_nothing(cli_files, capsys):
+    d, world, demos = cli_files
+    out = d / "bad.nc"
+    argv = ["fit", "sirl", world, demos, "--lr", "1e30", "--gradient-scale", "sum", "--out", out]
+    code = main([str(a) for a in argv])
+    err = capsys.readouterr().err
+    assert code == 1 and not out.exists()
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("psirl: error: SIRL stopped at MCEM iteration 1"), err
+    assert "--gradient-scale mean" in err and "Traceback" not in err and "CategoricalProbs" not in err
+
+
+def test_cli_records_the_scale_and_warns_on_a_falling_likelihood(cli_files, capsys):
+    import json
+
+    d, world, demos = cli_files
+    for scale, lr in (("sum", "1"), ("mean", "0.01")):
+        out = d / f"maxent_{scale}.nc"
+        argv = ["fit", "maxent", world, demos, "--lr", lr, "--gradient-scale", scale, "--out", out]
+        assert main([str(a) for a in argv]) == 0
+        err = capsys.readouterr().err
+        tree = xr.open_datatree(out)
+        assert json.loads(tree.attrs["config"])["gradient_scale"] == scale
+        assert tree["optimization"]["log_likelihood"].attrs["scale"].startswith(scale)
+        # rate 1 on the summed gradient: the planted divergence is reported; the default run is silent
+        assert ("[optimizer_diverging]" in err) == (scale == "sum"), err
+
+
+def test_cli_gradient_scale_choices_match_the_library():
+    from psirl.cli.methods import GRADIENT_SCALE_CHOICES
+    from psirl.likelihood import GRADIENT_SCALES
+
+    assert GRADIENT_SCALE_CHOICES == GRADIENT_SCALES

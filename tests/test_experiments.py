@@ -54,6 +54,62 @@ def test_recovery_tiny(tmp_path):
         assert f"| {label} |" in md
     saved = json.loads((tmp_path / "summary.json").read_text())
     assert saved["config"]["setting"]["grid_size"] == 5 and len(saved["rows"]) == 14
+    # paired comparisons against MaxEnt (paper budget), from the same rows
+    assert "Paired comparisons" in md and "wins / worlds" in md
+    maxent = {r["trial"]: r["evd_mean"] for r in rows if r["method"] == "maxent"}
+    diffs = [r["evd_mean"] - maxent[r["trial"]] for r in rows if r["method"] == "sirl"]
+    assert saved["paired"]["sirl"]["mean"] == pytest.approx(np.mean(diffs))
+    assert saved["paired"]["sirl"]["wins"] == sum(d < 0 for d in diffs) and "maxent" not in saved["paired"]
+    # the scale every gradient-based method used is stated, and recorded in every fit
+    assert "gradient scale 'mean'" in md and saved["config"]["budget"]["gradient_scale"] == "mean"
+    assert json.loads(tree.attrs["config"]).get("gradient_scale") is None  # BIRL has no gradient scale
+    for m in ("maxent", "maxent_long", "deepmaxent", "deepmaxent_long", "sirl", "dsirl"):
+        fit_tree = xr.open_datatree(tmp_path / "fits" / f"trial0_{m}.nc")
+        assert json.loads(fit_tree.attrs["config"])["gradient_scale"] == "mean", m
+
+
+def test_paired_differences_hand_values():
+    """Three worlds: MaxEnt EVDs 1, 2, 4; SIRL 0.5, 2.5, 3 -> differences -0.5, 0.5, -1 (mean -1/3, s.e. and
+    t-interval below), SIRL lower on 2 of 3 worlds; a method is paired only on worlds the baseline has."""
+    from psirl.analysis.common import paired_differences, paired_table
+
+    rows = [
+        *({"trial": t, "method": "maxent", "evd_mean": v} for t, v in enumerate([1.0, 2.0, 4.0])),
+        *({"trial": t, "method": "sirl", "evd_mean": v} for t, v in enumerate([0.5, 2.5, 3.0])),
+        {"trial": 1, "method": "maxent_long", "evd_mean": 1.0},
+        {"trial": 7, "method": "maxent_long", "evd_mean": 0.0},  # no baseline on world 7: not paired
+    ]
+    paired = paired_differences(rows)
+    d = np.array([-0.5, 0.5, -1.0])
+    se = d.std(ddof=1) / math.sqrt(3)
+    half = 4.302652729911275 * se  # t_{0.975, 2}
+    assert paired["sirl"]["mean"] == pytest.approx(d.mean()) and paired["sirl"]["se"] == pytest.approx(se)
+    assert paired["sirl"]["lo"] == pytest.approx(d.mean() - half) and paired["sirl"]["hi"] == pytest.approx(
+        d.mean() + half
+    )
+    assert paired["sirl"]["wins"] == 2 and paired["sirl"]["n"] == 3
+    assert paired["maxent_long"]["n"] == 1 and paired["maxent_long"]["mean"] == pytest.approx(-1.0)
+    table = paired_table(paired, ["sirl", "maxent_long"])
+    assert table["rows"][0][0] == METHOD_LABELS["sirl"] and table["rows"][0][-1] == "2/3"
+    assert table["rows"][1][2] == "–"  # one world: no interval
+    assert paired_differences([r for r in rows if r["method"] != "maxent"]) == {}  # no baseline, no pairs
+
+
+def test_gradient_scale_flag_reaches_the_budget():
+    import argparse
+
+    from psirl.analysis import driver
+
+    parser = argparse.ArgumentParser()
+    recovery.add_arguments(parser)
+    args = parser.parse_args(["--gradient-scale", "sum", "--trials", "3"])
+    config = driver.config_from_args(args, quick=recovery.QUICK, full=recovery.FULL)
+    assert config.budget.gradient_scale == "sum" and config.n_trials == 3
+    assert config.budget.birl_draws == recovery.QUICK.budget.birl_draws  # the rest of the budget is kept
+    default = driver.config_from_args(parser.parse_args([]), quick=recovery.QUICK, full=recovery.FULL)
+    assert default.budget.gradient_scale == "mean"
+    with pytest.raises(ValueError, match="gradient_scale must be one of"):
+        Budget(gradient_scale="median")
 
 
 def test_robustness_tiny(tmp_path):

@@ -134,6 +134,8 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     bad = nonfinite_parameters(tree)
     if bad is not None:
         hint = NONFINITE_HINTS.get(args.method, "the fit diverged")
+        if getattr(args, "gradient_scale", None) == "sum":
+            hint += " (or --gradient-scale mean: a step on the average per-demonstration log-likelihood)"
         if not getattr(args, "keep_nonfinite", False):
             raise ValueError(
                 f"fit {args.method}: the fitted parameters are not finite (NaN or inf in {bad}); {hint}. Nothing "
@@ -143,10 +145,23 @@ def _cmd_fit(args: argparse.Namespace) -> int:
             f"psirl: warning: fit {args.method}: NaN or inf in {bad} ({hint}); writing it (--keep-nonfinite)",
             file=sys.stderr,
         )
+    _warn_divergence(tree)
     tree.attrs.update(world_file=str(args.world), demos_file=str(args.demos))
     save_result(tree, args.out)
     _log(args, f"wrote {args.out}")
     return 0
+
+
+#: Diagnostics that mean the optimisation itself went wrong: ``fit`` prints them (the rest: ``psirl diagnose``).
+DIVERGENCE_CODES = ("first_stage_diverging", "nonfinite_samples", "degenerate_component", "optimizer_diverging")
+
+
+def _warn_divergence(tree) -> None:
+    from psirl.diagnostics import check
+
+    for warning in check(tree):
+        if warning.code in DIVERGENCE_CODES:
+            print(f"psirl: warning: [{warning.code}] {warning.message}", file=sys.stderr)
 
 
 def evaluate_result(world, tree) -> dict:

@@ -14,6 +14,7 @@ from psirl.cli.options import _hidden_sizes, _int_at_least
 __all__ = ["FIT_METHODS", "FitMethod"]
 
 OPTIMIZER_CHOICES = ("sgd", "adam")  # psirl.irl.maxent.OPTIMIZERS
+GRADIENT_SCALE_CHOICES = ("mean", "sum")  # psirl.likelihood.GRADIENT_SCALES (tests/test_gradient_scale.py checks)
 
 
 class FitMethod(NamedTuple):
@@ -38,13 +39,28 @@ def _add_point_fit_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--init-scale", type=float, default=1.0, help="scale of the random initial weights (default: 1.0)"
     )
+    _add_gradient_scale_argument(parser)
+
+
+def _add_gradient_scale_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--gradient-scale",
+        choices=GRADIENT_SCALE_CHOICES,
+        default="mean",
+        help="ascend the average per-demonstration log-likelihood (1/|O|) log g (mean, default) or the sum "
+        "log g (sum); see docs/design.md",
+    )
 
 
 def _point_fit_config(args: argparse.Namespace):
     from psirl.irl.maxent import PointFitConfig
 
     return PointFitConfig(
-        epochs=args.epochs, learning_rate=args.lr, optimizer=args.optimizer, init_scale=args.init_scale
+        epochs=args.epochs,
+        learning_rate=args.lr,
+        optimizer=args.optimizer,
+        init_scale=args.init_scale,
+        gradient_scale=args.gradient_scale,
     )
 
 
@@ -117,6 +133,7 @@ def _add_sirl_arguments(parser: argparse.ArgumentParser, *, covariance: str = "f
         help="parameters the rule watches (default: all)",
     )
     add("--init-scale", type=float, default=1.0, help="s0 of the initial mixture (default: 1.0)")
+    _add_gradient_scale_argument(parser)
     add("--draws", type=pos, default=1000, help="posterior draws saved from the final mixture (default: 1000)")
     add(
         "--checkpoint",
@@ -160,6 +177,7 @@ def _sirl_config(args: argparse.Namespace):
         stop_on=args.stop_on,
         init_scale=args.init_scale,
         n_draws=args.draws,
+        gradient_scale=args.gradient_scale,
     )
 
 
