@@ -90,8 +90,9 @@ def _commands_with_outputs(parser, prefix=()) -> set[str]:
 
 def test_the_table_covers_every_command_with_a_file_output():
     # compare and experiments write a results folder and read no file: no input to overwrite
-    folders = {"compare"} | {f"experiment {n}" for n in ("recovery", "robustness", "hyperparameter", "transfer")}
-    assert _commands_with_outputs(build_parser()) - folders <= set(COMMANDS)
+    found = {c for c in _commands_with_outputs(build_parser()) if c != "compare" and not c.startswith("experiment ")}
+    missing = found - set(COMMANDS)
+    assert not missing, f"add {sorted(missing)} to COMMANDS in tests/test_cli_integrity.py (argv, inputs)"
 
 
 def _digest(path) -> str:

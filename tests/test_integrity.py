@@ -576,3 +576,15 @@ def test_zero_feature_columns_are_refused_by_every_fit(problem):
         fit_maxent(jax.random.key(0), world.mdp, empty, demos, config=PointFitConfig(epochs=2))
     with pytest.raises(ValueError, match="features have no columns"):
         linear_sirl.fit(jax.random.key(0), world.mdp, empty, demos, config=CONFIG)
+
+
+def test_interrupted_write_leaves_no_file_and_no_temporary(tmp_path):
+    target = tmp_path / "x.nc"
+
+    def write(tmp):
+        open(tmp, "w").write("half")
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        io.atomic_write(target, write)
+    assert list(tmp_path.iterdir()) == []

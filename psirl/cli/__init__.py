@@ -76,17 +76,19 @@ __all__ = [
 ]
 
 
-#: Parsed options that name files a command reads, and those that name what it writes (``dest -> label``). A
-#: command may write none of its inputs: :func:`check_paths` refuses, before anything is read or written. A
-#: ``--checkpoint`` is read and written, so it may not be ``--out`` nor any other input.
-INPUT_OPTIONS = {
-    "world": "WORLD",
-    "demos": "DEMOS",
-    "result": "RESULT",
-    "objects": "--objects",
-    "checkpoint": "--checkpoint",
-}
+#: Parsed options that name what a command writes (``dest -> label``). Every other path-valued option
+#: (``type=Path``: WORLD, DEMOS, RESULT, ``--objects``, ``--world``, ...) is an input, and a ``--checkpoint`` is
+#: both: :func:`check_paths` refuses an output that is an input, before anything is read or written.
 OUTPUT_OPTIONS = {"out": "--out", "plots": "--plots", "checkpoint": "--checkpoint"}
+
+
+def _path_label(dest: str) -> str:
+    """``WORLD`` for a positional argument, ``--objects`` for an option (argparse's own spelling)."""
+    return dest.upper() if dest in POSITIONAL_PATHS else f"--{dest.replace('_', '-')}"
+
+
+#: Path arguments given by position (labelled in capitals in messages).
+POSITIONAL_PATHS = ("world", "demos", "result", "results")
 
 
 def check_paths(args) -> None:
@@ -94,16 +96,17 @@ def check_paths(args) -> None:
     once resolved, through symbolic links or hard links: :func:`psirl.paths.same_file`)."""
     from psirl.paths import check_outputs
 
-    def given(table):
-        return {label: getattr(args, dest, None) for dest, label in table.items()}
-
-    outputs, inputs = given(OUTPUT_OPTIONS), given(INPUT_OPTIONS)
-    if isinstance(outputs.get("--out"), Path) and args.command_name in ("compare", "experiment"):
-        return  # a results folder; these commands read no file
-    check_outputs(
-        {k: v for k, v in outputs.items() if isinstance(v, Path)},
-        {k: v for k, v in inputs.items() if isinstance(v, Path)},
-    )
+    outputs, inputs = {}, {}
+    for dest, value in vars(args).items():
+        values = value if isinstance(value, list | tuple) else [value]
+        paths = [v for v in values if isinstance(v, Path)]
+        for i, path in enumerate(paths):
+            label = _path_label(dest) + (f"[{i}]" if len(paths) > 1 else "")
+            if dest in OUTPUT_OPTIONS:
+                outputs[OUTPUT_OPTIONS[dest]] = path
+            if dest not in OUTPUT_OPTIONS or dest == "checkpoint":
+                inputs[label] = path
+    check_outputs(outputs, inputs)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -216,12 +216,9 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 def _check_world_fits_result(world, tree, world_path, result_path) -> None:
     """Refuse a world whose state count differs from the result's rewards (the result was fitted elsewhere)."""
-    sizes = {}
-    for group in ("posterior", "mixture"):
-        if group in tree.children and "state" in tree[group].sizes:
-            sizes[group] = int(tree[group].sizes["state"])
-    for n in sizes.values():
-        if n != world.mdp.n_states:
+    for node in tree.subtree:
+        n = node.dataset.sizes.get("state")
+        if n is not None and n != world.mdp.n_states:
             raise ValueError(
                 f"world {world_path} has {world.mdp.n_states} states but result {result_path} has rewards over {n} "
                 "states: it was fitted on another world"
