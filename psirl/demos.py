@@ -2,19 +2,35 @@
 
 Experts are stationary policies ``pi[s, a]`` over the world's true reward: the optimal deterministic policy
 (the paper's experts), a Boltzmann policy ``pi(a|s) ∝ exp(Q*(s, a) / temperature)``, and an epsilon-noisy
-optimal policy. Demonstrations are sampled through the MDP's own dynamics.
+optimal policy. Demonstrations are sampled through the MDP's own dynamics (:func:`sample_demos`), built from
+recorded episodes (:func:`from_episodes`, :func:`load_episodes`), or recorded by stepping a real gymnasium
+environment (:func:`rollout`); :func:`split_demos` makes a train / held-out split.
 """
 
 from __future__ import annotations
+
+import json
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from psirl.mdp import ROW_SUM_TOL, Demos, TabularMDP
+from psirl.mdp import ROW_SUM_TOL, Demos, TabularMDP, make_demos
 from psirl.planning import greedy_policy, policy_matrix, value_iteration
 
-__all__ = ["optimal_policy", "boltzmann_policy", "noisy_policy", "expert_policy", "sample_demos", "EXPERTS"]
+__all__ = [
+    "optimal_policy",
+    "boltzmann_policy",
+    "noisy_policy",
+    "expert_policy",
+    "sample_demos",
+    "from_episodes",
+    "load_episodes",
+    "rollout",
+    "split_demos",
+    "EXPERTS",
+]
 
 EXPERTS = ("optimal", "boltzmann", "noisy")
 
@@ -92,3 +108,213 @@ def _sample(key, mdp, policy, start, n, length):
 
     _, (states, actions) = jax.lax.scan(step, s0, jax.random.split(k_steps, length))
     return states.T.astype(jnp.int32), actions.T.astype(jnp.int32)
+
+
+# ----------------------------------------------------------------------------- episodes from outside
+
+
+def _as_int_sequence(values, what: str) -> np.ndarray:
+    arr = np.asarray(values)
+    if arr.ndim != 1:
+        raise ValueError(f"{what} must be a flat sequence of integers, got shape {arr.shape}")
+    if arr.size and not np.issubdtype(arr.dtype, np.integer):
+        if not (np.issubdtype(arr.dtype, np.floating) and np.all(np.isfinite(arr)) and np.all(arr == np.round(arr))):
+            raise ValueError(f"{what} must be integers, got {arr.dtype} values")
+        arr = arr.astype(np.int64)
+    return arr.astype(np.int64)
+
+
+def from_episodes(episodes, *, n_states: int | None = None, n_actions: int | None = None, world=None) -> Demos:
+    """Padded, masked :class:`~psirl.mdp.Demos` from recorded episodes of unequal length.
+
+    ``episodes`` is a sequence of ``(states, actions)`` pairs (or of mappings with keys ``"states"`` and
+    ``"actions"``), as recorded from ``env.reset`` / ``env.step``: ``states[t]`` is the observation in which
+    ``actions[t]`` was taken. A ``states`` list one longer than ``actions`` (the final observation recorded
+    too) is accepted; its last entry, in which no action was taken, is dropped. Indices are checked against
+    ``world`` (or ``n_states`` / ``n_actions``).
+
+    Raises
+    ------
+    ValueError
+        No episodes, an empty episode, lengths that do not match, non-integer or out-of-range indices; the
+        message names the episode (and step).
+    """
+    if world is not None:
+        n_states, n_actions = world.mdp.n_states, world.mdp.n_actions
+    if isinstance(episodes, dict):
+        raise ValueError("episodes must be a list of (states, actions) pairs, got a mapping")
+    episodes = list(episodes)
+    if not episodes:
+        raise ValueError("no episodes given (need at least one (states, actions) episode)")
+    rows = []
+    for i, episode in enumerate(episodes):
+        if isinstance(episode, dict):
+            if "states" not in episode or "actions" not in episode:
+                raise ValueError(f"episode {i} must have keys 'states' and 'actions', got {sorted(episode)}")
+            states, actions = episode["states"], episode["actions"]
+        else:
+            try:
+                states, actions = episode
+            except (TypeError, ValueError):
+                raise ValueError(f"episode {i} must be a (states, actions) pair") from None
+        states = _as_int_sequence(states, f"episode {i} states")
+        actions = _as_int_sequence(actions, f"episode {i} actions")
+        if len(states) == len(actions) + 1:
+            states = states[:-1]
+        if len(actions) == 0:
+            raise ValueError(f"episode {i} is empty (no action taken)")
+        if len(states) != len(actions):
+            raise ValueError(
+                f"episode {i} has {len(states)} states and {len(actions)} actions (need equal, or one more state)"
+            )
+        for values, bound, what in ((states, n_states, "state"), (actions, n_actions, "action")):
+            bad = np.flatnonzero((values < 0) | (values >= (bound if bound is not None else np.inf)))
+            if bad.size:
+                t = int(bad[0])
+                limit = f"[0, {bound})" if bound is not None else ">= 0"
+                raise ValueError(f"episode {i} step {t}: {what} {int(values[t])} is out of range (must be {limit})")
+        rows.append((states, actions))
+    horizon = max(len(a) for _, a in rows)
+    st = np.zeros((len(rows), horizon), dtype=np.int64)
+    ac = np.zeros_like(st)
+    mask = np.zeros(st.shape, dtype=bool)
+    for i, (states, actions) in enumerate(rows):
+        st[i, : len(states)] = states
+        ac[i, : len(actions)] = actions
+        mask[i, : len(actions)] = True
+    return make_demos(st, ac, mask, n_states=n_states, n_actions=n_actions)
+
+
+def _episodes_from_npz(data, path) -> list:
+    keys = set(data.files)
+    if {"states", "actions"} <= keys:
+        states, actions = data["states"], data["actions"]
+        if "lengths" in keys:  # flat concatenation
+            lengths = _as_int_sequence(data["lengths"], f"{path}: lengths")
+            if states.ndim != 1 or actions.ndim != 1 or len(states) != len(actions) or lengths.sum() != len(actions):
+                raise ValueError(f"{path}: with 'lengths', 'states' and 'actions' must be flat and sum(lengths) long")
+            if np.any(lengths < 0):
+                raise ValueError(f"{path}: lengths must be >= 0")
+            cuts = np.cumsum(lengths)[:-1]
+            return list(zip(np.split(states, cuts), np.split(actions, cuts), strict=True))
+        if states.ndim == 2 and actions.ndim == 2:  # padded
+            mask = data["mask"].astype(bool) if "mask" in keys else np.ones(actions.shape, dtype=bool)
+            if mask.shape != actions.shape or states.shape != actions.shape:
+                raise ValueError(f"{path}: padded 'states', 'actions' and 'mask' must have one shape")
+            return [(s[m], a[m]) for s, a, m in zip(states, actions, mask, strict=True)]
+        raise ValueError(f"{path}: 'states' and 'actions' must be padded [n, T] arrays or flat with 'lengths'")
+    numbered = sorted(int(k.split("_", 1)[1]) for k in keys if k.startswith("states_") and k[7:].isdigit())
+    if numbered:
+        missing = [i for i in numbered if f"actions_{i}" not in keys]
+        if missing:
+            raise ValueError(f"{path}: states_{missing[0]} has no actions_{missing[0]}")
+        return [(data[f"states_{i}"], data[f"actions_{i}"]) for i in numbered]
+    raise ValueError(
+        f"{path}: expected arrays 'states' and 'actions' (padded with 'mask', or flat with 'lengths'), or "
+        f"states_0, actions_0, ...; found {sorted(keys) or 'no arrays'}"
+    )
+
+
+def load_episodes(path, *, world=None) -> Demos:
+    """Demos from a recorded-episodes file, validated by :func:`from_episodes`.
+
+    JSON: a list of ``[states, actions]`` pairs or of ``{"states": [...], "actions": [...]}`` objects (or an
+    object with such a list under ``"episodes"``). NPZ (read without pickle): ``states`` and ``actions``
+    padded ``[n, T]`` with an optional boolean ``mask``, or flat with ``lengths``; or ``states_0``,
+    ``actions_0``, ``states_1``, ...
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"episodes file not found: {path}")
+    if path.suffix.lower() == ".npz":
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                episodes = _episodes_from_npz(data, path)
+        except ValueError as err:
+            if str(err).startswith(str(path)):
+                raise
+            raise ValueError(f"cannot read episodes file {path}: {err}") from None
+        except OSError as err:
+            raise ValueError(f"cannot read episodes file {path}: not a valid .npz file ({err})") from None
+    else:
+        try:
+            episodes = json.loads(path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
+            raise ValueError(f"episodes file {path} is not valid JSON (or .npz) ({err})") from None
+        if isinstance(episodes, dict) and "episodes" in episodes:
+            episodes = episodes["episodes"]
+        if not isinstance(episodes, list):
+            raise ValueError(f"episodes file {path} must hold a JSON list of episodes, got {type(episodes).__name__}")
+    try:
+        return from_episodes(episodes, world=world)
+    except ValueError as err:
+        raise ValueError(f"episodes file {path}: {err}") from None
+
+
+def rollout(key: jax.Array, env, policy, n: int, max_steps: int) -> Demos:
+    """``n`` demonstrations recorded by stepping the **real** gymnasium environment ``env`` with ``policy``.
+
+    ``policy[s, a]`` gives action probabilities per (Discrete) observation. Each episode starts with
+    ``env.reset(seed=...)`` and ends when the environment terminates or truncates, or after ``max_steps``
+    steps; the seeds of the environment and of the action draws come from ``key``, so the same key gives the
+    same demos. The recorded steps are ``(observation, action)`` pairs (the final observation, in which no
+    action is taken, is not a step). Requires gymnasium (``pip install "psirl[gym]"``).
+    """
+    from psirl.envs.gymnasium import _require_gymnasium
+
+    _require_gymnasium()
+    if int(n) < 1 or int(max_steps) < 1:
+        raise ValueError(f"need n >= 1 episodes of max_steps >= 1, got n={n}, max_steps={max_steps}")
+    n_states = getattr(env.observation_space, "n", None)
+    n_actions = getattr(env.action_space, "n", None)
+    if n_states is None or n_actions is None:
+        raise ValueError("rollout needs Discrete observation and action spaces")
+    pi = np.asarray(policy, dtype=np.float64)
+    if pi.shape != (int(n_states), int(n_actions)):
+        raise ValueError(f"policy must have shape [{n_states}, {n_actions}], got {pi.shape}")
+    _check_distribution(pi, "policy rows")
+    pi = pi / pi.sum(axis=1, keepdims=True)
+    seeds = np.asarray(jax.random.randint(key, (int(n), 2), 0, np.iinfo(np.int32).max))
+    episodes = []
+    for env_seed, action_seed in seeds:
+        rng = np.random.default_rng(int(action_seed))
+        obs, _ = env.reset(seed=int(env_seed))
+        states, actions = [], []
+        for _ in range(int(max_steps)):
+            a = int(rng.choice(int(n_actions), p=pi[int(obs)]))
+            states.append(int(obs))
+            actions.append(a)
+            obs, _, terminated, truncated, _ = env.step(a)
+            if terminated or truncated:
+                break
+        episodes.append((states, actions))
+    return from_episodes(episodes, n_states=int(n_states), n_actions=int(n_actions))
+
+
+def split_demos(key: jax.Array, demos: Demos, test_fraction: float) -> tuple[Demos, Demos, np.ndarray, np.ndarray]:
+    """A random train / test split of whole demonstrations: ``(train, test, train_index, test_index)``.
+
+    ``round(test_fraction * n)`` demos (at least 1, at most ``n - 1``) go to the test set, chosen by a random
+    permutation from ``key``; both parts keep the original order. Raises ``ValueError`` if ``test_fraction``
+    is not in ``(0, 1)`` or there are fewer than 2 demos.
+    """
+    fraction = float(test_fraction)
+    if not 0.0 < fraction < 1.0:
+        raise ValueError(f"test fraction must be in (0, 1), got {test_fraction}")
+    n = demos.n_demos
+    if n < 2:
+        raise ValueError(f"need at least 2 demos to split, got {n}")
+    n_test = min(max(1, round(fraction * n)), n - 1)
+    perm = np.asarray(jax.random.permutation(key, n))
+    test_index = np.sort(perm[:n_test])
+    train_index = np.sort(perm[n_test:])
+
+    def take(index):
+        # trim padding that no kept demo uses
+        mask = np.asarray(demos.mask)[index]
+        horizon = int(mask.sum(axis=1).max())
+        return make_demos(
+            np.asarray(demos.states)[index, :horizon], np.asarray(demos.actions)[index, :horizon], mask[:, :horizon]
+        )
+
+    return take(train_index), take(test_index), train_index, test_index

@@ -9,7 +9,15 @@ Every file is validated as a whole when it is loaded (:func:`load_world`, :func:
 
 Result layout (design.md section 11), readable by ArviZ 1.x:
 
-- ``posterior``: ``W[chain, draw, weight]`` (one draw for point estimates) and ``reward[chain, draw, state]``;
+- ``posterior``: ``W[chain, draw, weight]`` with integer ``chain`` / ``draw`` / ``weight`` coordinates: BIRL has
+  its MCMC chains, SIRL/DSIRL one chain of draws from the fitted mixture, point fits one chain of one draw, so
+  ``az.summary``, ``az.plot_trace(tree, var_names=["W"])`` and ``az.plot_forest`` work on every result;
+- ``rewards``: ``reward[chain, draw, state]``, the per-state reward of every posterior draw (kept out of
+  ``posterior`` so that ArviZ's default plots do not draw one panel per state; read it with
+  :func:`reward_draws`);
+- ``log_likelihood``: ``demos[chain, draw, demo]``, each demo's log-likelihood under each draw with the
+  likelihood the method fitted (:mod:`psirl.heldout`), written when the builder is given the world's MDP;
+  :func:`arviz.loo` runs on it;
 - ``sample_stats``: per-draw statistics where the method has them;
 - method groups: ``optimization`` (MaxEnt-style fits), ``mixture`` / ``mcem`` (SIRL), ...;
 - ``observed_data``: the demos; root attrs: ``method``, ``config`` (JSON), ``seed``, ``psirl_version``.
@@ -41,6 +49,8 @@ __all__ = [
     "load_demos",
     "demos_dataset",
     "point_fit_datatree",
+    "posterior_groups",
+    "reward_draws",
     "save_result",
     "load_result",
     "fingerprint",
@@ -280,14 +290,44 @@ def _root_attrs(method: str, config: dict, seed, extra: dict | None = None) -> d
     }
 
 
-def point_fit_datatree(result, demos: Demos, *, seed=None) -> xr.DataTree:
-    """A MaxEnt / Deep MaxEnt :class:`~psirl.irl.maxent.PointFitResult` as a DataTree (one posterior draw)."""
-    posterior = xr.Dataset(
-        {
-            "W": (("chain", "draw", "weight"), np.asarray(result.params)[None, None]),
-            "reward": (("chain", "draw", "state"), np.asarray(result.reward)[None, None]),
-        }
-    )
+def posterior_groups(w, rewards) -> dict[str, xr.Dataset]:
+    """The ``posterior`` (``W[chain, draw, weight]``) and ``rewards`` (``reward[chain, draw, state]``) groups,
+    with integer coordinates for ``chain``, ``draw``, ``weight`` (ArviZ's trace plots need them)."""
+    w = np.asarray(w)
+    rewards = np.asarray(rewards)
+    if w.ndim != 3 or rewards.ndim != 3 or w.shape[:2] != rewards.shape[:2]:
+        raise ValueError(f"W must be [chain, draw, weight] and reward [chain, draw, state]: {w.shape}, {rewards.shape}")
+    coords = {"chain": np.arange(w.shape[0]), "draw": np.arange(w.shape[1])}
+    posterior = xr.Dataset({"W": (("chain", "draw", "weight"), w)}, coords={**coords, "weight": np.arange(w.shape[2])})
+    reward = xr.Dataset({"reward": (("chain", "draw", "state"), rewards)}, coords=coords)
+    return {"posterior": posterior, "rewards": reward}
+
+
+def reward_draws(tree: xr.DataTree) -> xr.DataArray:
+    """``reward[chain, draw, state]`` of a result: the ``rewards`` group (files written before it existed kept
+    the variable in ``posterior``; those still load)."""
+    if "rewards" in tree.children and "reward" in tree["rewards"].data_vars:
+        return tree["rewards"]["reward"]
+    if "posterior" in tree.children and "reward" in tree["posterior"].data_vars:
+        return tree["posterior"]["reward"]
+    raise ValueError("result has no per-draw rewards (variable rewards/reward)")
+
+
+def _with_log_likelihood(tree: xr.DataTree, mdp) -> xr.DataTree:
+    if mdp is None:
+        return tree
+    from psirl.heldout import attach_log_likelihood
+
+    return attach_log_likelihood(tree, mdp)
+
+
+def point_fit_datatree(result, demos: Demos, *, seed=None, mdp=None) -> xr.DataTree:
+    """A MaxEnt / Deep MaxEnt :class:`~psirl.irl.maxent.PointFitResult` as a DataTree (one chain of one draw).
+
+    With ``mdp`` (the world's) the ``log_likelihood`` group is added (one draw: usable by held-out scores,
+    not by LOO).
+    """
+    groups = posterior_groups(np.asarray(result.params)[None, None], np.asarray(result.reward)[None, None])
     optimization = xr.Dataset(
         {
             "log_likelihood": (("epoch",), np.asarray(result.log_likelihood)),
@@ -297,14 +337,15 @@ def point_fit_datatree(result, demos: Demos, *, seed=None) -> xr.DataTree:
     )
     optimization["log_likelihood"].attrs["scale"] = _likelihood_scale(result.config)
     attrs = _root_attrs(result.method, result.config, seed, {"reward_model": result.reward_model})
-    return xr.DataTree.from_dict(
+    tree = xr.DataTree.from_dict(
         {
             "/": xr.Dataset(attrs=attrs),
-            "posterior": posterior,
+            **groups,
             "optimization": optimization,
             "observed_data": demos_dataset(demos),
         }
     )
+    return _with_log_likelihood(tree, mdp)
 
 
 def _likelihood_scale(config: dict) -> str:
@@ -403,12 +444,15 @@ def check_result(tree: xr.DataTree) -> xr.DataTree:
     return tree
 
 
-def sirl_datatree(result, stage, demos: Demos, *, method: str = "sirl", seed=None, extra_attrs=None) -> xr.DataTree:
+def sirl_datatree(
+    result, stage, demos: Demos, *, method: str = "sirl", seed=None, extra_attrs=None, mdp=None
+) -> xr.DataTree:
     """An MCEM :class:`~psirl.irl.sirl.SIRLResult` as a DataTree.
 
-    ``posterior``: draws of ``W`` from the final mixture and their rewards; ``sample_stats``: each draw's
-    mixture log density; ``mixture``: alpha, mu, Sigma, and the rewards of the mixture mean and of each
-    component mean; ``mcem``: the per-iteration history; ``observed_data``: the demos.
+    ``posterior``: draws of ``W`` from the final mixture (one chain); ``rewards``: their rewards;
+    ``sample_stats``: each draw's mixture log density; ``mixture``: alpha, mu, Sigma, and the rewards of the
+    mixture mean and of each component mean; ``mcem``: the per-iteration history; ``observed_data``: the demos;
+    ``log_likelihood`` (with ``mdp``): each demo's maxent-form log-likelihood under each draw.
     """
     from psirl.irl.mcem import mixture_mean
     from psirl.mixture import log_prob
@@ -417,13 +461,11 @@ def sirl_datatree(result, stage, demos: Demos, *, method: str = "sirl", seed=Non
     draws = np.asarray(result.draws)
     rewards = np.asarray(stage.reward(jnp.asarray(draws))).T  # [draw, state]
     mean_w = mixture_mean(mix)
-    posterior = xr.Dataset(
-        {
-            "W": (("chain", "draw", "weight"), draws[None]),
-            "reward": (("chain", "draw", "state"), rewards[None]),
-        }
+    groups = posterior_groups(draws[None], rewards[None])
+    sample_stats = xr.Dataset(
+        {"lp": (("chain", "draw"), np.asarray(log_prob(mix, jnp.asarray(draws)))[None])},
+        coords={"chain": [0], "draw": np.arange(draws.shape[0])},
     )
-    sample_stats = xr.Dataset({"lp": (("chain", "draw"), np.asarray(log_prob(mix, jnp.asarray(draws)))[None])})
     mixture = xr.Dataset(
         {
             "weights": (("component",), np.asarray(mix.weights)),
@@ -440,16 +482,17 @@ def sirl_datatree(result, stage, demos: Demos, *, method: str = "sirl", seed=Non
     mcem.attrs.update({"converged": int(result.converged), "n_iterations": int(result.state.iteration)})
     attrs = _root_attrs(method, result.config, seed, extra_attrs)
     attrs["converged"] = int(result.converged)
-    return xr.DataTree.from_dict(
+    tree = xr.DataTree.from_dict(
         {
             "/": xr.Dataset(attrs=attrs),
-            "posterior": posterior,
+            **groups,
             "sample_stats": sample_stats,
             "mixture": mixture,
             "mcem": mcem,
             "observed_data": demos_dataset(demos),
         }
     )
+    return _with_log_likelihood(tree, mdp)
 
 
 # --- MCEM checkpoints ---------------------------------------------------------------------------------

@@ -1,0 +1,413 @@
+"""Per-demonstration log-likelihoods and held-out evaluation without a true reward (design.md section 14).
+
+A practitioner's world often has no known reward, so a fit is judged by how well it predicts demonstrations it
+was not fitted on. Everything here depends only on the fitted rewards (``reward[draw, state]``), the world's
+dynamics and the demos.
+
+Likelihoods (the one each method fitted)
+----------------------------------------
+- ``"maxent"`` (MaxEnt, Deep MaxEnt, SIRL, DSIRL: :mod:`psirl.likelihood`): finite-horizon soft value
+  iteration, ``H`` = the demos' padded length, undiscounted, ``V_H = 0``; demo ``i`` of length ``L_i`` scores
+  ``log g_i = sum_t r(s_t^i) - V_{H - L_i}(s_0^i)``.
+- ``"boltzmann"`` (BIRL, :mod:`psirl.models.birl`): ``sum_t log softmax_a(beta Q_W(s_t^i, .))[a_t^i]``, ``Q_W``
+  from ``n_iter`` backups of discounted value iteration.
+
+The ``log_likelihood`` group of a result (:func:`log_likelihood_dataset`) holds the method's own likelihood per
+demo and draw, ``demos[chain, draw, demo]``, so :func:`arviz.loo` runs on any result with draws.
+
+Held-out predictive density
+---------------------------
+The maxent form is not a normalised distribution of the actions when the dynamics are stochastic (it differs
+from the action likelihood by a zero-mean term, design.md section 6), so held-out scores use each method's
+**action** predictive, a proper distribution of the demonstrated actions given the states, comparable
+across methods: the soft policy ``pi_t(a | s) = exp(Q_t - V_t)`` of the same finite-horizon recursion (the
+``causal`` form) for the maxent family, the Boltzmann policy for BIRL. The log predictive density of demo
+``i`` is ``lpd_i = log (1/D) sum_d p(a^i | s^i, r_d)`` over the ``D`` draws (one for point fits), and
+:func:`heldout_metrics` reports ``sum_i lpd_i / sum_i L_i`` (nats per step) with a ratio-estimator standard
+error over demos.
+
+Policy metrics
+--------------
+Both use one representative reward: the mixture mean's reward for SIRL/DSIRL (the paper's headline), else
+the mean reward over draws; its optimal policy ``pi*`` is uniform over the actions whose ``Q*`` (discounted
+value iteration with the world's discount) is within ``1e-5 (1 + |max Q*|)`` of the best.
+
+- ``action_agreement``: ``sum_{i,t} pi*(a_t^i | s_t^i) / sum_i L_i``, the probability that the learned
+  optimal policy takes the demonstrated action (1/A for a constant reward, where every action ties).
+- ``visitation_tv``: total variation distance ``(1/2) sum_s |e(s) - m(s)|`` between the held-out demos' state
+  visitation ``e`` (visits over all valid steps, normalised) and the learned policy's: ``m = sum_i D_i /
+  sum_i L_i``, ``D_i`` the expected visits of ``pi*`` in ``L_i`` steps from demo ``i``'s own start state
+  under the world's dynamics. Its standard error is the jackknife over demos.
+"""
+
+from __future__ import annotations
+
+import json
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import xarray as xr
+
+from psirl.mdp import Demos, TabularMDP, check_demos
+from psirl.planning import expected_next, finite_horizon_backups, propagate, value_iteration
+
+__all__ = [
+    "LIKELIHOODS",
+    "maxent_log_likelihoods",
+    "action_log_likelihoods",
+    "likelihood_of",
+    "log_likelihood_dataset",
+    "attach_log_likelihood",
+    "log_predictive_density",
+    "optimal_action_policy",
+    "action_agreement",
+    "visitation_distance",
+    "representative_reward",
+    "heldout_metrics",
+    "evaluate_heldout",
+]
+
+#: The likelihoods psirl's methods fit (see the module docstring).
+LIKELIHOODS = ("maxent", "boltzmann")
+
+#: Draws per compiled chunk (bounds the ``[H, S, A, chunk]`` soft policy in memory).
+CHUNK = 64
+
+
+# ------------------------------------------------------------------------------- per-demo likelihoods
+
+
+def _demo_index_arrays(demos: Demos):
+    states = jnp.asarray(demos.states)
+    actions = jnp.asarray(demos.actions)
+    mask = jnp.asarray(demos.mask)
+    horizon = states.shape[1]
+    offsets = horizon - mask.sum(axis=1)
+    times = jnp.clip(offsets[:, None] + jnp.arange(horizon)[None, :], 0, horizon - 1)
+    return states, actions, mask, offsets, times
+
+
+@partial(jax.jit, static_argnames=("horizon",))
+def _maxent_chunk(mdp, rewards, states, mask, offsets, *, horizon):
+    r = rewards.T  # [S, B]
+    values, _ = finite_horizon_backups(mdp, r, horizon, 1.0)
+    values = jnp.stack(values)  # [H, S, B]
+    visits = jnp.where(mask[..., None], r[states], 0.0).sum(axis=1)  # [n, B]
+    v_start = values[offsets, states[:, 0]]  # [n, B]
+    return (visits - v_start).T  # [B, n]
+
+
+@partial(jax.jit, static_argnames=("horizon",))
+def _soft_chunk(mdp, rewards, states, actions, mask, times, *, horizon):
+    r = rewards.T  # [S, B]
+    values, _ = finite_horizon_backups(mdp, r, horizon, 1.0)
+    values = [*values, jnp.zeros_like(r)]
+    # log pi_t = Q_t - V_t with Q_t = r + E[V_{t+1}] (no log of an underflowed probability)
+    log_pi = jnp.stack(
+        [r[:, None, :] + expected_next(mdp, values[t + 1]) - values[t][:, None, :] for t in range(horizon)]
+    )
+    chosen = log_pi[times, states, actions]  # [n, T, B]
+    return jnp.where(mask[..., None], chosen, 0.0).sum(axis=1).T
+
+
+@partial(jax.jit, static_argnames=("n_iter",))
+def _boltzmann_chunk(mdp, rewards, states, actions, mask, beta, *, n_iter):
+    _, q = value_iteration(mdp, rewards.T, n_iter=n_iter)  # [S, A, B]
+    log_pi = jax.nn.log_softmax(beta * q, axis=1)
+    chosen = log_pi[states, actions]  # [n, T, B]
+    return jnp.where(mask[..., None], chosen, 0.0).sum(axis=1).T
+
+
+def _chunked(fn, rewards, chunk: int) -> np.ndarray:
+    """``fn(rewards[chunk, S]) -> [chunk, n]`` over all draws in fixed-size chunks (one compilation)."""
+    rewards = np.asarray(rewards)
+    if rewards.ndim != 2 or rewards.shape[0] == 0:
+        raise ValueError(f"rewards must have shape [n_draws >= 1, n_states], got {rewards.shape}")
+    n = rewards.shape[0]
+    size = max(1, min(int(chunk), n))
+    padded = np.concatenate([rewards, np.repeat(rewards[-1:], (-n) % size, axis=0)])
+    parts = [np.asarray(fn(jnp.asarray(padded[i : i + size]))) for i in range(0, len(padded), size)]
+    return np.concatenate(parts)[:n].astype(np.float64)
+
+
+def _prepare(mdp: TabularMDP, rewards, demos: Demos):
+    demos = check_demos(demos, mdp)
+    rewards = np.asarray(rewards, dtype=np.asarray(mdp.probs).dtype)
+    if rewards.ndim == 1:
+        rewards = rewards[None]
+    if rewards.ndim != 2 or rewards.shape[1] != mdp.n_states:
+        raise ValueError(f"rewards must have shape [n_draws, {mdp.n_states}], got {rewards.shape}")
+    if not np.all(np.isfinite(rewards)):
+        raise ValueError("rewards contain NaN or inf")
+    return rewards, demos
+
+
+def maxent_log_likelihoods(mdp: TabularMDP, rewards, demos: Demos, *, chunk: int = CHUNK) -> np.ndarray:
+    """Maxent-form ``log g_i`` of each demo ``i`` under each reward ``rewards[d, S]``: ``[n_draws, n_demos]``.
+
+    Summed over demos it equals :func:`psirl.likelihood.maxent_log_likelihood` of the same reward.
+    """
+    rewards, demos = _prepare(mdp, rewards, demos)
+    states, _, mask, offsets, _ = _demo_index_arrays(demos)
+    fn = partial(_maxent_chunk, mdp, states=states, mask=mask, offsets=offsets, horizon=demos.horizon)
+    return _chunked(lambda r: fn(r), rewards, chunk)
+
+
+def action_log_likelihoods(
+    mdp: TabularMDP,
+    rewards,
+    demos: Demos,
+    *,
+    likelihood: str = "maxent",
+    beta: float = 1.0,
+    n_iter: int | None = None,
+    chunk: int = CHUNK,
+) -> np.ndarray:
+    """``log p(a^i | s^i, r_d) = sum_t log pi(a_t^i | s_t^i)`` of each demo and reward: ``[n_draws, n_demos]``.
+
+    ``likelihood="maxent"``: the finite-horizon soft policy of the maxent family (the ``causal`` form of
+    :func:`psirl.likelihood.causal_log_likelihood`); ``"boltzmann"``: ``softmax(beta Q)`` with ``Q`` from
+    ``n_iter`` value-iteration backups (default :func:`psirl.irl.birl.planning_iterations`).
+    """
+    rewards, demos = _prepare(mdp, rewards, demos)
+    states, actions, mask, _, times = _demo_index_arrays(demos)
+    if likelihood == "maxent":
+        fn = partial(_soft_chunk, mdp, states=states, actions=actions, mask=mask, times=times, horizon=demos.horizon)
+    elif likelihood == "boltzmann":
+        if n_iter is None:
+            from psirl.irl.birl import planning_iterations
+
+            n_iter = planning_iterations(mdp.discount)
+        fn = partial(
+            _boltzmann_chunk, mdp, states=states, actions=actions, mask=mask, beta=float(beta), n_iter=int(n_iter)
+        )
+    else:
+        raise ValueError(f"unknown likelihood {likelihood!r}; expected one of {', '.join(LIKELIHOODS)}")
+    return _chunked(lambda r: fn(r), rewards, chunk)
+
+
+# ------------------------------------------------------------------------------------------- results
+
+
+def reward_draws(tree: xr.DataTree) -> xr.DataArray:
+    """``reward[chain, draw, state]`` of a result (see :func:`psirl.io.reward_draws`)."""
+    from psirl.io import reward_draws as _reward_draws
+
+    return _reward_draws(tree)
+
+
+def likelihood_of(tree: xr.DataTree) -> dict:
+    """The likelihood a result's method fitted: ``{"likelihood": "maxent"}`` or, for BIRL,
+    ``{"likelihood": "boltzmann", "beta": ..., "n_iter": ...}`` (from the result's config and attrs)."""
+    if tree.attrs.get("method") == "birl":
+        config = json.loads(tree.attrs.get("config", "{}"))
+        if "n_iter" not in tree.attrs or "beta" not in config:
+            raise ValueError("BIRL result lacks its beta (config) or n_iter (attrs)")
+        return {"likelihood": "boltzmann", "beta": float(config["beta"]), "n_iter": int(tree.attrs["n_iter"])}
+    return {"likelihood": "maxent"}
+
+
+def _tree_demos(tree: xr.DataTree) -> Demos:
+    from psirl.mdp import make_demos
+
+    obs = tree["observed_data"]
+    return make_demos(obs["states"].values, obs["actions"].values, obs["mask"].values.astype(bool))
+
+
+def log_likelihood_dataset(
+    mdp: TabularMDP, rewards, demos: Demos, *, likelihood: str = "maxent", beta: float = 1.0, n_iter=None
+) -> xr.Dataset:
+    """The ``log_likelihood`` group: ``demos[chain, draw, demo]``, the fitted likelihood of each demo under
+    each draw ``rewards[chain, draw, state]`` (attrs name the likelihood)."""
+    rewards = np.asarray(rewards)
+    if rewards.ndim != 3:
+        raise ValueError(f"rewards must have shape [chain, draw, state], got {rewards.shape}")
+    n_chain, n_draw, n_states = rewards.shape
+    flat = rewards.reshape(-1, n_states)
+    if likelihood == "maxent":
+        ll = maxent_log_likelihoods(mdp, flat, demos)
+        attrs = {"likelihood": "maxent", "description": "maxent-form log g per demo (psirl.likelihood)"}
+    else:
+        if n_iter is None:
+            from psirl.irl.birl import planning_iterations
+
+            n_iter = planning_iterations(mdp.discount)
+        ll = action_log_likelihoods(mdp, flat, demos, likelihood=likelihood, beta=beta, n_iter=n_iter)
+        attrs = {"likelihood": likelihood, "beta": float(beta), "n_iter": int(n_iter)}
+    ll = ll.reshape(n_chain, n_draw, -1)
+    coords = {"chain": np.arange(n_chain), "draw": np.arange(n_draw), "demo": np.arange(ll.shape[-1])}
+    return xr.Dataset({"demos": (("chain", "draw", "demo"), ll)}, coords=coords, attrs=attrs)
+
+
+def attach_log_likelihood(tree: xr.DataTree, mdp: TabularMDP) -> xr.DataTree:
+    """Add (or replace) the ``log_likelihood`` group of a result, computed from its reward draws and its
+    ``observed_data`` with the likelihood its method fitted (:func:`likelihood_of`). Returns the tree."""
+    spec = likelihood_of(tree)
+    rewards = reward_draws(tree).values
+    if rewards.shape[-1] != mdp.n_states:
+        raise ValueError(f"result rewards have {rewards.shape[-1]} states but the world has {mdp.n_states}")
+    ds = log_likelihood_dataset(mdp, rewards, _tree_demos(tree), **spec)
+    tree["log_likelihood"] = xr.DataTree(ds)
+    return tree
+
+
+# ------------------------------------------------------------------------------------ held-out metrics
+
+
+def _ratio(numerators: np.ndarray, denominators: np.ndarray) -> tuple[float, float]:
+    """``sum x_i / sum y_i`` and its delta-method standard error over units ``i`` (NaN for one unit)."""
+    x = np.asarray(numerators, dtype=np.float64)
+    y = np.asarray(denominators, dtype=np.float64)
+    n = len(x)
+    ratio = x.sum() / y.sum()
+    if n < 2:
+        return float(ratio), float("nan")
+    resid = x - ratio * y
+    se = np.sqrt(n / (n - 1) * np.sum(resid**2)) / y.sum()
+    return float(ratio), float(se)
+
+
+def log_predictive_density(log_lik: np.ndarray, lengths) -> dict:
+    """Held-out log predictive density from ``log_lik[draw, demo]``.
+
+    ``lpd_i = logsumexp_d log_lik[d, i] - log D``; returns ``per_step`` (``sum lpd_i / sum L_i``), its
+    standard error ``per_step_se`` over demos, ``per_demo`` (the ``lpd_i``) and ``total``.
+    """
+    ll = np.asarray(log_lik, dtype=np.float64)
+    if ll.ndim != 2:
+        raise ValueError(f"log_lik must have shape [n_draws, n_demos], got {ll.shape}")
+    top = ll.max(axis=0)
+    lpd = top + np.log(np.mean(np.exp(ll - top), axis=0))
+    per_step, se = _ratio(lpd, np.asarray(lengths))
+    return {"per_step": per_step, "per_step_se": se, "per_demo": lpd, "total": float(lpd.sum())}
+
+
+_value_iteration = jax.jit(value_iteration)
+
+
+def optimal_action_policy(mdp: TabularMDP, reward, *, rtol: float = 1e-5) -> np.ndarray:
+    """``pi*[s, a]``: uniform over the actions whose discounted ``Q*`` is within ``rtol (1 + |max Q*|)`` of the
+    best (ties are split evenly rather than broken by index)."""
+    reward = np.asarray(reward)
+    if reward.shape != (mdp.n_states,):
+        raise ValueError(f"reward must have shape [{mdp.n_states}], got {reward.shape}")
+    if not np.all(np.isfinite(reward)):
+        raise ValueError("reward contains NaN or inf")
+    _, q = _value_iteration(mdp, jnp.asarray(reward, dtype=mdp.probs.dtype))
+    q = np.asarray(q, dtype=np.float64)
+    best = q.max(axis=1, keepdims=True)
+    optimal = q >= best - rtol * (1.0 + np.abs(best))
+    return optimal / optimal.sum(axis=1, keepdims=True)
+
+
+def action_agreement(policy, demos: Demos) -> dict:
+    """``sum_{i,t} pi(a_t^i | s_t^i) / sum_i L_i`` and its standard error over demos."""
+    pi = np.asarray(policy)
+    states, actions, mask = (np.asarray(x) for x in demos)
+    per_demo = np.where(mask, pi[states, actions], 0.0).sum(axis=1)
+    value, se = _ratio(per_demo, mask.sum(axis=1))
+    return {"value": value, "se": se}
+
+
+@partial(jax.jit, static_argnames=("horizon",))
+def _demo_occupancies(mdp, policy, starts, mask, *, horizon):
+    """Expected visits ``[S, n]`` of a stationary ``policy[s, a]`` over each demo's own length, from its start."""
+    d = starts
+    total = d * mask[:, 0][None, :]
+    for t in range(1, horizon):
+        d = propagate(mdp, d[:, None, :] * policy[:, :, None])
+        total = total + d * mask[:, t][None, :]
+    return total
+
+
+def visitation_distance(mdp: TabularMDP, policy, demos: Demos) -> dict:
+    """Total variation distance between the demos' state visitation and ``policy``'s expected visitation
+    over the same lengths from the same start states; jackknife standard error over demos."""
+    demos = check_demos(demos, mdp)
+    states, _, mask = (np.asarray(x) for x in demos)
+    n, n_states = states.shape[0], mdp.n_states
+    counts = np.zeros((n, n_states))
+    np.add.at(counts, (np.nonzero(mask)[0], states[mask]), 1.0)
+    starts = np.zeros((n_states, n))
+    starts[states[:, 0], np.arange(n)] = 1.0
+    occ = _demo_occupancies(
+        mdp,
+        jnp.asarray(policy, dtype=mdp.probs.dtype),
+        jnp.asarray(starts, dtype=mdp.probs.dtype),
+        jnp.asarray(mask, dtype=mdp.probs.dtype),
+        horizon=demos.horizon,
+    )
+    occ = np.asarray(occ, dtype=np.float64).T  # [n, S]
+    lengths = mask.sum(axis=1).astype(np.float64)
+
+    def tv(c, o, total):
+        return 0.5 * np.abs(c - o).sum(axis=-1) / total
+
+    value = float(tv(counts.sum(0), occ.sum(0), lengths.sum()))
+    if n < 2:
+        return {"value": value, "se": float("nan")}
+    loo = tv(counts.sum(0) - counts, occ.sum(0) - occ, lengths.sum() - lengths)
+    se = float(np.sqrt((n - 1) / n * np.sum((loo - loo.mean()) ** 2)))
+    return {"value": value, "se": se}
+
+
+def representative_reward(tree: xr.DataTree) -> np.ndarray:
+    """The reward a result stands for: the mixture mean's (SIRL/DSIRL), else the mean over draws."""
+    if "mixture" in tree.children and "mean_reward" in tree["mixture"].data_vars:
+        return np.asarray(tree["mixture"]["mean_reward"].values)
+    return np.asarray(reward_draws(tree).mean(("chain", "draw")).values)
+
+
+def heldout_metrics(
+    mdp: TabularMDP,
+    rewards,
+    demos: Demos,
+    *,
+    point_reward=None,
+    likelihood: str = "maxent",
+    beta: float = 1.0,
+    n_iter: int | None = None,
+) -> dict:
+    """Held-out metrics of reward draws ``rewards[n_draws, S]`` on ``demos`` (no true reward needed).
+
+    ``point_reward`` (default: the mean of the draws) gives the policy of ``action_agreement`` and
+    ``visitation_tv``. Returns plain floats: ``lpd_per_step``, ``lpd_per_step_se``, ``action_agreement``,
+    ``action_agreement_se``, ``visitation_tv``, ``visitation_tv_se``, ``n_demos``, ``n_steps``, ``n_draws``.
+    """
+    rewards, demos = _prepare(mdp, rewards, demos)
+    ll = action_log_likelihoods(mdp, rewards, demos, likelihood=likelihood, beta=beta, n_iter=n_iter)
+    lengths = demos.lengths
+    lpd = log_predictive_density(ll, lengths)
+    point = rewards.mean(axis=0) if point_reward is None else np.asarray(point_reward)
+    policy = optimal_action_policy(mdp, point)
+    agree = action_agreement(policy, demos)
+    tv = visitation_distance(mdp, policy, demos)
+    return {
+        "lpd_per_step": lpd["per_step"],
+        "lpd_per_step_se": lpd["per_step_se"],
+        "action_agreement": agree["value"],
+        "action_agreement_se": agree["se"],
+        "visitation_tv": tv["value"],
+        "visitation_tv_se": tv["se"],
+        "n_demos": int(demos.n_demos),
+        "n_steps": int(lengths.sum()),
+        "n_draws": int(rewards.shape[0]),
+        "predictive": likelihood,
+    }
+
+
+def evaluate_heldout(mdp: TabularMDP, tree: xr.DataTree, demos: Demos) -> dict:
+    """:func:`heldout_metrics` of a result file's draws, with its method's predictive (:func:`likelihood_of`)
+    and its representative reward (:func:`representative_reward`)."""
+    rewards = reward_draws(tree).values
+    if rewards.shape[-1] != mdp.n_states:
+        raise ValueError(f"result rewards have {rewards.shape[-1]} states but the world has {mdp.n_states}")
+    return heldout_metrics(
+        mdp,
+        rewards.reshape(-1, rewards.shape[-1]),
+        demos,
+        point_reward=representative_reward(tree),
+        **likelihood_of(tree),
+    )
