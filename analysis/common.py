@@ -196,7 +196,13 @@ def _point(name: str, key, world, demos, budget: Budget) -> MethodFit:
         raise RuntimeError(f"{name} fitted a {result.reward_model} reward, expected {model.name}")
     row = {"converged": bool(result.converged)}
     return MethodFit(
-        point_fit_datatree(result, demos), np.asarray(result.reward), model, np.asarray(result.params), None, None, row
+        point_fit_datatree(result, demos, mdp=world.mdp),
+        np.asarray(result.reward),
+        model,
+        np.asarray(result.params),
+        None,
+        None,
+        row,
     )
 
 
@@ -228,7 +234,7 @@ def _mcem(name: str, key, world, demos, budget: Budget, evd_of, progress: bool =
         evd_fn=lambda w: evd_of(stage.reward(w[None])).mean[0],
         progress=progress,
     )
-    tree = sirl_datatree(result, stage, demos, method=name)
+    tree = sirl_datatree(result, stage, demos, method=name, mdp=world.mdp)
     heaviest = int(np.argmax(np.asarray(result.mixture.weights)))
     top = evd_of(jnp.asarray(tree["mixture"]["component_reward"].values[heaviest])[:, None])
     diag = np.diagonal(np.asarray(result.mixture.covariances), axis1=1, axis2=2)

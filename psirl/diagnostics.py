@@ -40,7 +40,7 @@ and a comparison of two reward distributions on the same world.
 - :func:`energy_distance` and :func:`compare_distributions`: distances between two reward distributions.
 
 Layouts read (:mod:`psirl.io`): ``posterior/W[chain, draw, ...]`` (any name for the weight dimension, e.g.
-``W_dim_0`` from ``arviz.from_numpyro``; extra dimensions are flattened), ``posterior/reward[chain, draw,
+``W_dim_0`` from ``arviz.from_numpyro``; extra dimensions are flattened), ``rewards/reward[chain, draw,
 state]``, ``sample_stats/diverging``, ``mixture`` and ``mcem`` groups, ``optimization`` group, root attrs
 ``method`` and ``config`` (JSON).
 """
@@ -182,11 +182,11 @@ def weight_draws(tree: xr.DataTree) -> np.ndarray:
 
 
 def reward_draws(tree: xr.DataTree) -> np.ndarray:
-    """The reward-map draws ``posterior/reward`` as ``[chain, draw, state]``."""
-    post = _posterior(tree)
-    if "reward" not in post.data_vars:
-        raise ValueError("result has no posterior reward (variable posterior/reward)")
-    return _per_draw(post["reward"], "posterior/reward")
+    """The reward-map draws ``rewards/reward`` as ``[chain, draw, state]`` (:func:`psirl.io.reward_draws`)."""
+    from psirl.io import reward_draws as _reward_draws
+
+    _posterior(tree)
+    return _per_draw(_reward_draws(tree), "rewards/reward")
 
 
 def mean_reward(tree: xr.DataTree) -> np.ndarray:
@@ -619,7 +619,7 @@ def compare_distributions(tree_a: xr.DataTree, tree_b: xr.DataTree, *, key: Any,
     Parameters
     ----------
     tree_a, tree_b : DataTree
-        Results with ``posterior/W`` and ``posterior/reward``.
+        Results with ``posterior/W`` and ``rewards/reward``.
     key : jax.Array
         Picks the random subsample of draws when a result has more than ``n``.
     n : int or None

@@ -224,10 +224,12 @@ def grid_image(reward, grid_size: int | None = None) -> np.ndarray:
 
 def result_reward(tree: xr.DataTree) -> tuple[np.ndarray, str]:
     """The reward map to show for a result and its label: the reward of the mixture mean for SIRL/DSIRL
-    (the paper's headline, as ``psirl evaluate``), else the posterior mean of ``posterior/reward``."""
+    (the paper's headline, as ``psirl evaluate``), else the posterior mean of ``rewards/reward``."""
     if "mixture" in tree.children and "mean_reward" in tree["mixture"].data_vars:
         return np.asarray(tree["mixture"]["mean_reward"].values), "reward of the mixture mean"
-    reward = tree["posterior"]["reward"]
+    from psirl.io import reward_draws
+
+    reward = reward_draws(tree)
     return np.asarray(reward.mean(("chain", "draw")).values).reshape(-1), "posterior mean reward"
 
 
@@ -365,7 +367,7 @@ def write_plots(tree: xr.DataTree, directory, *, world=None) -> list[Path]:
         emit("mixture.png", lambda p: plot_mixture(tree, p))
     if "optimization" in tree.children:
         emit("optimization.png", lambda p: plot_optimization(tree, p))
-    if "reward" in tree["posterior"].data_vars:
+    if "rewards" in tree.children or "reward" in tree["posterior"].data_vars:
         reward, label = result_reward(tree)
         if world is not None:
             if reward.size != world.mdp.n_states:

@@ -361,14 +361,15 @@ def test_birl_datatree_layout_and_round_trip(tiny, tiny_nuts, tmp_path):
     tree = birl_io.birl_datatree(tiny_nuts, demos, world.features, seed=0, log_likelihood=True)
     post = tree["posterior"]
     assert post["W"].dims == ("chain", "draw", "weight") and post["W"].shape == (4, 1000, 2)
-    assert post["reward"].dims == ("chain", "draw", "state") and post["reward"].shape == (4, 1000, 9)
+    reward = tree["rewards"]["reward"]
+    assert reward.dims == ("chain", "draw", "state") and reward.shape == (4, 1000, 9)
     np.testing.assert_allclose(
-        post["reward"].values, np.einsum("cdw,sw->cds", post["W"].values, np.asarray(world.features)), rtol=1e-6
+        reward.values, np.einsum("cdw,sw->cds", post["W"].values, np.asarray(world.features)), rtol=1e-6
     )
     stats_ = tree["sample_stats"]
     assert {"lp", "diverging", "acceptance_rate", "n_steps", "tree_depth"} <= set(stats_.data_vars)
-    ll = tree["log_likelihood"]["actions"]
-    assert ll.dims == ("chain", "draw", "demo", "step")
+    ll = tree["log_likelihood"]["demos"]
+    assert ll.dims == ("chain", "draw", "demo")
     assert tree.attrs["kind"] == "psirl.result" and tree.attrs["method"] == "birl"
     assert tree.attrs["sampler"] == "nuts" and tree.attrs["seed"] == 0 and tree.attrs["n_iter"] == 20
     assert tree.attrs["converged"] == 1 and tree.attrs["rhat_max"] < 1.01 and tree.attrs["n_divergent"] == 0
@@ -386,8 +387,9 @@ def test_birl_datatree_layout_and_round_trip(tiny, tiny_nuts, tmp_path):
 
 
 def test_log_likelihood_group_masks_padding_and_adds_up_to_lp(random_problem):
-    """On ragged demos: the pointwise log likelihood is 0 at padded steps, and prior + its sum over the
-    valid steps is the sampler's log density ``lp`` of every draw."""
+    """On ragged demos: prior + the per-demo log likelihood summed over demos is the sampler's log density
+    ``lp`` of every draw (so padded steps add nothing), and it equals psirl.heldout's Boltzmann likelihood,
+    computed independently by the batched planning core."""
     p = random_problem
     mdp = from_dense(p["T"], p["gamma"])
     demos = make_demos(p["states"], p["actions"], p["mask"])
@@ -404,11 +406,16 @@ def test_log_likelihood_group_masks_padding_and_adds_up_to_lp(random_problem):
         progress=False,
     )
     tree = birl_io.birl_datatree(result, demos, p["F"], log_likelihood=True)
-    ll = tree["log_likelihood"]["actions"].values  # [chain, draw, demo, step]
-    assert np.all(ll[:, :, ~p["mask"]] == 0) and np.all(ll[:, :, p["mask"]] < 0)
+    ll = tree["log_likelihood"]["demos"].values  # [chain, draw, demo]
+    assert ll.shape == (2, 20, demos.n_demos) and np.all(ll < 0)
     prior = stats.norm(0.0, 0.6).logpdf(tree["posterior"]["W"].values).sum(-1)
     lp = tree["sample_stats"]["lp"].values
-    np.testing.assert_allclose(prior + ll.sum((-2, -1)), lp, rtol=1e-5)
+    np.testing.assert_allclose(prior + ll.sum(-1), lp, rtol=1e-5)
+    from psirl.heldout import action_log_likelihoods
+
+    rewards = tree["rewards"]["reward"].values.reshape(-1, mdp.n_states)
+    mine = action_log_likelihoods(mdp, rewards, demos, likelihood="boltzmann", beta=1.0, n_iter=result.n_iter)
+    np.testing.assert_allclose(mine.reshape(ll.shape), ll, rtol=1e-4, atol=1e-4)
 
 
 def test_same_seed_same_draws(tiny, tiny_nuts, tiny_policywalk):
@@ -521,7 +528,7 @@ def test_cli_fit_birl_then_evaluate(cli_files, capsys, sampler):
     from psirl.io import load_world
 
     world = load_world(cli_files["world"])
-    rewards = tree["posterior"]["reward"].values.reshape(-1, world.mdp.n_states)
+    rewards = tree["rewards"]["reward"].values.reshape(-1, world.mdp.n_states)
     expected = evaluate_reward(world.mdp, world.true_reward, jnp.asarray(rewards.mean(0)))
     assert metrics["evd_mean"] == pytest.approx(expected["evd_mean"], abs=1e-6)
     per_draw = np.asarray(evd(world.mdp, world.true_reward, jnp.asarray(rewards.T)).mean)

@@ -88,7 +88,7 @@ def test_round_trip_maxent(files, capsys):
     tree = load_result(out)
     assert tree.attrs["method"] == "maxent" and tree.attrs["seed"] == 2
     assert json.loads(tree.attrs["config"])["epochs"] == 20
-    assert tree["posterior"]["reward"].shape == (1, 1, 25)
+    assert tree["rewards"]["reward"].shape == (1, 1, 25)
 
     metrics = evaluate_json(capsys, files["world"], out)
     assert set(metrics) == set(cli.FOUNDATION_METRICS)

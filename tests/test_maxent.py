@@ -188,7 +188,7 @@ def test_point_fit_datatree_round_trip(problem, maxent_fit, tmp_path):
     loaded = load_result(path)
     xr.testing.assert_identical(loaded, tree)
     np.testing.assert_array_equal(loaded["posterior"]["W"].values[0, 0], np.asarray(maxent_fit.params))
-    np.testing.assert_array_equal(loaded["posterior"]["reward"].values[0, 0], np.asarray(maxent_fit.reward))
+    np.testing.assert_array_equal(loaded["rewards"]["reward"].values[0, 0], np.asarray(maxent_fit.reward))
     opt = loaded["optimization"]
     np.testing.assert_array_equal(opt["log_likelihood"].values, np.asarray(maxent_fit.log_likelihood))
     np.testing.assert_array_equal(opt["grad_norm"].values, np.asarray(maxent_fit.grad_norm))

@@ -596,11 +596,12 @@ def test_sirl_datatree_layout_and_round_trip(paper_fit, tmp_path):
     post = tree["posterior"]
     assert post["W"].dims == ("chain", "draw", "weight")
     assert post["W"].shape == (1, n_draws, n_params)
-    assert post["reward"].dims == ("chain", "draw", "state")
-    assert post["reward"].shape == (1, n_draws, n_states)
+    reward = tree["rewards"]["reward"]
+    assert reward.dims == ("chain", "draw", "state") and "reward" not in post.data_vars
+    assert reward.shape == (1, n_draws, n_states)
     np.testing.assert_array_equal(post["W"].values[0], np.asarray(result.draws))
     expected_rewards = np.asarray(result.draws) @ np.asarray(world.features).T  # r = phi . W
-    np.testing.assert_allclose(post["reward"].values[0], expected_rewards, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(reward.values[0], expected_rewards, rtol=1e-4, atol=1e-4)
 
     mix = tree["mixture"]
     assert mix["weights"].shape == (k,)

@@ -167,19 +167,18 @@ def _warn_divergence(tree) -> None:
 def evaluate_result(world, tree) -> dict:
     """Metrics of a result DataTree's reward in ``world``.
 
-    The reward evaluated is the posterior mean of ``posterior["reward"]`` over ``(chain, draw)`` (the single
+    The reward evaluated is the posterior mean of ``rewards/reward`` over ``(chain, draw)`` (the single
     draw of a point fit). Returns the foundation keys :data:`FOUNDATION_METRICS` from
     :func:`psirl.metrics.evaluate_reward`, plus whatever the result method's ``FitMethod.evaluate`` adds.
     """
+    from psirl.io import reward_draws
     from psirl.metrics import evaluate_reward
 
-    posterior = tree["posterior"]
-    if "reward" not in posterior.data_vars:
-        raise ValueError("result has no posterior reward (variable posterior/reward)")
+    draws = reward_draws(tree)
     if "mixture" in tree.children:  # SIRL / DSIRL: the paper's headline is the mixture mean's reward
         reward = tree["mixture"]["mean_reward"].values
     else:
-        reward = posterior["reward"].mean(("chain", "draw")).values
+        reward = draws.mean(("chain", "draw")).values
     if reward.shape != (world.mdp.n_states,):
         raise ValueError(f"result reward has shape {reward.shape} but the world has {world.mdp.n_states} states")
     metrics = evaluate_reward(world.mdp, world.true_reward, reward)

@@ -82,7 +82,7 @@ def _run_maxent(args, world, demos):
     from psirl.irl.maxent import fit_maxent
 
     result = fit_maxent(jax.random.key(args.seed), world.mdp, world.features, demos, config=_point_fit_config(args))
-    return point_fit_datatree(result, demos, seed=args.seed)
+    return point_fit_datatree(result, demos, seed=args.seed, mdp=world.mdp)
 
 
 def _run_deep_maxent(args, world, demos):
@@ -99,7 +99,7 @@ def _run_deep_maxent(args, world, demos):
         config=_point_fit_config(args),
         hidden=args.hidden,
     )
-    return point_fit_datatree(result, demos, seed=args.seed)
+    return point_fit_datatree(result, demos, seed=args.seed, mdp=world.mdp)
 
 
 def _add_sirl_arguments(parser: argparse.ArgumentParser, *, covariance: str = "full") -> None:
@@ -206,7 +206,9 @@ def _run_mcem(args, world, demos, *, hidden=None):
         notify=None if args.quiet else lambda message: print(f"psirl: {message}", file=sys.stderr),
     )
     extra = {"reward_model": "linear" if hidden is None else "mlp", "hidden": json.dumps(list(hidden or []))}
-    return sirl_datatree(result, stage, demos, method=args.method, seed=args.seed, extra_attrs=extra)
+    return sirl_datatree(
+        result, stage, demos, method=args.method, seed=args.seed, extra_attrs=extra, mdp=world.mdp
+    )
 
 
 def _first_stage(world, demos, hidden):
@@ -237,7 +239,9 @@ def _evaluate_distribution(world, tree) -> dict:
 
     evd_of = evd_function(world.mdp, world.true_reward)
     components = tree["mixture"]["component_reward"].values.T  # [state, component]
-    draws = tree["posterior"]["reward"].values.reshape(-1, world.mdp.n_states).T  # [state, draw]
+    from psirl.io import reward_draws
+
+    draws = reward_draws(tree).values.reshape(-1, world.mdp.n_states).T  # [state, draw]
     evd_draws = np.asarray(evd_of(draws)[0])
     return {
         "evd_component_means": [float(v) for v in np.asarray(evd_of(components)[0])],

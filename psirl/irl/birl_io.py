@@ -30,14 +30,16 @@ def _bind_numpyro_initialization() -> None:
 
 
 def birl_datatree(
-    result: BIRLResult, demos: Demos, features, *, seed=None, log_likelihood: bool = False, extra_attrs=None
+    result: BIRLResult, demos: Demos, features, *, seed=None, log_likelihood: bool = True, extra_attrs=None
 ) -> xr.DataTree:
     """A :class:`BIRLResult` as a DataTree (psirl.io layout), built by :func:`arviz.from_numpyro`.
 
-    ``posterior``: ``W[chain, draw, weight]`` and ``reward[chain, draw, state] = features @ W``;
+    ``posterior``: ``W[chain, draw, weight]``; ``rewards``: ``reward[chain, draw, state] = features @ W``;
     ``sample_stats``: NumPyro's per-draw statistics in ArviZ names (``lp``, ``acceptance_rate``,
-    ``diverging``; NUTS: ``n_steps``, ``tree_depth``; PolicyWalk: ``accepted``); ``log_likelihood`` (only
-    with ``log_likelihood=True``): ``actions[chain, draw, demo, step]`` (0 at padded steps);
+    ``diverging``; NUTS: ``n_steps``, ``tree_depth``; PolicyWalk: ``accepted``); ``log_likelihood`` (default;
+    ``log_likelihood=False`` leaves it out): ``demos[chain, draw, demo]``, each demo's log-likelihood under
+    each draw, NumPyro's pointwise log-likelihood of the model's observed ``actions`` summed over the demo's
+    valid steps (so ``az.loo`` / ``az.compare`` apply);
     ``observed_data``: the demos; root attrs: method ``"birl"``, the sampler, config JSON, seed, version,
     ``n_iter``, ``wall_time``, ``n_divergent``, ``rhat_max``, ``ess_bulk_min`` (over the weights) and
     ``converged`` (1 when R-hat < 1.01 and bulk ESS >= 400 for every weight, the thresholds of Vehtari et
@@ -54,7 +56,11 @@ def birl_datatree(
     posterior = tree["posterior"].to_dataset()
     features = np.asarray(features)
     w = posterior["W"].values
-    posterior["reward"] = (("chain", "draw", "state"), np.einsum("cdw,sw->cds", w, features).astype(w.dtype))
+    coords = {"chain": posterior["chain"].values, "draw": posterior["draw"].values}
+    rewards = xr.Dataset(
+        {"reward": (("chain", "draw", "state"), np.einsum("cdw,sw->cds", w, features).astype(w.dtype))},
+        coords=coords,
+    )
     sample_stats = tree["sample_stats"].to_dataset()
     n_divergent = int(sample_stats["diverging"].values.sum()) if "diverging" in sample_stats else 0
     extra = {
@@ -69,14 +75,18 @@ def birl_datatree(
     groups = {
         "/": xr.Dataset(attrs=_root_attrs("birl", result.config, seed, extra)),
         "posterior": posterior,
+        "rewards": rewards,
         "sample_stats": sample_stats,
         "observed_data": demos_dataset(demos),
     }
-    if log_likelihood:
-        ll = tree["log_likelihood"].to_dataset()
+    if log_likelihood and "actions" in tree["log_likelihood"].data_vars:
+        steps = tree["log_likelihood"]["actions"]
         # NumPyro's log_likelihood ignores the mask handler: zero the padded steps explicitly
-        ll["actions"] = ll["actions"].where(np.asarray(demos.mask)[None, None], 0.0)
-        groups["log_likelihood"] = ll
+        per_demo = steps.where(np.asarray(demos.mask)[None, None], 0.0).sum("step")
+        groups["log_likelihood"] = xr.Dataset(
+            {"demos": per_demo.assign_coords(demo=np.arange(per_demo.sizes["demo"]))},
+            attrs={"likelihood": "boltzmann", "beta": float(result.config["beta"]), "n_iter": int(result.n_iter)},
+        )
     out = xr.DataTree.from_dict(groups)
     diagnostics = mcmc_diagnostics(out)
     rhat, ess = diagnostics["rhat_max"], diagnostics["ess_bulk_min"]
@@ -125,7 +135,9 @@ def mcmc_diagnostics(tree: xr.DataTree) -> dict:
 
 def evaluate_tree(mdp: TabularMDP, true_reward, tree: xr.DataTree) -> dict:
     """``evd_draws`` (mean, q05, q50, q95 of EVD over all posterior draws) and :func:`mcmc_diagnostics`."""
-    rewards = tree["posterior"]["reward"].values
+    from psirl.io import reward_draws
+
+    rewards = reward_draws(tree).values
     evd = draws_evd(mdp, true_reward, rewards.reshape(-1, rewards.shape[-1]))
     summary = {
         "mean": float(evd.mean()),
