@@ -92,8 +92,7 @@ def _demo_index_arrays(demos: Demos):
 @partial(jax.jit, static_argnames=("horizon",))
 def _maxent_chunk(mdp, rewards, states, mask, offsets, *, horizon):
     r = rewards.T  # [S, B]
-    values, _ = finite_horizon_backups(mdp, r, horizon, 1.0)
-    values = jnp.stack(values)  # [H, S, B]
+    values, _ = finite_horizon_backups(mdp, r, horizon, 1.0)  # [H, S, B]
     visits = jnp.where(mask[..., None], r[states], 0.0).sum(axis=1)  # [n, B]
     v_start = values[offsets, states[:, 0]]  # [n, B]
     return (visits - v_start).T  # [B, n]
@@ -102,13 +101,14 @@ def _maxent_chunk(mdp, rewards, states, mask, offsets, *, horizon):
 @partial(jax.jit, static_argnames=("horizon",))
 def _soft_chunk(mdp, rewards, states, actions, mask, times, *, horizon):
     r = rewards.T  # [S, B]
-    values, _ = finite_horizon_backups(mdp, r, horizon, 1.0)
-    values = [*values, jnp.zeros_like(r)]
+    n_states, n_batch = r.shape
+    values, _ = finite_horizon_backups(mdp, r, horizon, 1.0)  # V_t[S, B], t = 0..H-1
+    v_next = jnp.concatenate([values[1:], jnp.zeros_like(r)[None]])  # V_{t+1}, V_H = 0
+    flat = jnp.moveaxis(v_next, 0, 1).reshape(n_states, horizon * n_batch)
+    e_next = expected_next(mdp, flat).reshape(n_states, -1, horizon, n_batch)  # [S, A, H, B]
     # log pi_t = Q_t - V_t with Q_t = r + E[V_{t+1}] (no log of an underflowed probability)
-    log_pi = jnp.stack(
-        [r[:, None, :] + expected_next(mdp, values[t + 1]) - values[t][:, None, :] for t in range(horizon)]
-    )
-    chosen = log_pi[times, states, actions]  # [n, T, B]
+    log_pi = r[:, None, None, :] + e_next - jnp.moveaxis(values, 0, 1)[:, None]
+    chosen = log_pi[states, actions, times]  # [n, T, B]
     return jnp.where(mask[..., None], chosen, 0.0).sum(axis=1).T
 
 
