@@ -15,6 +15,7 @@ EXPERIMENTS = {
     "robustness": "psirl.analysis.robustness",
     "hyperparameter": "psirl.analysis.hyperparameter",
     "transfer": "psirl.analysis.transfer",
+    "gym": "psirl.analysis.gym",
 }
 
 
@@ -35,7 +36,7 @@ def register_experiment(commands, parents) -> None:
     parser = commands.add_parser(
         "experiment",
         parents=parents,
-        help="run one experiment (recovery, robustness, hyperparameter, transfer) and write its report",
+        help="run one experiment (recovery, robustness, hyperparameter, transfer, gym) and write its report",
         description="Run one of the paper's experiments (or the transfer experiment); quick by default.",
     )
     names = parser.add_subparsers(dest="experiment", metavar="NAME", required=True)

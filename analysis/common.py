@@ -654,7 +654,7 @@ def config_block(config) -> dict:
 
 #: What an experiment writes into its output folder (and so removes from it before a new run).
 OUTPUT_FILES = ("report.json", "report.md", "report.html", "summary.json")
-OUTPUT_FOLDERS = {"fits": "*.nc", "worlds": "*.nc", "figures": "*.png"}
+OUTPUT_FOLDERS = {"fits": "*.nc", "worlds": "*.nc", "demos": "*.nc", "figures": "*.png"}
 
 
 def prepare_output(out) -> Path:
