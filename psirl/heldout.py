@@ -192,10 +192,14 @@ def action_log_likelihoods(
 
 
 def reward_draws(tree: xr.DataTree) -> xr.DataArray:
-    """``reward[chain, draw, state]`` of a result (see :func:`psirl.io.reward_draws`)."""
-    from psirl.io import reward_draws as _reward_draws
-
-    return _reward_draws(tree)
+    """``reward[chain, draw, state]`` of a result: the ``rewards`` group, or ``posterior/reward`` in files
+    written before that group existed (the same lookup as :func:`psirl.io.reward_draws`, which builds on this
+    module: psirl.io imports psirl.heldout, not the reverse)."""
+    if "rewards" in tree.children and "reward" in tree["rewards"].data_vars:
+        return tree["rewards"]["reward"]
+    if "posterior" in tree.children and "reward" in tree["posterior"].data_vars:
+        return tree["posterior"]["reward"]
+    raise ValueError("result has no per-draw rewards (variable rewards/reward)")
 
 
 def likelihood_of(tree: xr.DataTree) -> dict:

@@ -306,11 +306,9 @@ def posterior_groups(w, rewards) -> dict[str, xr.Dataset]:
 def reward_draws(tree: xr.DataTree) -> xr.DataArray:
     """``reward[chain, draw, state]`` of a result: the ``rewards`` group (files written before it existed kept
     the variable in ``posterior``; those still load)."""
-    if "rewards" in tree.children and "reward" in tree["rewards"].data_vars:
-        return tree["rewards"]["reward"]
-    if "posterior" in tree.children and "reward" in tree["posterior"].data_vars:
-        return tree["posterior"]["reward"]
-    raise ValueError("result has no per-draw rewards (variable rewards/reward)")
+    from psirl.heldout import reward_draws as _reward_draws
+
+    return _reward_draws(tree)
 
 
 def _with_log_likelihood(tree: xr.DataTree, mdp) -> xr.DataTree:

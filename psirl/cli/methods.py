@@ -206,9 +206,7 @@ def _run_mcem(args, world, demos, *, hidden=None):
         notify=None if args.quiet else lambda message: print(f"psirl: {message}", file=sys.stderr),
     )
     extra = {"reward_model": "linear" if hidden is None else "mlp", "hidden": json.dumps(list(hidden or []))}
-    return sirl_datatree(
-        result, stage, demos, method=args.method, seed=args.seed, extra_attrs=extra, mdp=world.mdp
-    )
+    return sirl_datatree(result, stage, demos, method=args.method, seed=args.seed, extra_attrs=extra, mdp=world.mdp)
 
 
 def _first_stage(world, demos, hidden):

@@ -1,0 +1,57 @@
+"""The gym experiment driver (psirl experiment gym) end to end at a tiny size."""
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("gymnasium")
+
+from psirl.analysis import gym  # noqa: E402
+from psirl.analysis.cli import EXPERIMENTS  # noqa: E402
+from psirl.analysis.common import Budget  # noqa: E402
+from psirl.heldout import evaluate_heldout  # noqa: E402
+from psirl.io import load_demos, load_result, load_world  # noqa: E402
+
+TINY_LAKE = gym.EnvSpec(
+    "lake4", "FrozenLake-v1", (("map_name", "4x4"), ("is_slippery", True)), n_demos=12, max_steps=20
+)
+TINY_BUDGET = Budget(sirl_max_iterations=2, sirl_n_max=40, birl_chains=2, birl_warmup=30, birl_draws=30, evd_draws=50)
+
+
+def test_gym_tiny(tmp_path):
+    config = gym.GymConfig(envs=(TINY_LAKE,), budget=TINY_BUDGET, methods=("maxent", "sirl", "birl"), n_trials=1)
+    payload = gym.run(config, tmp_path)
+    rows = payload["rows"]
+    assert [r["method"] for r in rows] == ["maxent", "sirl", "birl", gym.CONSTANT]
+    for r in rows:
+        assert r["n_test"] == 3 and r["n_train"] == 9
+        assert r["evd_mean"] >= -1e-5 and np.isfinite(r["lpd_per_step"]) and 0 <= r["action_agreement"] <= 1
+    # the constant reward's policy is uniform: lpd log(1/4), agreement 1/4
+    assert rows[-1]["lpd_per_step"] == pytest.approx(np.log(0.25), rel=1e-5)
+    assert rows[-1]["action_agreement"] == pytest.approx(0.25)
+    # the saved files reproduce the rows: the held-out score of a fit file on the saved test demos
+    world = load_world(tmp_path / "worlds" / "lake4.nc")
+    test = load_demos(tmp_path / "demos" / "lake4_trial0_test.nc", world=world)
+    again = evaluate_heldout(world.mdp, load_result(tmp_path / "fits" / "lake4_trial0_sirl.nc"), test)
+    assert again["lpd_per_step"] == pytest.approx(rows[1]["lpd_per_step"], rel=1e-6)
+    ranking = payload["rankings"][0]
+    assert set(ranking) >= {"env", "trial", *gym.HELDOUT}
+    md = (tmp_path / "report.md").read_text()
+    assert "Kendall" in md and "lake4" in md
+    saved = json.loads((tmp_path / "summary.json").read_text())
+    assert len(saved["rows"]) == 4
+    assert "gym" in EXPERIMENTS
+
+
+def test_taxi_features_reproduce_the_reward_on_reachable_states():
+    import gymnasium
+
+    env = gymnasium.make("Taxi-v4")
+    world = gym.make_env_world(gym.TAXI, env)
+    f = np.asarray(world.features)
+    assert f.shape == (500, 21)
+    r = np.asarray(world.true_reward)
+    reachable = r != 0  # unreachable states ("delivered", taxi elsewhere) keep reward 0
+    w, *_ = np.linalg.lstsq(f[reachable], r[reachable], rcond=None)
+    np.testing.assert_allclose(f[reachable] @ w, r[reachable], atol=1e-4)
