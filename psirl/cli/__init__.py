@@ -10,7 +10,16 @@
     psirl diagnose maxent.nc --plots figures/ --world world.nc
     psirl report results/compare            # report.md + self-contained report.html from report.json
     psirl compare [--full]                  # the main job (added by analysis/, see below)
-    psirl experiment robustness [--full]    # recovery, robustness, hyperparameter, transfer
+    psirl experiment robustness [--full]    # recovery, robustness, hyperparameter, transfer, gym
+
+Your own environment (:mod:`psirl.cli.outside`)::
+
+    psirl world --gym FrozenLake-v1 --gym-kwargs '{"map_name": "8x8", "is_slippery": true}' --out world.nc
+    psirl demos world.nc --from-episodes episodes.json --out demos.nc
+    psirl split demos.nc --test-fraction 0.25 --seed 0 --out-train train.nc --out-test test.nc
+    psirl fit sirl world.nc train.nc --components 1,2,3 --select heldout --out sirl.nc
+    psirl evaluate world.nc sirl.nc --demos test.nc
+    psirl compare-fits maxent.nc sirl.nc birl.nc --demos test.nc
 
 Every command that draws takes ``--seed`` (default 0) and builds ``jax.random.key(seed)``; the seed is
 recorded in the files it writes. Errors are one line on stderr, ``psirl: error: ...``, with exit status 2
@@ -79,7 +88,13 @@ __all__ = [
 #: Parsed options that name what a command writes (``dest -> label``). Every other path-valued option
 #: (``type=Path``: WORLD, DEMOS, RESULT, ``--objects``, ``--world``, ...) is an input, and a ``--checkpoint`` is
 #: both: :func:`check_paths` refuses an output that is an input, before anything is read or written.
-OUTPUT_OPTIONS = {"out": "--out", "plots": "--plots", "checkpoint": "--checkpoint"}
+OUTPUT_OPTIONS = {
+    "out": "--out",
+    "out_train": "--out-train",
+    "out_test": "--out-test",
+    "plots": "--plots",
+    "checkpoint": "--checkpoint",
+}
 
 
 def _path_label(dest: str) -> str:
@@ -88,7 +103,7 @@ def _path_label(dest: str) -> str:
 
 
 #: Path arguments given by position (labelled in capitals in messages).
-POSITIONAL_PATHS = ("world", "demos", "result", "results")
+POSITIONAL_PATHS = ("world", "demos", "result", "results", "fits")
 
 
 def check_paths(args) -> None:

@@ -41,6 +41,17 @@ def _read_layout(path: Path) -> list:
 
 
 def _cmd_world(args: argparse.Namespace) -> int:
+    if args.gym is not None:
+        from psirl.cli.outside import world_from_gym
+        from psirl.io import save_world
+
+        world = world_from_gym(args)
+        save_world(world, args.out)
+        mapping = world.settings["reward_mapping"]
+        _log(args, f"wrote {args.out}: {args.gym}, {world.mdp.n_states} states, reward mapping {mapping}")
+        return 0
+    if args.gym_kwargs is not None:
+        raise UsageError("--gym-kwargs applies to --gym only")
     if args.objects is not None and args.n_objects is not None:
         raise UsageError("give either --objects or --n-objects, not both")
     import jax
@@ -82,10 +93,21 @@ def _cmd_demos(args: argparse.Namespace) -> int:
         raise UsageError("--epsilon applies to --expert noisy only")
     import jax
 
+    from psirl.cli.outside import demos_from_episodes, has_true_reward
     from psirl.demos import expert_policy, sample_demos
     from psirl.io import load_world, save_demos
 
     world = load_world(args.world)
+    if args.from_episodes is not None:
+        demos = demos_from_episodes(args, world)
+        save_demos(demos, args.out, attrs={"source": str(args.from_episodes), "world_file": str(args.world)})
+        _log(args, f"wrote {args.out}: {demos.n_demos} recorded episodes, up to {demos.horizon} steps")
+        return 0
+    if not has_true_reward(world):
+        raise ValueError(
+            f"world {args.world} has no true reward to sample an expert from: record episodes (--from-episodes) or "
+            "roll out a policy in the environment (psirl.demos.rollout)"
+        )
     options = {k: v for k, v in (("temperature", args.temperature), ("epsilon", args.epsilon)) if v is not None}
     policy = expert_policy(world.mdp, world.true_reward, args.expert, **options)
     demos = sample_demos(jax.random.key(args.seed), world.mdp, policy, n=args.n, length=args.length)
@@ -198,11 +220,20 @@ def _json_value(value):
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from psirl.cli.outside import has_true_reward, heldout_metrics_of, load_heldout
     from psirl.io import load_result, load_world
 
     world = load_world(args.world)
     tree = load_result(args.result)
-    metrics = evaluate_result(world, tree)
+    _check_world_fits_result(world, tree, args.world, args.result)
+    if not has_true_reward(world) and args.demos is None:
+        raise ValueError(
+            f"world {args.world} has no true reward (no EVD): give --demos HELDOUT.nc for held-out metrics"
+        )
+    metrics = evaluate_result(world, tree) if has_true_reward(world) else {}
+    if args.demos is not None:
+        held = heldout_metrics_of(world, tree, load_heldout(args.demos, world, args.world))
+        metrics.update({f"heldout_{k}": v for k, v in held.items()})
     if args.json:
         print(json.dumps({k: _json_value(v) for k, v in metrics.items()}, allow_nan=False))
     else:

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from psirl.cli.options import _hidden_sizes, _int_at_least
+from psirl.cli.outside import add_select_arguments, components_list, select_components
 
 __all__ = ["FIT_METHODS", "FitMethod"]
 
@@ -106,7 +107,13 @@ def _add_sirl_arguments(parser: argparse.ArgumentParser, *, covariance: str = "f
     """Every :class:`psirl.irl.sirl.SIRLConfig` field (defaults: design.md section 7 / the paper)."""
     pos = _int_at_least(1)
     add = parser.add_argument
-    add("--components", type=pos, default=3, help="mixture components K (default: 3)")
+    add(
+        "--components",
+        type=components_list,
+        default=(3,),
+        metavar="K[,K...]",
+        help="mixture components K (default: 3); several (e.g. 1,2,3,4) with --select",
+    )
     add("--n0", type=pos, default=10, help="initial Monte Carlo sample size N_0 (default: 10)")
     add("--growth", type=pos, default=2, help="N_{t+1} = growth * N_t (default: 2)")
     add("--n-max", type=pos, default=5120, help="cap on N_t (default: 5120)")
@@ -142,6 +149,7 @@ def _add_sirl_arguments(parser: argparse.ArgumentParser, *, covariance: str = "f
         metavar="FILE",
         help="write the MCEM state here after every iteration; if FILE exists, resume from it",
     )
+    add_select_arguments(parser)
 
 
 def _add_dsirl_arguments(parser: argparse.ArgumentParser) -> None:
@@ -159,7 +167,7 @@ def _sirl_config(args: argparse.Namespace):
     from psirl.irl.sirl import SIRLConfig
 
     return SIRLConfig(
-        n_components=args.components,
+        n_components=args.components[0],
         n0=args.n0,
         growth=args.growth,
         n_max=args.n_max,
@@ -182,20 +190,32 @@ def _sirl_config(args: argparse.Namespace):
 
 
 def _run_mcem(args, world, demos, *, hidden=None):
+    """One MCEM fit, or with several ``--components`` one per K and the best by ``--select``."""
+
+    def fit_one(fit_demos, k):
+        return _fit_mcem(args, world, fit_demos, hidden=hidden, n_components=k)
+
+    return select_components(args, world, demos, fit_one)
+
+
+def _fit_mcem(args, world, demos, *, hidden=None, n_components: int):
+    import dataclasses
+
     import jax
 
+    from psirl.cli.outside import has_true_reward
     from psirl.io import sirl_datatree
     from psirl.irl import sirl
     from psirl.metrics import evd_function
 
-    config = _sirl_config(args)
+    config = dataclasses.replace(_sirl_config(args), n_components=int(n_components))
     stage = _first_stage(world, demos, hidden)
-    evd_of = evd_function(world.mdp, world.true_reward)
+    evd_of = evd_function(world.mdp, world.true_reward) if has_true_reward(world) else None
     result = sirl.fit(
         jax.random.key(args.seed),
         stage,
         config=config,
-        evd_fn=lambda w: evd_of(stage.reward(w[None]))[0][0],
+        evd_fn=None if evd_of is None else (lambda w: evd_of(stage.reward(w[None]))[0][0]),
         progress=not args.quiet and sys.stderr.isatty(),
         checkpoint=args.checkpoint,
         identity={

@@ -19,6 +19,7 @@ from psirl.cli.commands import (
 )
 from psirl.cli.methods import FIT_METHODS
 from psirl.cli.options import _add_out, _add_seed, _int_at_least, _one_line, _Parser
+from psirl.cli.outside import add_compare_fits_parser, add_split_parser, add_world_gym_arguments
 
 __all__ = ["COMMAND_GROUP", "build_parser"]
 
@@ -45,8 +46,9 @@ def build_parser() -> argparse.ArgumentParser:
     world = commands.add_parser(
         "world",
         parents=[quiet],
-        help="build an objectworld and save it",
-        description="Build an objectworld (random, or from an explicit object layout) and save it.",
+        help="build an objectworld (or a gymnasium environment's world) and save it",
+        description="Build an objectworld (random, or from an explicit object layout), or with --gym the world of "
+        "a gymnasium environment with a tabular model, and save it.",
     )
     world.add_argument("--preset", choices=PRESET_CHOICES, default="sirl", help="objectworld preset (default: sirl)")
     world.add_argument("--grid-size", type=_int_at_least(2), default=10, help="grid side N (default: 10)")
@@ -70,6 +72,7 @@ def build_parser() -> argparse.ArgumentParser:
         help='explicit layout: a JSON list of {"x": .., "y": .., "inner": .., "outer": ..} or of '
         "[x, y, inner, outer] (replaces the random objects)",
     )
+    add_world_gym_arguments(world)
     _add_seed(world)
     _add_out(world, "world")
     world.set_defaults(command=_cmd_world)
@@ -77,8 +80,9 @@ def build_parser() -> argparse.ArgumentParser:
     demos = commands.add_parser(
         "demos",
         parents=[quiet],
-        help="sample expert demonstrations in a world",
-        description="Sample expert demonstrations from a policy over the world's true reward.",
+        help="sample expert demonstrations in a world (or read recorded episodes)",
+        description="Sample expert demonstrations from a policy over the world's true reward, or with "
+        "--from-episodes read recorded episodes (validated against the world).",
     )
     demos.add_argument("world", type=Path, help="world file")
     demos.add_argument("--n", type=_int_at_least(1), default=20, help="number of demos (default: 20)")
@@ -92,6 +96,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     demos.add_argument(
         "--epsilon", type=float, default=None, help="random-action probability (--expert noisy; default: 0.1)"
+    )
+    demos.add_argument(
+        "--from-episodes",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="recorded episodes instead of sampling: JSON list of [states, actions] (or {states, actions}) "
+        "episodes of any lengths, or NPZ (psirl.demos.load_episodes); --n/--length/--expert are not used",
     )
     _add_seed(demos)
     _add_out(demos, "demos")
@@ -127,6 +139,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     evaluate.add_argument("world", type=Path, help="world file")
     evaluate.add_argument("result", type=Path, help="result file (from psirl fit)")
+    evaluate.add_argument(
+        "--demos",
+        type=Path,
+        default=None,
+        metavar="HELDOUT.nc",
+        help="held-out demos: add held-out log predictive density per step, action agreement and visitation "
+        "distance (psirl.heldout; no true reward needed)",
+    )
     evaluate.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     evaluate.set_defaults(command=_cmd_evaluate)
 
@@ -189,6 +209,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     report.add_argument("results", type=Path, metavar="RESULTS_DIR", help="an experiment's output folder")
     report.set_defaults(command=_cmd_report)
+
+    add_split_parser(commands, [quiet])
+    add_compare_fits_parser(commands, [quiet])
 
     for register in _plugin_commands():
         register(commands, [quiet])
