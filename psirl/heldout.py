@@ -247,9 +247,14 @@ def log_likelihood_dataset(
 
 def attach_log_likelihood(tree: xr.DataTree, mdp: TabularMDP) -> xr.DataTree:
     """Add (or replace) the ``log_likelihood`` group of a result, computed from its reward draws and its
-    ``observed_data`` with the likelihood its method fitted (:func:`likelihood_of`). Returns the tree."""
+    ``observed_data`` with the likelihood its method fitted (:func:`likelihood_of`). Returns the tree.
+
+    A result whose rewards are not all finite (a diverged fit, refused by ``psirl fit`` unless
+    ``--keep-nonfinite``) gets no group: there is no likelihood to report."""
     spec = likelihood_of(tree)
     rewards = reward_draws(tree).values
+    if not np.all(np.isfinite(rewards)):
+        return tree
     if rewards.shape[-1] != mdp.n_states:
         raise ValueError(f"result rewards have {rewards.shape[-1]} states but the world has {mdp.n_states}")
     ds = log_likelihood_dataset(mdp, rewards, _tree_demos(tree), **spec)

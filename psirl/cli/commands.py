@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 
 from psirl.cli.methods import FIT_METHODS, _stage_from_tree
-from psirl.cli.options import UsageError, _log
+from psirl.cli.options import UsageError, _check_world_fits_result, _json_value, _log
 
 __all__ = ["FOUNDATION_METRICS", "evaluate_result"]
 
@@ -210,15 +209,6 @@ def evaluate_result(world, tree) -> dict:
     return metrics
 
 
-def _json_value(value):
-    """Plain JSON: NumPy scalars become Python numbers, NaN and infinities become ``null``."""
-    if hasattr(value, "item"):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
-
-
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from psirl.cli.outside import has_true_reward, heldout_metrics_of, load_heldout
     from psirl.io import load_result, load_world
@@ -242,17 +232,6 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             text = f"{value:.6g}" if isinstance(value, float) else str(value)
             print(f"{key:<{width}}  {text}")
     return 0
-
-
-def _check_world_fits_result(world, tree, world_path, result_path) -> None:
-    """Refuse a world whose state count differs from the result's rewards (the result was fitted elsewhere)."""
-    for node in tree.subtree:
-        n = node.dataset.sizes.get("state")
-        if n is not None and n != world.mdp.n_states:
-            raise ValueError(
-                f"world {world_path} has {world.mdp.n_states} states but result {result_path} has rewards over {n} "
-                "states: it was fitted on another world"
-            )
 
 
 def _cmd_solutions(args: argparse.Namespace) -> int:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -68,6 +69,26 @@ def _one_line(err: BaseException) -> str:
     """An exception as one line of text (``KeyError`` says which entry is missing)."""
     text = f"missing entry {err}" if isinstance(err, KeyError) else str(err) or type(err).__name__
     return " ".join(text.split())
+
+
+def _json_value(value):
+    """Plain JSON: NumPy scalars become Python numbers, NaN and infinities become ``null``."""
+    if hasattr(value, "item"):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def _check_world_fits_result(world, tree, world_path, result_path) -> None:
+    """Refuse a world whose state count differs from the result's rewards (the result was fitted elsewhere)."""
+    for node in tree.subtree:
+        n = node.dataset.sizes.get("state")
+        if n is not None and n != world.mdp.n_states:
+            raise ValueError(
+                f"world {world_path} has {world.mdp.n_states} states but result {result_path} has rewards over {n} "
+                "states: it was fitted on another world"
+            )
 
 
 Parser = _Parser

@@ -229,8 +229,10 @@ def _world_for(args, trees):
 def _cmd_compare_fits(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from psirl.cli.commands import _check_world_fits_result, _json_value, evaluate_result
+    from psirl.cli.options import _check_world_fits_result, _json_value
+    from psirl.heldout import representative_reward
     from psirl.io import load_result
+    from psirl.metrics import evaluate_reward
 
     names = [str(p) for p in args.fits]
     if len(set(names)) != len(names):
@@ -247,7 +249,8 @@ def _cmd_compare_fits(args: argparse.Namespace) -> int:
             **heldout_metrics_of(world, tree, demos),
         }
         if has_true_reward(world):
-            row["evd_mean"] = evaluate_result(world, tree)["evd_mean"]
+            # the headline reward of psirl evaluate: mixture mean (SIRL/DSIRL), else the mean over draws
+            row["evd_mean"] = evaluate_reward(world.mdp, world.true_reward, representative_reward(tree))["evd_mean"]
         rows.append(row)
     order = sorted(range(len(rows)), key=lambda i: -rows[i]["lpd_per_step"])
     for rank, i in enumerate(order, start=1):
