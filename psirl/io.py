@@ -25,6 +25,7 @@ Result layout (design.md section 11), readable by ArviZ 1.x:
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -57,6 +58,7 @@ __all__ = [
     "save_checkpoint",
     "load_checkpoint",
     "resume_checkpoint",
+    "checkpoint_lock",
     "RESULT_GROUPS",
     "check_result",
     "nonfinite_parameters",
@@ -522,6 +524,59 @@ def fingerprint(**parts) -> dict[str, str]:
     model, config, seed key, ...): :func:`resume_checkpoint` compares them part by part and names the ones
     that differ."""
     return {name: _digest(value) for name, value in parts.items()}
+
+
+@contextlib.contextmanager
+def checkpoint_lock(path):
+    """Hold an exclusive lock on checkpoint ``path`` for the duration of a run (``None``: no lock).
+
+    The lock is ``flock`` on a hidden ``.NAME.lock`` beside the checkpoint (released by the system if the
+    process dies, so ``kill -9`` leaves no stale lock; the file is removed on release).
+
+    Raises
+    ------
+    ValueError
+        If another running process holds it: two runs sharing one checkpoint would overwrite each other's state.
+    """
+    if path is None:
+        yield
+        return
+    try:
+        import fcntl
+    except ImportError:  # no flock on this platform: run unlocked
+        yield
+        return
+    path = Path(path)
+    lock = path.parent / f".{path.name}.lock"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    while True:
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.read(fd, 32).decode(errors="replace").strip() or "unknown"
+            os.close(fd)
+            raise ValueError(
+                f"checkpoint {path} is in use by another running fit (pid {holder}): two runs must not share a "
+                "checkpoint file"
+            ) from None
+        try:  # the lock file may have been removed (released) between open and flock: lock the current one
+            same = os.fstat(fd).st_ino == os.stat(lock).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)
+    try:
+        os.ftruncate(fd, 0)
+        os.write(fd, str(os.getpid()).encode())
+        yield
+    finally:
+        try:
+            os.unlink(lock)
+        except FileNotFoundError:
+            pass
+        os.close(fd)
 
 
 def save_checkpoint(path, state, rows: list[dict], config: dict, *, fingerprint: dict | None = None) -> Path:

@@ -588,3 +588,16 @@ def test_interrupted_write_leaves_no_file_and_no_temporary(tmp_path):
     with pytest.raises(KeyboardInterrupt):
         io.atomic_write(target, write)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_two_runs_cannot_share_one_checkpoint(problem, tmp_path):
+    world, demos = problem
+    path = tmp_path / "shared.nc"
+    with io.checkpoint_lock(path):  # another run holds it (flock: per open file, so this process counts)
+        with pytest.raises(
+            ValueError, match=rf"checkpoint {path} is in use by another running fit \(pid {os.getpid()}"
+        ):
+            _fit(world, demos, checkpoint=path)
+        assert not path.exists()
+    _fit(world, demos, checkpoint=path)  # released: the run goes ahead, and leaves no lock file behind
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["shared.nc"]

@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from psirl import mixture as gmm
-from psirl.io import fingerprint, resume_checkpoint, save_checkpoint
+from psirl.io import checkpoint_lock, fingerprint, resume_checkpoint, save_checkpoint
 from psirl.irl.first_stage import Ascent, FirstStage
 from psirl.irl.mcem import (
     MCEMInfo,
@@ -222,7 +222,8 @@ def fit(
         fingerprint). If it exists when ``fit`` starts, the run resumes from it; with the same ``key`` and
         config, a resumed run gives the same result as an uninterrupted one. A checkpoint of another run
         (other world, demos, model, config or key) is refused, naming what differs; a raised
-        ``max_iterations`` extends the run (said on stderr with ``progress``).
+        ``max_iterations`` extends the run (said on stderr with ``progress``). A checkpoint in use by another
+        running fit is refused (:func:`psirl.io.checkpoint_lock`).
     identity : dict, optional
         Named parts of what determines the run beyond the first stage's arrays, config and key (e.g. the
         world, the demos and a model description), added to the checkpoint's fingerprint.
@@ -234,6 +235,23 @@ def fit(
         default half the available memory). It sets the block size, not the result: draws are made in whole
         blocks of :data:`~psirl.irl.first_stage.DEFAULT_CHUNK` whatever the budget.
     """
+    with checkpoint_lock(checkpoint):  # two runs must not share a checkpoint
+        return _fit(
+            key,
+            stage,
+            config=config,
+            evd_fn=evd_fn,
+            progress=progress,
+            state=state,
+            callback=callback,
+            checkpoint=checkpoint,
+            identity=identity,
+            notify=notify,
+            memory_budget=memory_budget,
+        )
+
+
+def _fit(key, stage, *, config, evd_fn, progress, state, callback, checkpoint, identity, notify, memory_budget):
     k_init, k_draws = jax.random.split(key)
     config_dict = dataclasses.asdict(config)
     rows: list[dict] = []
