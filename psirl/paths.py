@@ -26,7 +26,7 @@ def same_file(a, b) -> bool:
 
 
 def check_outputs(outputs: Mapping[str, object], inputs: Mapping[str, object]) -> None:
-    """Raise ``ValueError`` if an output path is one of the input paths.
+    """Raise ``ValueError`` if an output path is one of the input paths, or two outputs are one file.
 
     Parameters
     ----------
@@ -46,3 +46,8 @@ def check_outputs(outputs: Mapping[str, object], inputs: Mapping[str, object]) -
                     f"{out_label} {out} is the same file as {in_label} {source}: refusing to overwrite an input "
                     f"(choose another {out_label})"
                 )
+    given = [(label, path) for label, path in outputs.items() if path is not None]
+    for i, (label, path) in enumerate(given):
+        for other_label, other in given[:i]:
+            if same_file(path, other):
+                raise ValueError(f"{label} {path} is the same file as {other_label} {other}: give two different files")

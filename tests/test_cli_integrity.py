@@ -67,6 +67,14 @@ COMMANDS = {
         ["world", "sirl"],
     ),
     "diagnose --plots": (["diagnose", "{sirl}", "--world", "{world}", "--plots", "{OUT}"], ["sirl", "world"]),
+    "split --out-train": (
+        ["split", "{demos}", "--out-train", "{OUT}", "--out-test", "{dir}/never_test.nc"],
+        ["demos"],
+    ),
+    "split --out-test": (
+        ["split", "{demos}", "--out-train", "{dir}/never_train.nc", "--out-test", "{OUT}"],
+        ["demos"],
+    ),
     "fit sirl --checkpoint": (
         ["fit", "sirl", "{world}", "{demos}", "--checkpoint", "{OUT}", "--out", "{dir}/never.nc"],
         ["world", "demos"],
@@ -83,7 +91,7 @@ def _commands_with_outputs(parser, prefix=()) -> set[str]:
         if isinstance(action, argparse._SubParsersAction):
             for name, sub in action.choices.items():
                 found |= _commands_with_outputs(sub, (*prefix, name))
-        elif "--out" in action.option_strings and prefix:
+        elif any(o == "--out" or o.startswith("--out-") for o in action.option_strings) and prefix:
             found.add(" ".join(prefix))
     return found
 
@@ -91,7 +99,7 @@ def _commands_with_outputs(parser, prefix=()) -> set[str]:
 def test_the_table_covers_every_command_with_a_file_output():
     # compare and experiments write a results folder and read no file: no input to overwrite
     found = {c for c in _commands_with_outputs(build_parser()) if c != "compare" and not c.startswith("experiment ")}
-    missing = found - set(COMMANDS)
+    missing = found - {name.split(" --")[0] for name in COMMANDS}
     assert not missing, f"add {sorted(missing)} to COMMANDS in tests/test_cli_integrity.py (argv, inputs)"
 
 
@@ -137,6 +145,12 @@ def test_out_equal_to_any_input_is_refused_and_the_input_is_unchanged(files, cap
     assert "is the same file as" in err and "refusing to overwrite an input" in err
     assert {k: _digest(v) for k, v in names.items()} == before
     assert not list(files["dir"].glob(".*.tmp"))
+
+
+def test_two_outputs_that_are_one_file_are_refused(files, capsys):
+    out = files["dir"] / "both.nc"
+    code, _, err = run(capsys, "split", files["demos"], "--out-train", out, "--out-test", out)
+    assert code == 2 and "--out-test" in err and "--out-train" in err and not out.exists()
 
 
 def test_checkpoint_equal_to_out_is_refused(files, capsys):

@@ -85,16 +85,15 @@ __all__ = [
 ]
 
 
-#: Parsed options that name what a command writes (``dest -> label``). Every other path-valued option
-#: (``type=Path``: WORLD, DEMOS, RESULT, ``--objects``, ``--world``, ...) is an input, and a ``--checkpoint`` is
-#: both: :func:`check_paths` refuses an output that is an input, before anything is read or written.
-OUTPUT_OPTIONS = {
-    "out": "--out",
-    "out_train": "--out-train",
-    "out_test": "--out-test",
-    "plots": "--plots",
-    "checkpoint": "--checkpoint",
-}
+#: Parsed options that name what a command writes, besides ``--out`` and every ``--out-*`` option (such as
+#: split's ``--out-train`` / ``--out-test``). Every other path-valued option (``type=Path``: WORLD, DEMOS,
+#: RESULT, ``--objects``, ``--world``, ...) is an input, and a ``--checkpoint`` is both: :func:`check_paths`
+#: refuses an output that is an input, or two outputs that are one file, before anything is read or written.
+OUTPUT_OPTIONS = ("plots", "checkpoint")
+
+
+def _is_output(dest: str) -> bool:
+    return dest == "out" or dest.startswith("out_") or dest in OUTPUT_OPTIONS
 
 
 def _path_label(dest: str) -> str:
@@ -117,9 +116,9 @@ def check_paths(args) -> None:
         paths = [v for v in values if isinstance(v, Path)]
         for i, path in enumerate(paths):
             label = _path_label(dest) + (f"[{i}]" if len(paths) > 1 else "")
-            if dest in OUTPUT_OPTIONS:
-                outputs[OUTPUT_OPTIONS[dest]] = path
-            if dest not in OUTPUT_OPTIONS or dest == "checkpoint":
+            if _is_output(dest):
+                outputs[label] = path
+            if not _is_output(dest) or dest == "checkpoint":
                 inputs[label] = path
     check_outputs(outputs, inputs)
 
