@@ -151,3 +151,26 @@ def test_cli_gradient_scale_choices_match_the_library():
     from psirl.likelihood import GRADIENT_SCALES
 
     assert GRADIENT_SCALE_CHOICES == GRADIENT_SCALES
+
+
+@pytest.mark.slow
+def test_sum_scale_diverges_at_size_and_mean_does_not():
+    """The gradient-scale issue's failure, at a size the slow set can afford: a 32x32 objectworld (256 objects)
+    with 20 optimal demos of length 16. On the sum scale 20 steps of rate 0.01 overshoot for some samples (log g
+    falls; measured 9 of 64, and at 64x64 with length 32: 140 of 256), on the mean scale for none."""
+    from psirl import mixture as gmm
+    from psirl.irl.first_stage import Ascent
+
+    k_world, k_demos = jax.random.split(jax.random.key(0))
+    world = objectworld(k_world, grid_size=32, n_objects=256, n_colours=2)
+    demos = sample_demos(k_demos, world.mdp, optimal_policy(world.mdp, world.true_reward), n=20, length=16)
+    stage = model_sirl.first_stage(world.mdp, world.features, demos)
+    w = gmm.sample(jax.random.key(2), gmm.init_mixture(jax.random.key(1), n_components=3, n_features=4), 64)
+    subsets = sirl.draw_subsets(jax.random.key(3), 20, 64, 19)
+    falling = {}
+    for scale in ("sum", "mean"):
+        with Ascent(stage, m_steps=20, learning_rate=0.01, gradient_scale=scale, chunk=64) as ascent:
+            out = ascent(w, subsets)
+        assert int(out.n_nonfinite) == 0
+        falling[scale] = int(count_falling(out.log_g, out.log_g_start, np.ones(64, bool)))
+    assert falling["sum"] > 0 and falling["mean"] == 0, falling
