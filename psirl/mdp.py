@@ -184,7 +184,49 @@ def make_mdp(successors, probs, discount: float, init_dist=None, *, dtype=jnp.fl
 
 
 def _operator_tables(succ: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Union-of-successors form of a sparse table and its transposed (predecessor) index."""
+    """Union-of-successors form of a sparse table and its transposed (predecessor) index.
+
+    Vectorised over states (a 256 x 256 grid builds in a fraction of a second); the result equals the plain
+    per-state loop (``tests/test_scale.py`` keeps it as the reference).
+    """
+    n_states, n_actions, n_succ = succ.shape
+    flat_succ = succ.reshape(n_states, n_actions * n_succ).astype(np.int64)
+    flat_p = p.reshape(n_states, n_actions * n_succ)
+    # distinct successors with positive probability, per state, ascending (sentinel n_states for the rest)
+    ordered = np.sort(np.where(flat_p > 0, flat_succ, n_states), axis=1)
+    first = np.ones(ordered.shape, dtype=bool)
+    first[:, 1:] = ordered[:, 1:] != ordered[:, :-1]
+    first &= ordered < n_states
+    n_distinct = first.sum(axis=1)
+    n_union = max(1, int(n_distinct.max()))
+    rank = np.cumsum(first, axis=1) - 1  # position of each distinct value in its row
+    union = np.repeat(np.arange(n_states)[:, None], n_union, axis=1)
+    rows, cols = np.nonzero(first)
+    union[rows, rank[rows, cols]] = ordered[rows, cols]
+    # position of each original successor in the union row; zero-probability entries are dropped
+    keep = p > 0
+    s_idx, a_idx, _ = np.nonzero(keep)
+    values = succ[keep].astype(np.int64)
+    is_real = np.arange(n_union)[None, :] < n_distinct[:, None]
+    below = (union[s_idx] < values[:, None]) & is_real[s_idx]  # union rows are ascending over real entries
+    pos = below.sum(axis=1)
+    union_p = np.zeros((n_states, n_actions, n_union))
+    np.add.at(union_p, (s_idx, a_idx, pos), p[keep])
+    flat = union.reshape(-1)
+    real = (union_p.sum(axis=1) > 0).reshape(-1)  # padded (s, j) pairs carry no mass
+    idx = np.flatnonzero(real)
+    target = flat[idx]
+    counts = np.bincount(target, minlength=n_states)
+    pred = np.full((n_states, max(1, int(counts.max(initial=0)))), n_states * n_union)
+    order = np.argsort(target, kind="stable")  # pairs of one target stay in ascending pair order
+    target, idx = target[order], idx[order]
+    group_start = np.concatenate([[0], np.cumsum(counts)])[target]
+    pred[target, np.arange(len(target)) - group_start] = idx
+    return union, union_p, pred
+
+
+def _operator_tables_loop(succ: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-state loop version of :func:`_operator_tables` (the reference its tests compare against)."""
     n_states, n_actions, _ = succ.shape
     unions = [np.unique(succ[s][p[s] > 0]) for s in range(n_states)]
     n_union = max(1, max(len(u) for u in unions))

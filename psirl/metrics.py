@@ -4,6 +4,11 @@
 the greedy policy of value iteration on ``r_W`` and both values come from exact policy evaluation under the
 true reward. ``evd_sum`` sums over states instead, ``evd_l2`` is ``||V* - V^{pi_W}||_2``. The paper does not
 say which aggregate its figures use.
+
+Scale: policy evaluation is the planning core's (dense for small worlds, iterative on the successor table
+above :data:`psirl.planning.DENSE_MAX_STATES`), and EVD over many rewards always goes through
+:func:`evd_function`, whose callable splits a batch into chunks sized from a memory budget
+(:func:`evd_chunk_size`): the CLI, the analysis drivers and BIRL share this one path.
 """
 
 from __future__ import annotations
@@ -14,14 +19,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from psirl import memory
 from psirl.mdp import TabularMDP
-from psirl.planning import expected_next, greedy_policy, policy_evaluation, value_iteration
+from psirl.planning import DENSE_MAX_STATES, expected_next, greedy_policy, policy_evaluation, value_iteration
 
 __all__ = [
     "EVD",
     "optimal_values",
     "evd",
     "evd_function",
+    "evd_of_rewards",
+    "evd_chunk_size",
     "reward_correlation",
     "misprediction",
     "evaluate_reward",
@@ -31,6 +39,11 @@ __all__ = [
 # One compiled evaluation path for V* and V^pi alike, so the true reward's own policy gets EVD exactly 0.
 _value_iteration = jax.jit(value_iteration)
 _policy_evaluation = jax.jit(policy_evaluation)
+
+#: Relative margin of the policy-iteration polish: an action replaces the current one only if its Q is
+#: higher by more than ``POLISH_TOL * span(r) / (1 - gamma)`` (the scale of the values), or by more than
+#: round-off when the reward is constant. Scale-free: ``c * r`` is polished exactly like ``r``.
+POLISH_TOL = 1e-6
 
 
 class EVD(NamedTuple):
@@ -54,12 +67,15 @@ def optimal_values(mdp: TabularMDP, true_reward) -> tuple[jax.Array, jax.Array]:
     """
     _, q = _value_iteration(mdp, true_reward)
     actions = greedy_policy(q)
+    r = np.asarray(true_reward)
+    value_scale = float(np.ptp(r)) / (1.0 - float(mdp.discount))
     for _ in range(100):
         v = _policy_evaluation(mdp, true_reward, actions)
         q = _q_values(mdp, true_reward, v)
         best = q.max(axis=1)
+        margin = jnp.maximum(POLISH_TOL * value_scale, 8 * jnp.finfo(q.dtype).eps * jnp.abs(best))
         # keep the current action unless another is strictly better (avoids cycling on ties)
-        improve = best > q[jnp.arange(mdp.n_states), actions] + 1e-6 * (1 + jnp.abs(best))
+        improve = best > q[jnp.arange(mdp.n_states), actions] + margin
         if not bool(improve.any()):
             return v, actions
         actions = jnp.where(improve, greedy_policy(q), actions)
@@ -69,42 +85,80 @@ def optimal_values(mdp: TabularMDP, true_reward) -> tuple[jax.Array, jax.Array]:
 @jax.jit
 def _evd_batch(mdp: TabularMDP, true_reward, reward, v_star) -> EVD:
     _, q = value_iteration(mdp, reward)
-    v_pi = jax.vmap(policy_evaluation, in_axes=(None, None, 1), out_axes=1)(mdp, true_reward, greedy_policy(q))
+    v_pi = policy_evaluation(mdp, true_reward, greedy_policy(q))  # one shared reward, a batch of policies
     diff = v_star[:, None] - v_pi
     return EVD(diff.mean(axis=0), diff.sum(axis=0), jnp.sqrt((diff**2).sum(axis=0)))
 
 
 def evd(mdp: TabularMDP, true_reward, reward, *, v_star=None) -> EVD:
-    """Expected value difference of reward(s) ``reward[S]`` or ``reward[S, B]`` under ``true_reward``."""
+    """Expected value difference of reward(s) ``reward[S]`` or ``reward[S, B]`` under ``true_reward``.
+
+    A batch goes through :func:`evd_function` (chunked under a memory budget).
+    """
     true_reward = jnp.asarray(true_reward)
     reward = jnp.asarray(reward)
     if v_star is None:
         v_star, _ = optimal_values(mdp, true_reward)
     if reward.ndim == 1:
         return EVD(*(x[0] for x in _evd_batch(mdp, true_reward, reward[:, None], v_star)))
-    return _evd_batch(mdp, true_reward, reward, v_star)
+    return _chunked_evd(mdp, true_reward, v_star, evd_chunk_size(mdp))(reward)
 
 
-def evd_function(mdp: TabularMDP, true_reward):
-    """``reward[S, B] -> EVD`` for one world, with ``V*`` computed once (compiled once per batch size)."""
-    true_reward = jnp.asarray(true_reward)
-    v_star, _ = optimal_values(mdp, true_reward)
+def evd_footprint(mdp: TabularMDP, itemsize: int = 4) -> int:
+    """Working bytes per reward of one EVD evaluation: value iteration's ``Q[S, A]`` and its gathered successor
+    values, then policy evaluation (a dense ``S x S`` system and its LU factors for small worlds; the policy's
+    transition weights and gathered values ``[S, J]`` on the iterative path)."""
+    s, a, j = mdp.n_states, mdp.n_actions, int(mdp.union_successors.shape[1])
+    vi = s * (3 * a + 2 * j + 6)
+    pe = 3 * s * s if s <= DENSE_MAX_STATES else s * (3 * j + a + 6)
+    return itemsize * (vi + pe)
 
+
+def evd_chunk_size(mdp: TabularMDP, memory_budget: int | str | None = None, *, max_chunk: int = 256) -> int:
+    """Rewards per compiled EVD call: the largest power of two ``<= max_chunk`` whose working memory
+    (:func:`evd_footprint`) fits ``memory_budget`` (default :func:`psirl.memory.default_budget`)."""
+    budget = memory.default_budget() if memory_budget is None else memory.parse_bytes(memory_budget)
+    itemsize = jnp.dtype(mdp.probs.dtype).itemsize
+    return memory.block_plan(evd_footprint(mdp, itemsize), budget, max_block=max_chunk)[0]
+
+
+def _chunked_evd(mdp, true_reward, v_star, chunk: int):
     def evd_of(reward) -> EVD:
-        return _evd_batch(mdp, true_reward, jnp.asarray(reward), v_star)
+        reward = jnp.asarray(reward)
+        if reward.ndim != 2 or reward.shape[0] != mdp.n_states:
+            raise ValueError(f"rewards must have shape [{mdp.n_states}, B], got {reward.shape}")
+        n = reward.shape[1]
+        if n <= chunk:  # one call (compiled once per batch size)
+            return _evd_batch(mdp, true_reward, reward, v_star)
+        # whole chunks, the last padded by repeating its last reward: one compilation for any n
+        padded = jnp.concatenate([reward, jnp.repeat(reward[:, -1:], (-n) % chunk, axis=1)], axis=1)
+        parts = [_evd_batch(mdp, true_reward, padded[:, i : i + chunk], v_star) for i in range(0, n, chunk)]
+        return EVD(*(jnp.concatenate([getattr(p, f) for p in parts])[:n] for f in EVD._fields))
 
+    evd_of.chunk_size = chunk
     return evd_of
 
 
-def evd_of_rewards(evd_of, rewards, *, chunk_size: int = 256) -> EVD:
-    """EVD of each reward ``rewards[n, S]`` (as numpy arrays ``[n]``), through ``evd_of`` from
-    :func:`evd_function`, in fixed-size chunks: one compilation for any ``n``, and the dense ``[B, S, S]``
-    policy-evaluation system stays bounded in memory."""
+def evd_function(mdp: TabularMDP, true_reward, *, memory_budget: int | str | None = None):
+    """``reward[S, B] -> EVD`` for one world, with ``V*`` computed once.
+
+    Batches larger than :func:`evd_chunk_size` (from ``memory_budget``, default half the available memory)
+    run in whole chunks, so memory stays bounded for any ``B`` and one compilation serves them all; smaller
+    batches run in one call. The chunk size is the callable's ``chunk_size`` attribute.
+    """
+    true_reward = jnp.asarray(true_reward)
+    v_star, _ = optimal_values(mdp, true_reward)
+    return _chunked_evd(mdp, true_reward, v_star, evd_chunk_size(mdp, memory_budget))
+
+
+def evd_of_rewards(evd_of, rewards, *, chunk_size: int | None = None) -> EVD:
+    """EVD of each reward ``rewards[n, S]`` (as numpy arrays ``[n]``) through ``evd_of`` from
+    :func:`evd_function` (which chunks under its memory budget; ``chunk_size`` caps the chunk further)."""
     rewards = np.asarray(rewards)
     n = rewards.shape[0]
     if n == 0:
         raise ValueError("no rewards to evaluate")
-    size = max(1, min(int(chunk_size), n))
+    size = n if chunk_size is None else max(1, min(int(chunk_size), n))
     padded = np.concatenate([rewards, np.repeat(rewards[-1:], (-n) % size, axis=0)])
     parts = [evd_of(jnp.asarray(padded[i : i + size].T)) for i in range(0, len(padded), size)]
     return EVD(*(np.concatenate([np.asarray(getattr(p, f)) for p in parts])[:n] for f in EVD._fields))

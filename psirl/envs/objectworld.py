@@ -21,6 +21,7 @@ import numbers
 import jax
 import jax.numpy as jnp
 import numpy as np
+from scipy import ndimage
 
 from psirl.envs.gridworld import cell_coords, check_grid_size, check_wind, grid_transitions
 from psirl.mdp import World, make_mdp
@@ -203,29 +204,55 @@ def objectworld_from_objects(
 def nearest_distances(objects: np.ndarray, grid_size: int, n_colours: int, metric: str = "euclidean"):
     """Distance from every state to the nearest object of each colour (``inf`` where there is none).
 
+    Computed by exact distance transforms of the grid (``scipy.ndimage``: Euclidean, or city-block for
+    ``metric="manhattan"``), one per (part, colour): ``O(S)`` time and memory per transform, no ``[S, O]``
+    pairwise table (a 128 x 128 world with 4096 objects builds in well under a second).
+
     Returns
     -------
     float64[S, 2, C]
         ``d[s, 0, c]``: to the nearest object with inner colour c; ``d[s, 1, c]``: with outer colour c.
     """
+    if metric not in ("euclidean", "manhattan"):
+        raise ValueError(f"metric must be 'euclidean' or 'manhattan', got {metric!r}")
+    n = int(grid_size)
+    objects = np.asarray(objects).reshape(-1, 4)
+    out = np.full((n * n, 2, n_colours), np.inf)
+    for part in (0, 1):
+        for c in range(n_colours):
+            chosen = objects[objects[:, 2 + part] == c]
+            if len(chosen) == 0:
+                continue
+            free = np.ones((n, n), dtype=bool)  # free[y, x]; state s = x + N * y is free.reshape(-1)[s]
+            free[chosen[:, 1], chosen[:, 0]] = False
+            if metric == "euclidean":
+                d = ndimage.distance_transform_edt(free)
+            else:
+                d = ndimage.distance_transform_cdt(free, metric="taxicab").astype(np.float64)
+            out[:, part, c] = d.reshape(-1)
+    return out
+
+
+def _nearest_distances_pairwise(objects: np.ndarray, grid_size: int, n_colours: int, metric: str = "euclidean"):
+    """Brute-force reference of :func:`nearest_distances` (an ``[S, O]`` table; for tests on small grids)."""
     x, y = cell_coords(grid_size)
     dx = np.abs(x[:, None] - objects[None, :, 0])
     dy = np.abs(y[:, None] - objects[None, :, 1])
     dist = np.hypot(dx, dy) if metric == "euclidean" else (dx + dy).astype(np.float64)  # [S, O]
-    # has[part, c, o]: object o has colour c in part (0 inner, 1 outer)
     has = objects.T[2:4, None, :] == np.arange(n_colours)[None, :, None]
     return np.min(np.where(has[None], dist[:, None, None, :], np.inf), axis=-1, initial=np.inf)
 
 
 def object_features(objects: np.ndarray, grid_size: int, n_colours: int, *, kind: str, discrete_max: int):
-    """Continuous ``[S, 2C]`` or discrete ``[S, 2C * discrete_max]`` features (float64); see module doc."""
+    """Continuous ``[S, 2C]`` (float64) or discrete ``[S, 2C * discrete_max]`` (float32 0/1) features."""
     d = nearest_distances(objects, grid_size, n_colours, "euclidean")
     d = np.where(np.isinf(d), np.sqrt(2.0) * grid_size, d)
     d = d.transpose(0, 2, 1).reshape(d.shape[0], 2 * n_colours)  # order inner_0, outer_0, inner_1, ...
     if kind == "continuous":
         return d
     thresholds = np.arange(1, discrete_max + 1)
-    return (d[:, :, None] < thresholds).reshape(d.shape[0], -1).astype(np.float64)
+    # float32 indicators (exact 0/1): the [S, 2C * D] table is the largest array of a big world's build
+    return (d[:, :, None] < thresholds).reshape(d.shape[0], -1).astype(np.float32)
 
 
 def true_reward(objects: np.ndarray, grid_size: int, preset: str = "sirl") -> np.ndarray:

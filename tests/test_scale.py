@@ -1,0 +1,297 @@
+"""Scale (issue 9) and tolerance (issue 12 items 6, 7) tests: the iterative solves against the dense ones,
+relative tolerances (scale invariance, batch independence), compile-once planning, memory-budgeted blocks,
+objectworld's distance transforms, and invariants on a 4096-state world."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from psirl import memory, planning
+from psirl.envs import grid_transitions, objectworld
+from psirl.envs.objectworld import _nearest_distances_pairwise, nearest_distances
+from psirl.mdp import _operator_tables, _operator_tables_loop, from_dense, make_mdp
+from psirl.metrics import evd, evd_chunk_size, evd_function, optimal_values
+from psirl.planning import greedy_policy, occupancy, policy_evaluation, soft_value_iteration, value_iteration
+
+FAST = settings(max_examples=20, deadline=None)
+
+
+def random_dense(rng, n_states, n_actions):
+    t = rng.dirichlet(np.full(n_states, 0.5), size=(n_states, n_actions))
+    t[:, 0] = rng.dirichlet(np.ones(n_states), size=n_states)  # action 0 reaches every state: fixed table widths
+    return t
+
+
+def np_value_iteration_f64(t, r, gamma):
+    """float64 policy iteration: the exact ``V*``."""
+    n_states, n_actions, _ = t.shape
+    actions = np.zeros(n_states, dtype=int)
+    for _ in range(1000):
+        p_pi = t[np.arange(n_states), actions]
+        v = np.linalg.solve(np.eye(n_states) - gamma * p_pi, r)
+        q = r[:, None] + gamma * t @ v
+        improve = q.max(axis=1) > q[np.arange(n_states), actions] + 1e-13 * (1 + np.abs(q).max())
+        if not improve.any():
+            return v
+        actions = np.where(improve, q.argmax(axis=1), actions)
+    raise AssertionError("policy iteration did not converge")
+
+
+@st.composite
+def cases(draw):
+    n_states = draw(st.sampled_from([3, 6]))
+    n_actions = draw(st.sampled_from([2, 3]))
+    gamma = draw(st.sampled_from([0.5, 0.9, 0.99]))
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    return random_dense(rng, n_states, n_actions), gamma, rng
+
+
+# ------------------------------------------------------------------------------------ iterative vs dense
+
+
+@FAST
+@given(cases())
+def test_iterative_policy_evaluation_and_occupancy_match_dense(case):
+    t, gamma, rng = case
+    n_states, n_actions, _ = t.shape
+    with jax.enable_x64(True):
+        mdp = from_dense(t, gamma, dtype=jnp.float64)
+        r = jnp.asarray(rng.normal(size=(n_states, 4)))
+        pi = jnp.asarray(rng.dirichlet(np.ones(n_actions), size=(n_states, 4)).transpose(0, 2, 1))
+        start = jnp.asarray(rng.dirichlet(np.ones(n_states), size=4).T)
+        dense = policy_evaluation(mdp, r, pi, method="dense")
+        iterative = policy_evaluation(mdp, r, pi, method="iterative")
+        np.testing.assert_allclose(iterative, dense, rtol=1e-6, atol=1e-9 * float(jnp.abs(dense).max()))
+        occ_dense = occupancy(mdp, pi, start, method="dense")
+        occ_iter = occupancy(mdp, pi, start, method="iterative")
+        np.testing.assert_allclose(occ_iter, occ_dense, rtol=1e-6, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(occ_iter).sum(axis=0), 1 / (1 - gamma), rtol=1e-6)
+        actions = jnp.asarray(rng.integers(0, n_actions, size=(n_states, 3)))
+        np.testing.assert_allclose(
+            policy_evaluation(mdp, r[:, 0], actions, method="iterative"),
+            policy_evaluation(mdp, r[:, 0], actions, method="dense"),
+            rtol=1e-6,
+            atol=1e-9 * float(jnp.abs(dense).max()),
+        )
+
+
+def test_auto_method_switches_on_the_state_count():
+    assert planning._use_dense("auto", planning.DENSE_MAX_STATES)
+    assert not planning._use_dense("auto", planning.DENSE_MAX_STATES + 1)
+    assert planning._use_dense("dense", 10**6) and not planning._use_dense("iterative", 2)
+    with pytest.raises(ValueError, match="method must be"):
+        planning._use_dense("lu", 4)
+
+
+# ------------------------------------------------------------------------------------ relative tolerances
+
+
+def test_minimal_case_small_reward():
+    # issue 12 item 6: absolute tolerance 1e-6 stopped after one backup (1.9e-6); exact is 1e-5
+    mdp = make_mdp(np.zeros((1, 1, 1), int), np.ones((1, 1, 1)), 0.9)
+    v, q = value_iteration(mdp, jnp.array([1e-6]))
+    np.testing.assert_allclose(v, [1e-5], rtol=1e-5)
+    np.testing.assert_allclose(q, [[1e-5]], rtol=1e-5)
+
+
+@FAST
+@given(cases(), st.sampled_from([1e-6, 1e-3, 1.0, 1e3]))
+def test_float32_value_iteration_is_relative(case, scale):
+    """float32 VI within a relative error of the float64 fixed point, whatever the reward's scale."""
+    t, gamma, rng = case
+    r = scale * rng.normal(size=t.shape[0])
+    exact = np_value_iteration_f64(t, r, gamma)
+    v, _ = value_iteration(from_dense(t, gamma), jnp.asarray(r, jnp.float32))
+    value_scale = np.ptp(r) / (1 - gamma) + np.abs(exact).max()
+    assert np.max(np.abs(np.asarray(v, np.float64) - exact)) <= 1e-4 * value_scale
+
+
+@FAST
+@given(cases(), st.sampled_from([1e-6, 1e-3, 7.0, 1e3]))
+def test_value_iteration_scale_invariant_and_batch_independent(case, scale):
+    t, gamma, rng = case
+    n_states = t.shape[0]
+    with jax.enable_x64(True):
+        mdp = from_dense(t, gamma, dtype=jnp.float64)
+        rewards = rng.normal(size=(n_states, 3)) * np.array([1.0, 1e-4, 1e4])  # very different columns
+        r = jnp.asarray(rewards)
+        v, q = value_iteration(mdp, r)
+        v_scaled, q_scaled = value_iteration(mdp, scale * r)
+        span = np.ptp(rewards, axis=0) / (1 - gamma)
+        np.testing.assert_allclose(np.asarray(v_scaled) / scale, v, rtol=0, atol=1e-9 * span.max())
+        for b in range(3):
+            v_b, q_b = value_iteration(mdp, r[:, b])
+            # each column is computed as if alone (converged columns are frozen)
+            np.testing.assert_allclose(v[:, b], v_b, rtol=1e-12, atol=1e-12 * span[b])
+            np.testing.assert_allclose(q[..., b], q_b, rtol=1e-12, atol=1e-12 * span[b])
+            exact = np_value_iteration_f64(t, rewards[:, b], gamma)
+            np.testing.assert_allclose(v_b, exact, rtol=0, atol=1e-6 * span[b])
+        # a clear greedy choice does not change with the scale
+        gap = np.sort(np.asarray(q), axis=1)
+        clear = (gap[:, -1] - gap[:, -2]) > 1e-6 * span
+        np.testing.assert_array_equal(
+            np.asarray(greedy_policy(q))[clear], np.asarray(greedy_policy(q_scaled))[clear]
+        )
+
+
+@pytest.mark.parametrize("gamma", [0.9, 0.99, 0.999])
+def test_evd_of_true_reward_is_zero_and_scale_free(gamma):
+    world = objectworld(jax.random.key(0), grid_size=6, n_objects=9, discount=gamma)
+    r = world.true_reward
+    v_star, _ = optimal_values(world.mdp, r)
+    for c in (1.0, 1e-6, 1e3):
+        e = evd(world.mdp, r, c * r, v_star=v_star)
+        assert abs(float(e.mean)) <= 1e-5 * float(jnp.abs(v_star).max()), (c, float(e.mean))
+
+
+def test_planning_functions_compile_once():
+    # issue 12 item 7: a direct call compiled a fresh while_loop each time
+    mdp = make_mdp(*grid_transitions(4, wind=0.2, wind_mode="uniform"), 0.9)
+    r = jnp.arange(16.0)
+    value_iteration(mdp, r)
+    soft_value_iteration(mdp, r)
+    soft_value_iteration(mdp, r, horizon=4)
+    policy_evaluation(mdp, r, jnp.zeros(16, int))
+    jitted = (planning._value_iteration, planning._soft_discounted, planning._soft_finite, planning._policy_evaluation)
+    sizes = [f._cache_size() for f in jitted]
+    for k in range(3):
+        value_iteration(mdp, r + k)
+        soft_value_iteration(mdp, r * k)
+        soft_value_iteration(mdp, r - k, horizon=4)
+        policy_evaluation(mdp, r + k, jnp.full(16, k, int))
+    assert [f._cache_size() for f in jitted] == sizes
+
+
+# ------------------------------------------------------------------------------------ memory budgets
+
+
+def test_block_plan_fits_the_budget():
+    assert memory.block_plan(1000, 10**9, max_block=256, max_workers=2) == (256, 2)
+    assert memory.block_plan(1000, 300_000, max_block=256, max_workers=2) == (256, 1)
+    assert memory.block_plan(1000, 100_000, max_block=256, max_workers=2) == (64, 1)
+    assert memory.block_plan(1000, 1000, max_workers=4) == (1, 1)
+    with pytest.raises(ValueError, match="below the footprint of a single item"):
+        memory.block_plan(1001, 1000)
+    for per_item, budget, workers in ((7, 5000, 3), (123_456, 9_999_999, 8), (1, 1, 1)):
+        block, w = memory.block_plan(per_item, budget, max_workers=workers)
+        assert block & (block - 1) == 0 and w * block * per_item <= budget and 1 <= w <= workers
+
+
+def test_parse_bytes():
+    assert memory.parse_bytes("4GiB") == 4 * 2**30
+    assert memory.parse_bytes("512M") == 512 * 2**20
+    assert memory.parse_bytes("1.5gb") == 1_500_000_000
+    assert memory.parse_bytes(2048) == 2048
+    for bad in ("", "-1G", "lots", "0", "3 parsecs"):
+        with pytest.raises(ValueError, match="memory budget"):
+            memory.parse_bytes(bad)
+
+
+def test_first_stage_block_chosen_under_the_budget():
+    import psirl.models.sirl as linear_sirl
+    from psirl import mixture as gmm
+    from psirl.demos import optimal_policy, sample_demos
+    from psirl.irl.first_stage import Ascent
+    from psirl.irl.sirl import draw_subsets
+
+    world = objectworld(jax.random.key(0), grid_size=8, n_objects=16)
+    demos = sample_demos(jax.random.key(1), world.mdp, optimal_policy(world.mdp, world.true_reward), n=10, length=6)
+    stage = linear_sirl.first_stage(world.mdp, world.features, demos)
+    # the footprint is the H x S x A policies (plus smaller terms), in bytes of float32
+    assert stage.footprint >= 4 * (6 - 1) * 64 * 5
+    assert stage.footprint <= 4 * 6 * 64 * 5 * 2
+    budget = 40 * stage.footprint
+    small = Ascent(stage, m_steps=3, learning_rate=0.01, memory_budget=budget)
+    assert small.chunk == 32 and small.workers == 1 and small.chunk * stage.footprint <= budget
+    big = Ascent(stage, m_steps=3, learning_rate=0.01, memory_budget="8GiB")
+    assert big.chunk == 256
+    # the draws do not depend on the budget, and neither do the ascended weights
+    assert small.padded_size(300) == big.padded_size(300) == 512
+    mix = gmm.init_mixture(jax.random.key(0), n_components=2, n_features=stage.n_params)
+    w = gmm.sample(jax.random.key(1), mix, 512)
+    subsets = draw_subsets(jax.random.key(2), demos.n_demos, 512, 9)
+    with small, big:
+        np.testing.assert_array_equal(small(w, subsets)[0], big(w, subsets)[0])
+    with pytest.raises(RuntimeError, match="closed"):
+        small(w, subsets)
+    with pytest.raises(ValueError, match="below the footprint"):
+        Ascent(stage, m_steps=3, learning_rate=0.01, memory_budget=stage.footprint // 2)
+
+
+def test_evd_chunks_under_the_budget_and_match_one_call():
+    world = objectworld(jax.random.key(2), grid_size=6, n_objects=9)
+    rewards = jax.random.normal(jax.random.key(3), (36, 37))
+    whole = evd_function(world.mdp, world.true_reward, memory_budget="4GiB")
+    assert whole.chunk_size == 256
+    from psirl.metrics import evd_footprint
+
+    budget = 8 * evd_footprint(world.mdp)
+    chunked = evd_function(world.mdp, world.true_reward, memory_budget=budget)
+    assert chunked.chunk_size == 8 == evd_chunk_size(world.mdp, budget)
+    a, b = whole(rewards), chunked(rewards)
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
+    assert a.mean.shape == (37,)
+
+
+# ------------------------------------------------------------------------------------ world build
+
+
+@pytest.mark.parametrize("metric", ["euclidean", "manhattan"])
+def test_distance_transform_matches_pairwise(metric):
+    rng = np.random.default_rng(4)
+    for n, k in ((5, 0), (5, 1), (9, 7), (13, 40), (16, 256)):
+        cells = rng.choice(n * n, k, replace=False)
+        objs = np.column_stack([cells % n, cells // n, rng.integers(0, 3, (k, 2))]).astype(np.int32)
+        fast, slow = nearest_distances(objs, n, 3, metric), _nearest_distances_pairwise(objs, n, 3, metric)
+        np.testing.assert_array_equal(np.isinf(fast), np.isinf(slow))
+        np.testing.assert_allclose(fast[np.isfinite(fast)], slow[np.isfinite(slow)], rtol=1e-15, atol=0)
+
+
+def test_vectorised_operator_tables_equal_the_loop():
+    rng = np.random.default_rng(5)
+    tables = [grid_transitions(6, wind=0.3, wind_mode=m) for m in ("uniform", "others")]
+    for _ in range(60):
+        s, a, k = rng.integers(1, 7), rng.integers(1, 4), rng.integers(1, 5)
+        p = rng.dirichlet(np.ones(k), (s, a))
+        p[rng.random(p.shape) < 0.3] = 0.0
+        p[..., 0] += p.sum(-1) == 0
+        tables.append((rng.integers(0, s, (s, a, k)), p / p.sum(-1, keepdims=True)))
+    for succ, probs in tables:
+        for fast, slow in zip(_operator_tables(succ, probs), _operator_tables_loop(succ, probs), strict=True):
+            assert fast.shape == slow.shape
+            np.testing.assert_array_equal(fast, slow)
+
+
+# ------------------------------------------------------------------------------------ S = 4096 invariants
+
+
+def test_invariants_at_4096_states():
+    world = objectworld(jax.random.key(7), grid_size=64, n_objects=1024)
+    mdp, r = world.mdp, world.true_reward
+    assert mdp.n_states == 4096 > planning.DENSE_MAX_STATES  # the iterative path
+    gamma = mdp.discount
+    v_star, actions = optimal_values(mdp, r)
+    rng = np.random.default_rng(8)
+    pi = jnp.asarray(rng.dirichlet(np.ones(5), size=(4096, 3)).transpose(0, 2, 1), jnp.float32)
+    v_pi = policy_evaluation(mdp, r, pi)
+    span = float(np.ptp(np.asarray(r))) / (1 - gamma)
+    assert float(jnp.min(v_star[:, None] - v_pi)) >= -1e-4 * span  # V* >= V^pi
+    # the fixed point holds: V* = r + gamma P_pi* V*
+    v_check = policy_evaluation(mdp, r, actions, method="iterative")
+    np.testing.assert_allclose(v_check, v_star, rtol=0, atol=1e-4 * span)
+    start = jnp.asarray(rng.dirichlet(np.ones(4096), size=2).T, jnp.float32)
+    occ = occupancy(mdp, pi[..., :2], start)
+    np.testing.assert_allclose(np.asarray(occ).sum(axis=0), 1 / (1 - gamma), rtol=1e-4)
+    assert float(jnp.min(occ)) >= 0
+    plan = soft_value_iteration(mdp, r, horizon=7)
+    occ_h = occupancy(mdp, plan.policy, mdp.init_dist, horizon=7)
+    np.testing.assert_allclose(float(occ_h.sum()), 7.0, rtol=1e-4)
+    e = evd(mdp, r, jnp.asarray(rng.normal(size=(4096, 4)), jnp.float32), v_star=v_star)
+    assert float(jnp.min(e.mean)) >= -1e-4 * span
+    assert abs(float(evd(mdp, r, r, v_star=v_star).mean)) <= 1e-5 * span
