@@ -7,13 +7,15 @@ Generative story, for a linear reward ``r = features @ W``::
 
 so ``P(a | s) = exp(beta Q_W(s, a)) / sum_a' exp(beta Q_W(s, a'))`` (Boltzmann rationality with inverse
 temperature ``beta``). Padded steps (``mask == False``) are masked out of the likelihood. ``Q_W`` is the
-optimal (hard-max) action value of ``r_W`` from the planning core, :func:`psirl.planning.value_iteration`,
-run for a **fixed** number of backups ``n_iter = K`` so that the log density is reverse-differentiable
-(``fori_loop`` with a static bound; NUTS needs the gradient). ``K`` defaults to
-:func:`psirl.irl.birl.planning_iterations`: the smallest ``K`` with ``gamma^K <= tol`` (``tol = 1e-6``), i.e.
-``K = ceil(log(tol) / log(gamma))`` — 132 backups at ``gamma = 0.9``. Starting from ``V_0 = 0`` the
-truncation error is ``|Q_K - Q*| <= gamma^(K+1) ||r||_inf / (1 - gamma)`` entrywise, so the logits are off
-by at most ``2 beta tol ||r||_inf / (1 - gamma)``.
+optimal (hard-max) action value of ``r_W`` from the planning core, :func:`psirl.planning.optimal_q`: value
+iteration stopped on its relative tolerance (``PLANNING_TOL``, span-relative, see :mod:`psirl.planning`) and
+capped at ``n_iter = K`` backups, where ``K`` defaults to :func:`psirl.irl.birl.planning_iterations`, the
+smallest ``K`` with ``gamma^K <= tol`` (132 at ``gamma = 0.9``; from ``V_0 = 0`` the truncation error is then
+``|Q_K - Q*| <= gamma^(K+1) ||r||_inf / (1 - gamma)``). NUTS needs the gradient: it comes from the implicit
+function theorem at the fixed point (one discounted-occupancy solve of the greedy policy, ``custom_vjp``),
+not from backing up through the ``K`` steps. (The unrolled ``fori_loop`` gradient it replaces disagreed with
+finite differences on the paper's world by a factor of about 2: reverse mode through a ``max`` inside a
+loop; ``tests/test_scale.py`` checks the new one against finite differences.)
 
 The model's only latent site is ``"W"`` (``[D]``, real-valued: the unconstrained and constrained spaces
 coincide, so PolicyWalk's grid is a grid over the weights themselves); the observed site is ``"actions"``
@@ -29,7 +31,7 @@ import numpyro.distributions as dist
 
 from psirl.irl.birl import PLANNING_TOL, PRIORS, planning_iterations
 from psirl.mdp import Demos, TabularMDP
-from psirl.planning import value_iteration
+from psirl.planning import optimal_q
 
 __all__ = ["PRIORS", "PLANNING_TOL", "planning_iterations", "weight_prior", "action_logits", "model"]
 
@@ -45,8 +47,11 @@ def weight_prior(n_features: int, *, prior: str = "normal", scale: float = 1.0) 
 
 
 def action_logits(mdp: TabularMDP, reward, demos: Demos, *, beta: float, n_iter: int) -> jnp.ndarray:
-    """``beta * Q_W(s_t^i, .)`` for every demo step: ``[n_demos, horizon, n_actions]``."""
-    _, q = value_iteration(mdp, reward, n_iter=n_iter)
+    """``beta * Q_W(s_t^i, .)`` for every demo step: ``[n_demos, horizon, n_actions]``.
+
+    ``Q_W`` by :func:`psirl.planning.optimal_q` (at most ``n_iter`` backups, implicit-function gradient).
+    """
+    q = optimal_q(mdp, reward, tol=PLANNING_TOL, max_iter=n_iter)
     return beta * q[demos.states]
 
 
@@ -71,7 +76,7 @@ def model(
     prior, prior_scale
         ``"normal"``: ``W_d ~ N(0, prior_scale^2)``; ``"laplace"``: ``W_d ~ Laplace(0, prior_scale)``.
     n_iter : int, optional
-        Value-iteration backups (static); default :func:`planning_iterations` of ``mdp.discount``.
+        Cap on the value-iteration backups (static); default :func:`planning_iterations` of ``mdp.discount``.
 
     Returns the weights ``W[D]``.
     """

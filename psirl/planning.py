@@ -47,6 +47,7 @@ __all__ = [
     "finite_horizon_backups",
     "propagate",
     "value_iteration",
+    "optimal_q",
     "soft_value_iteration",
     "greedy_policy",
     "policy_matrix",
@@ -187,6 +188,46 @@ def _value_iteration(mdp, r, *, tol, max_iter, n_iter):
     v = _fixed_point(backup, jnp.zeros_like(r), threshold, max_iter=max_iter, n_iter=n_iter)
     q = r[:, None, :] + gamma * expected_next(mdp, v)
     return q.max(axis=1), q
+
+
+def optimal_q(mdp: TabularMDP, reward, *, tol: float = 1e-6, max_iter: int = 10_000) -> jax.Array:
+    """``Q*[S, A(, B)]`` of :func:`value_iteration`, reverse-differentiable by the implicit function theorem.
+
+    The forward pass is the tolerance-stopped value iteration (no tape). At the fixed point
+    ``V = (I - gamma P_pi)^{-1} r`` for the greedy policy ``pi`` (piecewise linear in ``r``), so the
+    vector-Jacobian product of ``Q = r + gamma E[V]`` is ``r_bar = sum_a q_bar + (I - gamma P_pi^T)^{-1}
+    gamma T^T q_bar``: one discounted-occupancy solve (dense or iterative, :func:`occupancy`) instead of
+    backing up through every value-iteration step. Ties in the greedy action take the lowest index (a
+    subgradient, as the unrolled loop's ``max`` does).
+    """
+    r, squeeze = _batched(reward)
+    _check_reward(mdp, r)
+    q = _optimal_q(mdp, r, float(tol), int(max_iter))
+    return q[:, :, 0] if squeeze else q
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def _optimal_q(mdp, r, tol, max_iter):
+    return _value_iteration(mdp, r, tol=tol, max_iter=max_iter, n_iter=None)[1]
+
+
+def _optimal_q_fwd(mdp, r, tol, max_iter):
+    q = _optimal_q(mdp, r, tol, max_iter)
+    return q, (mdp, q)
+
+
+def _optimal_q_bwd(_tol, _max_iter, residuals, q_bar):
+    mdp, q = residuals
+    gamma = mdp.discount
+    pi = jax.nn.one_hot(greedy_policy(q), q.shape[1], dtype=q.dtype, axis=1)  # [S, A, B]
+    v_bar = gamma * propagate(mdp, q_bar)
+    dense = _use_dense("auto", q.shape[0])
+    tol = _solve_tol(None, q.dtype)
+    x = _occupancy_discounted(mdp, pi, v_bar, gamma, dense=dense, tol=tol, max_iter=SOLVE_MAX_ITER)
+    return None, q_bar.sum(axis=1) + x
+
+
+_optimal_q.defvjp(_optimal_q_fwd, _optimal_q_bwd)
 
 
 def soft_value_iteration(

@@ -295,3 +295,38 @@ def test_invariants_at_4096_states():
     e = evd(mdp, r, jnp.asarray(rng.normal(size=(4096, 4)), jnp.float32), v_star=v_star)
     assert float(jnp.min(e.mean)) >= -1e-4 * span
     assert abs(float(evd(mdp, r, r, v_star=v_star).mean)) <= 1e-5 * span
+
+
+# ------------------------------------------------------------------------------------ BIRL's Q gradient
+
+
+def test_optimal_q_implicit_gradient_matches_finite_differences():
+    from numpyro.infer.util import log_density
+
+    import psirl.models.birl as birl_model
+    from psirl.demos import optimal_policy, sample_demos
+
+    world = objectworld(jax.random.key(0), grid_size=6, n_objects=9)
+    demos = sample_demos(jax.random.key(1), world.mdp, optimal_policy(world.mdp, world.true_reward), n=8, length=5)
+    with jax.enable_x64(True):
+        mdp = world.mdp._replace(
+            probs=world.mdp.probs.astype(jnp.float64), union_probs=world.mdp.union_probs.astype(jnp.float64)
+        )
+        features = jnp.asarray(world.features, jnp.float64)
+        r = jnp.asarray(np.random.default_rng(0).normal(size=36))
+        cotangent = jnp.asarray(np.random.default_rng(1).normal(size=(36, 5)))
+
+        def objective(r):
+            return jnp.sum(cotangent * planning.optimal_q(mdp, r, tol=1e-12))
+
+        eps = 1e-6
+        fd = np.array([(objective(r + eps * e) - objective(r - eps * e)) / (2 * eps) for e in np.eye(36)])
+        np.testing.assert_allclose(jax.grad(objective)(r), fd, rtol=1e-6, atol=1e-6)
+
+        def log_p(w):
+            kwargs = dict(beta=1.0, prior="normal", prior_scale=1.0, n_iter=400)
+            return log_density(birl_model.model, (mdp, features, demos), kwargs, {"W": w})[0]
+
+        w = jnp.array([0.3, -0.2, 0.5, 0.1])
+        fd_w = np.array([(log_p(w + eps * e) - log_p(w - eps * e)) / (2 * eps) for e in np.eye(4)])
+        np.testing.assert_allclose(jax.grad(log_p)(w), fd_w, rtol=1e-6)
