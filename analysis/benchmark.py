@@ -1,6 +1,10 @@
 """Benchmarks: print throughput and wall-time figures (never asserted; see DEVELOPERS' standards).
 
 Run: ``python -m psirl.analysis.benchmark`` (``--quick`` for fewer repeats, ``--only planning,maxent,sirl``).
+``--scale`` runs the scale ladder instead (issue 9): objectworld N x N with N^2/4 objects and 20 demos of
+length 5 and N/2, for N in 10, 32, 64, 128 (``--sizes`` to choose); each (N, length) runs in its own process
+so its peak resident memory is its own. Throughput is counted in *sample-state-horizon updates per second*
+(samples x ascent steps x S x H per second), which is constant when the cost is linear in S x H.
 
 A "gradient step" is one evaluation of the maxent likelihood gradient for one reward (one backward soft-VI
 pass and one forward occupancy pass over the demo horizon); a batch of B rewards doing m steps counts B * m.
@@ -11,8 +15,12 @@ minus the median). Peak memory is the process's maximum resident set size.
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import resource
 import statistics
+import subprocess
+import sys
 import time
 
 import jax
@@ -198,6 +206,124 @@ def bench_birl(repeats: int) -> None:
         )
 
 
+def _scale_case(n: int, length: int, repeats: int) -> dict:
+    """One rung of the scale ladder, in this process (see :func:`bench_scale`)."""
+    from numpyro.infer.util import log_density
+
+    import psirl.models.birl as birl_model
+    import psirl.models.sirl as linear_sirl
+    from psirl import mixture as gmm
+    from psirl.demos import optimal_policy, sample_demos
+    from psirl.envs import objectworld
+    from psirl.irl.birl import planning_iterations
+    from psirl.irl.first_stage import Ascent
+    from psirl.irl.maxent import fit_maxent
+    from psirl.irl.sirl import draw_subsets
+    from psirl.metrics import evd_function, evd_of_rewards
+
+    out: dict = {"N": n, "S": n * n, "H": length}
+    t0 = time.perf_counter()
+    world = objectworld(jax.random.key(0), grid_size=n, n_objects=n * n // 4)
+    out["world_s_first"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    world = objectworld(jax.random.key(0), grid_size=n, n_objects=n * n // 4)
+    out["world_s"] = time.perf_counter() - t0
+    mdp, s = world.mdp, n * n
+    demos = sample_demos(jax.random.key(1), mdp, optimal_policy(mdp, world.true_reward), n=20, length=length)
+    stage = linear_sirl.first_stage(mdp, world.features, demos)
+    # first stage: m steps on one round of concurrent blocks
+    m = 20 if s * length <= 32 * 32 * 16 else 2
+    with Ascent(stage, m_steps=m, learning_rate=0.01) as ascent:
+        n_samples = ascent.block * ascent.workers
+        mix = gmm.init_mixture(jax.random.key(0), n_components=3, n_features=stage.n_params)
+        w = gmm.sample(jax.random.key(1), mix, n_samples)
+        weights = draw_subsets(jax.random.key(2), demos.n_demos, n_samples, 19)
+        t, c = _timed(ascent, w, weights, repeats=repeats)
+        out.update(block=ascent.block, workers=ascent.workers, footprint_mib=stage.footprint / 2**20)
+    out.update(fs_steps_s=n_samples * m / t, fs_updates_s=n_samples * m * s * length / t, fs_compile_s=c)
+    # MaxEnt: one 20-epoch fit
+    t0 = time.perf_counter()
+    fit_maxent(jax.random.key(2), mdp, world.features, demos)
+    first = time.perf_counter() - t0
+    times = []
+    for r in range(repeats):
+        t0 = time.perf_counter()
+        fit_maxent(jax.random.key(3 + r), mdp, world.features, demos)
+        times.append(time.perf_counter() - t0)
+    t = statistics.median(times)
+    out.update(maxent_s=t, maxent_compile_s=max(0.0, first - t), maxent_updates_s=20 * s * length / t)
+    # BIRL: value and gradient of the log density (the NUTS leapfrog's cost)
+    n_iter = planning_iterations(mdp.discount)
+    kwargs = dict(beta=1.0, prior="normal", prior_scale=1.0, n_iter=n_iter)
+    features = jnp.asarray(world.features)
+
+    @jax.jit
+    def value_and_grad(wt):
+        return jax.value_and_grad(lambda x: log_density(birl_model.model, (mdp, features, demos), kwargs, {"W": x})[0])(
+            wt
+        )
+
+    t, c = _timed(value_and_grad, jnp.full(features.shape[1], 0.1), repeats=repeats)
+    out.update(birl_grad_s=t, birl_grad_compile_s=c)
+    # EVD over 1000 posterior-like draws (rewards of random weights), V* included
+    rewards = np.asarray(jax.random.normal(jax.random.key(4), (1000, features.shape[1])) @ features.T)
+    t0 = time.perf_counter()
+    evd_of = evd_function(mdp, world.true_reward)
+    evd_of_rewards(evd_of, rewards)
+    out["evd1000_s_first"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    e = evd_of_rewards(evd_of, rewards)
+    out.update(evd1000_s=time.perf_counter() - t0, evd_chunk=evd_of.chunk_size, evd_mean=float(np.mean(e.mean)))
+    evd_of_rewards(evd_of, rewards[:1])  # compiles the one-reward shape
+    t0 = time.perf_counter()
+    evd_of_rewards(evd_of, rewards[1:2])
+    out["evd1_s"] = time.perf_counter() - t0
+    from psirl.metrics import evaluate_reward
+
+    evaluate_reward(mdp, world.true_reward, jnp.asarray(rewards[0]))  # compiles
+    t0 = time.perf_counter()
+    evaluate_reward(mdp, world.true_reward, jnp.asarray(rewards[1]))
+    out["evaluate_reward_s"] = time.perf_counter() - t0
+    out["peak_mib"] = _peak_mib()
+    return out
+
+
+def bench_scale(repeats: int, sizes=(10, 32, 64, 128)) -> None:
+    """The scale ladder (issue 9 item 4): one subprocess per (N, length), then one table."""
+    rows = []
+    for n in sizes:
+        for length in sorted({5, max(1, n // 2)}):
+            cmd = [sys.executable, "-m", "psirl.analysis.benchmark", "--scale-case", f"{n},{length}"]
+            cmd += ["--repeats", str(repeats)]
+            proc = subprocess.run(cmd, capture_output=True, text=True, env=os.environ.copy())
+            lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
+            if proc.returncode != 0 or not lines:
+                print(f"N={n} length={length}: failed (rc {proc.returncode})\n{proc.stderr[-2000:]}")
+                continue
+            rows.append(json.loads(lines[-1]))
+            print(f"  done N={n} length={length}", file=sys.stderr)
+    print("\n## Scale ladder: objectworld N x N, N^2/4 objects, 20 demos (float32; one process per row)")
+    print("updates/s = sample-state-horizon updates per second (samples x steps x S x H / s); warm medians")
+    header = (
+        "| N | S | H | world s | 1st stage updates/s | block x threads | 1st stage compile s | MaxEnt 20 ep. s "
+        "| MaxEnt updates/s | MaxEnt compile s | BIRL grad s | BIRL grad compile s | EVD 1 reward s "
+        "| evaluate_reward s | EVD 1000 draws s | peak RSS MiB |"
+    )
+    print(header)
+    print("|" + "---|" * (header.count("|") - 1))
+    for r in rows:
+        print(
+            f"| {r['N']} | {r['S']} | {r['H']} | {r['world_s']:.2f} | {r['fs_updates_s']:.3g} | "
+            f"{r['block']} x {r['workers']} | {r['fs_compile_s']:.2f} | {r['maxent_s']:.3f} | "
+            f"{r['maxent_updates_s']:.3g} | {r['maxent_compile_s']:.2f} | {r['birl_grad_s']:.4f} | "
+            f"{r['birl_grad_compile_s']:.2f} | {r['evd1_s']:.3f} | {r['evaluate_reward_s']:.3f} | "
+            f"{r['evd1000_s']:.1f} | {r['peak_mib']:,.0f} |"
+        )
+    base = rows[0]["fs_updates_s"] if rows else float("nan")
+    for r in rows:
+        print(f"N={r['N']} H={r['H']}: first-stage updates/s relative to the first row: {r['fs_updates_s'] / base:.2f}")
+
+
 BENCHES = {
     "planning": bench_planning,
     "first_stage": bench_first_stage,
@@ -211,8 +337,21 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer repeats")
     parser.add_argument("--only", default=",".join(BENCHES), help=f"comma-separated subset of {list(BENCHES)}")
+    parser.add_argument("--scale", action="store_true", help="the scale ladder (N = 10, 32, 64, 128) instead")
+    parser.add_argument("--sizes", default="10,32,64,128", help="grid sides of the scale ladder")
+    parser.add_argument("--repeats", type=int, default=None, help="timing repeats (default 7, --quick 3)")
+    parser.add_argument("--scale-case", default=None, help=argparse.SUPPRESS)  # "N,length": one rung, JSON out
     args = parser.parse_args(argv)
-    repeats = 3 if args.quick else 7
+    repeats = args.repeats if args.repeats is not None else (3 if args.quick else 7)
+    if args.scale_case is not None:
+        n, length = (int(v) for v in args.scale_case.split(","))
+        print(json.dumps(_scale_case(n, length, repeats)))
+        return
+    platform = f"jax {jax.__version__} on {jax.devices()[0].platform}, {jax.device_count()} device(s)"
+    if args.scale:
+        print(f"{platform}; repeats={repeats}")
+        bench_scale(repeats, tuple(int(v) for v in args.sizes.split(",")))
+        return
     print(f"jax {jax.__version__} on {jax.devices()[0].platform}, {jax.device_count()} device(s); repeats={repeats}")
     for name in args.only.split(","):
         BENCHES[name.strip()](repeats if name != "sirl" else (1 if args.quick else 2))

@@ -6,8 +6,8 @@ known per-item footprint, instead of a fixed count: small worlds keep the throug
 (:data:`MAX_BLOCK`), large worlds get smaller blocks and never run out of memory.
 
 The default budget is :data:`DEFAULT_FRACTION` of the memory available when it is asked for
-(``MemAvailable`` in ``/proc/meminfo``). Blocks are powers of two, so a sample count drawn in whole
-:data:`MAX_BLOCK` blocks splits evenly for any budget.
+(``MemAvailable`` in ``/proc/meminfo``), capped at :data:`DEFAULT_CAP`. Blocks are powers of two, so a
+sample count drawn in whole :data:`MAX_BLOCK` blocks splits evenly for any budget.
 """
 
 from __future__ import annotations
@@ -25,8 +25,16 @@ __all__ = [
     "block_plan",
 ]
 
-#: Fraction of the currently available memory used when no budget is given.
+#: Fraction of the currently available memory used when no budget is given ...
 DEFAULT_FRACTION = 0.5
+
+#: ... but at most this many bytes: bigger blocks stop paying off long before (a 128 x 128 world with
+#: length-64 demos needs 21 MiB per first-stage sample; blocks of 32 on 2 threads already saturate 2 cores),
+#: and a process stays well inside a shared machine's memory.
+DEFAULT_CAP = 2 * 2**30
+
+#: Concurrent blocks are used only while each stays at least this big (else fewer threads, bigger blocks).
+MIN_PARALLEL_BLOCK = 16
 
 #: The largest block: on 2 CPU cores blocks of 128-256 samples gave the highest first-stage throughput
 #: (about 280,000 steps/s; 512: 256,000; 5120: 156,000) on the paper's world.
@@ -53,8 +61,8 @@ def available_bytes() -> int:
 
 
 def default_budget() -> int:
-    """:data:`DEFAULT_FRACTION` of :func:`available_bytes`, in bytes."""
-    return int(DEFAULT_FRACTION * available_bytes())
+    """:data:`DEFAULT_FRACTION` of :func:`available_bytes`, at most :data:`DEFAULT_CAP`, in bytes."""
+    return int(min(DEFAULT_FRACTION * available_bytes(), DEFAULT_CAP))
 
 
 def parse_bytes(text) -> int:
@@ -88,9 +96,9 @@ def format_bytes(n: float) -> str:
 
 
 def block_plan(per_item: int, budget: int, *, max_block: int = MAX_BLOCK, max_workers: int = 1) -> tuple[int, int]:
-    """``(block, workers)``: the largest power-of-two block ``<= max_block`` and the most concurrent blocks
-    ``<= max_workers`` with ``workers * block * per_item <= budget``. The block is sized first: concurrent
-    blocks are added only while whole blocks still fit.
+    """``(block, workers)``: the most concurrent blocks ``<= max_workers`` and the largest power-of-two block
+    ``<= max_block`` with ``workers * block * per_item <= budget``, preferring more workers as long as each
+    block keeps at least :data:`MIN_PARALLEL_BLOCK` items (or ``max_block``, if smaller).
 
     Raises
     ------
@@ -103,8 +111,11 @@ def block_plan(per_item: int, budget: int, *, max_block: int = MAX_BLOCK, max_wo
             f"memory budget {format_bytes(budget)} is below the footprint of a single item "
             f"({format_bytes(per_item)}); raise the budget (--memory-budget) or shorten the demos"
         )
-    block = 1 << (max(1, int(max_block)).bit_length() - 1)  # max_block rounded down to a power of two
-    while block > 1 and block * per_item > budget:
-        block //= 2
-    workers = max(1, min(int(max_workers), budget // (block * per_item)))
-    return block, workers
+    cap = 1 << (max(1, int(max_block)).bit_length() - 1)  # max_block rounded down to a power of two
+    for workers in range(max(1, int(max_workers)), 0, -1):
+        block = cap
+        while block > 1 and workers * block * per_item > budget:
+            block //= 2
+        if workers * block * per_item <= budget and (workers == 1 or block >= min(MIN_PARALLEL_BLOCK, cap)):
+            return block, workers
+    return 1, 1

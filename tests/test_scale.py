@@ -134,9 +134,7 @@ def test_value_iteration_scale_invariant_and_batch_independent(case, scale):
         # a clear greedy choice does not change with the scale
         gap = np.sort(np.asarray(q), axis=1)
         clear = (gap[:, -1] - gap[:, -2]) > 1e-6 * span
-        np.testing.assert_array_equal(
-            np.asarray(greedy_policy(q))[clear], np.asarray(greedy_policy(q_scaled))[clear]
-        )
+        np.testing.assert_array_equal(np.asarray(greedy_policy(q))[clear], np.asarray(greedy_policy(q_scaled))[clear])
 
 
 @pytest.mark.parametrize("gamma", [0.9, 0.99, 0.999])
@@ -172,8 +170,9 @@ def test_planning_functions_compile_once():
 
 def test_block_plan_fits_the_budget():
     assert memory.block_plan(1000, 10**9, max_block=256, max_workers=2) == (256, 2)
-    assert memory.block_plan(1000, 300_000, max_block=256, max_workers=2) == (256, 1)
-    assert memory.block_plan(1000, 100_000, max_block=256, max_workers=2) == (64, 1)
+    assert memory.block_plan(1000, 300_000, max_block=256, max_workers=2) == (128, 2)
+    assert memory.block_plan(1000, 100_000, max_block=256, max_workers=2) == (32, 2)
+    assert memory.block_plan(1000, 20_000, max_block=256, max_workers=2) == (16, 1)  # two blocks of 8: too small
     assert memory.block_plan(1000, 1000, max_workers=4) == (1, 1)
     with pytest.raises(ValueError, match="below the footprint of a single item"):
         memory.block_plan(1001, 1000)
@@ -207,7 +206,8 @@ def test_first_stage_block_chosen_under_the_budget():
     assert stage.footprint <= 4 * 6 * 64 * 5 * 2
     budget = 40 * stage.footprint
     small = Ascent(stage, m_steps=3, learning_rate=0.01, memory_budget=budget)
-    assert small.chunk == 32 and small.workers == 1 and small.chunk * stage.footprint <= budget
+    assert (small.chunk, small.workers) == memory.block_plan(stage.footprint, budget, max_workers=small.workers)
+    assert small.chunk in (16, 32) and small.workers * small.chunk * stage.footprint <= budget
     big = Ascent(stage, m_steps=3, learning_rate=0.01, memory_budget="8GiB")
     assert big.chunk == 256
     # the draws do not depend on the budget, and neither do the ascended weights
