@@ -16,6 +16,7 @@ import os
 import re
 
 __all__ = [
+    "BUDGET_ENV",
     "DEFAULT_FRACTION",
     "MAX_BLOCK",
     "available_bytes",
@@ -24,6 +25,9 @@ __all__ = [
     "format_bytes",
     "block_plan",
 ]
+
+#: Environment variable holding the default budget in bytes (``psirl --memory-budget`` sets it).
+BUDGET_ENV = "PSIRL_MEMORY_BUDGET"
 
 #: Fraction of the currently available memory used when no budget is given ...
 DEFAULT_FRACTION = 0.5
@@ -61,7 +65,14 @@ def available_bytes() -> int:
 
 
 def default_budget() -> int:
-    """:data:`DEFAULT_FRACTION` of :func:`available_bytes`, at most :data:`DEFAULT_CAP`, in bytes."""
+    """``$PSIRL_MEMORY_BUDGET`` (any :func:`parse_bytes` size) if set, else :data:`DEFAULT_FRACTION` of
+    :func:`available_bytes`, at most :data:`DEFAULT_CAP`, in bytes."""
+    text = os.environ.get(BUDGET_ENV, "").strip()
+    if text:
+        try:
+            return parse_bytes(text)
+        except ValueError as err:
+            raise ValueError(f"${BUDGET_ENV}: {err}") from None
     return int(min(DEFAULT_FRACTION * available_bytes(), DEFAULT_CAP))
 
 

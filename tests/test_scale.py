@@ -330,3 +330,34 @@ def test_optimal_q_implicit_gradient_matches_finite_differences():
         w = jnp.array([0.3, -0.2, 0.5, 0.1])
         fd_w = np.array([(log_p(w + eps * e) - log_p(w - eps * e)) / (2 * eps) for e in np.eye(4)])
         np.testing.assert_allclose(jax.grad(log_p)(w), fd_w, rtol=1e-6)
+
+
+def test_budget_option_and_environment(monkeypatch, tmp_path):
+    from psirl.cli import main
+
+    assert main(["--memory-budget", "3 parsecs", "world", "--out", str(tmp_path / "w.nc")]) == 2
+    assert not (tmp_path / "w.nc").exists()
+    monkeypatch.setenv(memory.BUDGET_ENV, "123MiB")
+    assert memory.default_budget() == 123 * 2**20
+    monkeypatch.setenv(memory.BUDGET_ENV, "lots")
+    with pytest.raises(ValueError, match="PSIRL_MEMORY_BUDGET"):
+        memory.default_budget()
+    monkeypatch.delenv(memory.BUDGET_ENV)
+    assert 0 < memory.default_budget() <= memory.DEFAULT_CAP
+
+
+def test_sirl_fit_does_not_depend_on_the_budget():
+    import psirl.models.sirl as linear_sirl
+    from psirl.demos import optimal_policy, sample_demos
+    from psirl.irl.sirl import SIRLConfig
+
+    world = objectworld(jax.random.key(0), grid_size=6, n_objects=9)
+    demos = sample_demos(jax.random.key(1), world.mdp, optimal_policy(world.mdp, world.true_reward), n=10, length=4)
+    config = SIRLConfig(n0=300, max_iterations=2, m_steps=3)
+    stage = linear_sirl.first_stage(world.mdp, world.features, demos)
+    fits = [
+        linear_sirl.fit(jax.random.key(5), world.mdp, world.features, demos, config=config, memory_budget=b)
+        for b in (20 * stage.footprint, "1GiB")
+    ]
+    for a, b in zip(fits[0].mixture, fits[1].mixture, strict=True):
+        np.testing.assert_array_equal(a, b)

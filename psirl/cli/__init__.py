@@ -44,6 +44,7 @@ stays fast.
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
@@ -135,6 +136,10 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as err:
         print(f"psirl: error: {_one_line(err)}", file=sys.stderr)
         return 2
+    if getattr(args, "memory_budget", None) is not None:  # read by psirl.memory.default_budget
+        from psirl.memory import BUDGET_ENV
+
+        os.environ[BUDGET_ENV] = str(args.memory_budget)
     try:
         if args.command_name not in ("world", "report"):  # commands that compute: reuse compiled code across runs
             from psirl.runtime import enable_compilation_cache

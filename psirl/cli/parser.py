@@ -30,10 +30,28 @@ FEATURE_CHOICES = ("continuous", "discrete")  # psirl.envs.objectworld.OBJECTWOR
 EXPERT_CHOICES = ("optimal", "boltzmann", "noisy")  # psirl.demos.EXPERTS
 
 
+MEMORY_BUDGET_HELP = (
+    "memory the first stage's sample blocks and EVD's reward chunks may use, e.g. 4GiB "
+    "(default: half the available memory, at most 2 GiB); it sets block sizes, not results"
+)
+
+
+def _memory_budget(text: str) -> int:
+    from psirl.memory import parse_bytes
+
+    try:
+        return parse_bytes(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     # --quiet is accepted before or after the command; SUPPRESS keeps a subcommand from resetting it
     quiet = _Parser(add_help=False)
     quiet.add_argument("-q", "--quiet", action="store_true", default=argparse.SUPPRESS, help="no progress messages")
+    quiet.add_argument(
+        "--memory-budget", type=_memory_budget, default=argparse.SUPPRESS, metavar="SIZE", help=MEMORY_BUDGET_HELP
+    )
 
     parser = _Parser(
         prog="psirl",
@@ -41,6 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="Run 'psirl COMMAND --help' for a command's options.",
     )
     parser.add_argument("-q", "--quiet", action="store_true", default=False, help="no progress messages")
+    parser.add_argument("--memory-budget", type=_memory_budget, default=None, metavar="SIZE", help=MEMORY_BUDGET_HELP)
     commands = parser.add_subparsers(dest="command_name", metavar="COMMAND", required=True)
 
     world = commands.add_parser(
