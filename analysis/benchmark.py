@@ -241,6 +241,14 @@ def _scale_case(n: int, length: int, repeats: int) -> dict:
         t, c = _timed(ascent, w, weights, repeats=repeats)
         out.update(block=ascent.block, workers=ascent.workers, footprint_mib=stage.footprint / 2**20)
     out.update(fs_steps_s=n_samples * m / t, fs_updates_s=n_samples * m * s * length / t, fs_compile_s=c)
+    # one MCEM iteration of the SIRL driver at N_t = 512 (m = 2): the fit's memory is that of its blocks
+    from psirl.irl.sirl import SIRLConfig
+
+    t0 = time.perf_counter()
+    linear_sirl.fit(
+        jax.random.key(5), mdp, world.features, demos, config=SIRLConfig(n0=512, max_iterations=1, m_steps=2)
+    )
+    out["sirl_iter512_s"] = time.perf_counter() - t0
     # MaxEnt: one 20-epoch fit
     t0 = time.perf_counter()
     fit_maxent(jax.random.key(2), mdp, world.features, demos)
@@ -307,7 +315,7 @@ def bench_scale(repeats: int, sizes=(10, 32, 64, 128)) -> None:
     header = (
         "| N | S | H | world s | 1st stage updates/s | block x threads | 1st stage compile s | MaxEnt 20 ep. s "
         "| MaxEnt updates/s | MaxEnt compile s | BIRL grad s | BIRL grad compile s | EVD 1 reward s "
-        "| evaluate_reward s | EVD 1000 draws s | peak RSS MiB |"
+        "| evaluate_reward s | EVD 1000 draws s | SIRL iteration (512 x 2 steps, cold) s | peak RSS MiB |"
     )
     print(header)
     print("|" + "---|" * (header.count("|") - 1))
@@ -317,7 +325,7 @@ def bench_scale(repeats: int, sizes=(10, 32, 64, 128)) -> None:
             f"{r['block']} x {r['workers']} | {r['fs_compile_s']:.2f} | {r['maxent_s']:.3f} | "
             f"{r['maxent_updates_s']:.3g} | {r['maxent_compile_s']:.2f} | {r['birl_grad_s']:.4f} | "
             f"{r['birl_grad_compile_s']:.2f} | {r['evd1_s']:.3f} | {r['evaluate_reward_s']:.3f} | "
-            f"{r['evd1000_s']:.1f} | {r['peak_mib']:,.0f} |"
+            f"{r['evd1000_s']:.1f} | {r['sirl_iter512_s']:.1f} | {r['peak_mib']:,.0f} |"
         )
     base = rows[0]["fs_updates_s"] if rows else float("nan")
     for r in rows:

@@ -32,7 +32,7 @@ import numpyro
 import numpyro.distributions as dist
 
 from psirl.mdp import Demos, TabularMDP
-from psirl.planning import expected_next, finite_horizon_backups, propagate, soft_value_iteration
+from psirl.planning import _backup_steps, expected_next, propagate, soft_value_iteration
 
 __all__ = [
     "GRADIENT_SCALES",
@@ -114,12 +114,22 @@ def maxent_reward_gradient(
 ) -> tuple[jax.Array, jax.Array]:
     """Analytic ``d log g / d r`` of the maxent form and ``log g`` itself, batched (``reward[S, B]``).
 
-    One backward soft-VI pass and one forward occupancy pass (the "custom first-stage update"), each one
-    ``lax.scan`` over time (compile time independent of ``H``):
+    One backward soft-VI pass and one forward occupancy pass (the "custom first-stage update"), unrolled up
+    to :data:`psirl.planning.UNROLL_MAX_HORIZON` steps and one ``lax.scan`` each beyond (compile time
+    independent of ``H``):
     ``grad[s] = empirical[s] - sum_t d_t[s]``, ``d_t = propagate(d_{t-1} * pi_{t-1}) + starts[t]``.
     Returns ``(grad[S, B], log_g[B])``.
     """
-    values, policies = finite_horizon_backups(mdp, reward, starts.shape[0], discount)  # V_t, t = 0..H-1
+    values, policies = _backup_steps(mdp, reward, starts.shape[0], discount)  # V_t, t = 0..H-1
+    if isinstance(values, list):  # short horizon: unrolled (planning.UNROLL_MAX_HORIZON)
+        log_g = jnp.sum(empirical * reward, axis=0) - sum(
+            jnp.sum(starts[t] * values[t], axis=0) for t in range(len(values))
+        )
+        d = total = starts[0]
+        for t in range(1, len(values)):
+            d = discount * propagate(mdp, d[:, None, :] * policies[t - 1]) + starts[t]
+            total = total + d
+        return empirical - total, log_g
     log_g = jnp.sum(empirical * reward, axis=0) - jnp.sum(starts * values, axis=(0, 1))
 
     def forward(carry, xs):

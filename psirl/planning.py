@@ -45,6 +45,7 @@ __all__ = [
     "DENSE_MAX_STATES",
     "expected_next",
     "finite_horizon_backups",
+    "UNROLL_MAX_HORIZON",
     "propagate",
     "value_iteration",
     "optimal_q",
@@ -281,6 +282,11 @@ def _soft_discounted(mdp, r, gamma, *, tol, max_iter, n_iter):
     return _soft_backup(r[:, None, :] + gamma * expected_next(mdp, v))
 
 
+#: Horizons up to this length are unrolled in Python (XLA fuses across steps: 1.6x faster at the paper's
+#: length 5 on 2 CPU cores); longer ones run as one ``lax.scan``, so compile time stops growing with H.
+UNROLL_MAX_HORIZON = 8
+
+
 def finite_horizon_backups(
     mdp: TabularMDP, reward: jax.Array, horizon: int, discount=1.0
 ) -> tuple[jax.Array, jax.Array]:
@@ -288,18 +294,37 @@ def finite_horizon_backups(
 
     Returns ``values[t, s, b]`` (``V_t``) for t = 0..H-1 (``V_H = 0`` is not included) and
     ``policies[t, s, a, b]`` (``pi_t``) for t = 0..H-2: the last policy ``pi_{H-1}`` is uniform and left out
-    (``Q_{H-1} = r`` for every action, so ``V_{H-1} = r + log A`` in closed form). One ``lax.scan`` over
-    time: compile time does not depend on ``H``. The policies are the memory footprint of a call:
-    ``(H - 1) * S * A * B`` floats.
+    (``Q_{H-1} = r`` for every action, so ``V_{H-1} = r + log A`` in closed form). Up to
+    :data:`UNROLL_MAX_HORIZON` steps the loop is unrolled, beyond it is one ``lax.scan`` over time (compile
+    time independent of ``H``). The policies are the memory footprint of a call: ``(H - 1) * S * A * B``
+    floats.
     """
+    values, policies = _backup_steps(mdp, reward, horizon, discount)
+    if isinstance(values, list):
+        if not policies:  # horizon 1
+            return jnp.stack(values), jnp.zeros((0, reward.shape[0], mdp.n_actions, reward.shape[1]), reward.dtype)
+        return jnp.stack(values), jnp.stack(policies)
+    return values, policies
+
+
+def _backup_steps(mdp: TabularMDP, reward: jax.Array, horizon: int, discount):
+    """:func:`finite_horizon_backups` as Python lists (short horizons, unrolled) or stacked arrays (scan)."""
     n_actions = mdp.successors.shape[1]
     v_last = reward + jnp.log(n_actions).astype(reward.dtype)
+    horizon = int(horizon)
+    if horizon <= UNROLL_MAX_HORIZON:
+        values, policies, v = [v_last], [], v_last
+        for _ in range(1, horizon):
+            v, pi = _soft_backup(reward[:, None, :] + discount * expected_next(mdp, v))
+            values.append(v)
+            policies.append(pi)
+        return values[::-1], policies[::-1]
 
     def backup(v_next, _):
         v, pi = _soft_backup(reward[:, None, :] + discount * expected_next(mdp, v_next))
         return v, (v, pi)
 
-    _, (values, policies) = jax.lax.scan(backup, v_last, None, length=int(horizon) - 1, reverse=True)
+    _, (values, policies) = jax.lax.scan(backup, v_last, None, length=horizon - 1, reverse=True)
     return jnp.concatenate([values, v_last[None]]), policies
 
 

@@ -361,3 +361,27 @@ def test_sirl_fit_does_not_depend_on_the_budget():
     ]
     for a, b in zip(fits[0].mixture, fits[1].mixture, strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.slow
+def test_end_to_end_64x64_reduced_sirl_fit():
+    """A 64 x 64 world (4096 states, 1024 objects), 20 demos of length 32, SIRL with a reduced budget, then
+    EVD over its 1000 draws through the chunked path: everything finite, EVD >= 0, within the memory budget."""
+    import psirl.models.sirl as linear_sirl
+    from psirl.demos import optimal_policy, sample_demos
+    from psirl.irl.sirl import SIRLConfig
+    from psirl.metrics import evd_of_rewards
+
+    world = objectworld(jax.random.key(11), grid_size=64, n_objects=1024)
+    demos = sample_demos(jax.random.key(12), world.mdp, optimal_policy(world.mdp, world.true_reward), n=20, length=32)
+    config = SIRLConfig(n0=64, n_max=256, max_iterations=3, m_steps=5)
+    result = linear_sirl.fit(
+        jax.random.key(13), world.mdp, world.features, demos, config=config, progress=False, memory_budget="1GiB"
+    )
+    assert len(result.history["n_samples"]) == 3
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in result.mixture)
+    draws = np.asarray(result.draws) @ np.asarray(world.features).T  # [1000, S]
+    evd_of = evd_function(world.mdp, world.true_reward, memory_budget="1GiB")
+    e = evd_of_rewards(evd_of, draws)
+    span = float(np.ptp(np.asarray(world.true_reward))) / (1 - world.mdp.discount)
+    assert e.mean.shape == (1000,) and np.all(np.isfinite(e.mean)) and e.mean.min() >= -1e-4 * span
