@@ -38,7 +38,10 @@ DEFAULT_FRACTION = 0.5
 DEFAULT_CAP = 2 * 2**30
 
 #: Concurrent blocks are used only while each stays at least this big (else fewer threads, bigger blocks).
-MIN_PARALLEL_BLOCK = 16
+#: Blocks of 32 to 256 samples gave bit-identical first-stage results in our tests (tests/test_scale.py), so a
+#: fit does not depend on the budget; only a budget below 32 samples' footprint (then one thread, smaller
+#: blocks) can change the last bits.
+MIN_PARALLEL_BLOCK = 32
 
 #: The largest block: on 2 CPU cores blocks of 128-256 samples gave the highest first-stage throughput
 #: (about 280,000 steps/s; 512: 256,000; 5120: 156,000) on the paper's world.

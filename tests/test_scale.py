@@ -172,7 +172,7 @@ def test_block_plan_fits_the_budget():
     assert memory.block_plan(1000, 10**9, max_block=256, max_workers=2) == (256, 2)
     assert memory.block_plan(1000, 300_000, max_block=256, max_workers=2) == (128, 2)
     assert memory.block_plan(1000, 100_000, max_block=256, max_workers=2) == (32, 2)
-    assert memory.block_plan(1000, 20_000, max_block=256, max_workers=2) == (16, 1)  # two blocks of 8: too small
+    assert memory.block_plan(1000, 40_000, max_block=256, max_workers=2) == (32, 1)  # two blocks of 16: too small
     assert memory.block_plan(1000, 1000, max_workers=4) == (1, 1)
     with pytest.raises(ValueError, match="below the footprint of a single item"):
         memory.block_plan(1001, 1000)
@@ -357,7 +357,7 @@ def test_sirl_fit_does_not_depend_on_the_budget():
     stage = linear_sirl.first_stage(world.mdp, world.features, demos)
     fits = [
         linear_sirl.fit(jax.random.key(5), world.mdp, world.features, demos, config=config, memory_budget=b)
-        for b in (20 * stage.footprint, "1GiB")
+        for b in (40 * stage.footprint, "1GiB")  # blocks of 32 (one thread) and of 256 (two threads)
     ]
     for a, b in zip(fits[0].mixture, fits[1].mixture, strict=True):
         np.testing.assert_array_equal(a, b)

@@ -232,8 +232,9 @@ def fit(
         default they are printed to stderr with the progress lines.
     memory_budget : int or str, optional
         Bytes (or ``"4GiB"``) the first stage's sample blocks may use (:class:`~psirl.irl.first_stage.Ascent`;
-        default half the available memory). It sets the block size, not the result: draws are made in whole
-        blocks of :data:`~psirl.irl.first_stage.DEFAULT_CHUNK` whatever the budget.
+        default half the available memory, at most 2 GiB). It sets the block size, not the result: draws are made
+        in whole blocks of :data:`~psirl.irl.first_stage.DEFAULT_CHUNK` whatever the budget, and blocks of 32
+        or more samples give bit-identical ascents (:data:`psirl.memory.MIN_PARALLEL_BLOCK`).
     """
     with checkpoint_lock(checkpoint):  # two runs must not share a checkpoint
         return _fit(
