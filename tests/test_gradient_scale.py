@@ -196,3 +196,28 @@ def test_results_record_the_scale(two_states, scale):
     tree = sirl_datatree(result, stage, demos)
     assert json.loads(tree.attrs["config"])["gradient_scale"] == scale
     assert tree["mcem"]["mean_log_likelihood"].attrs["scale"].startswith(f"{scale}:")
+
+
+def test_numpyro_first_stage_gets_both_scales():
+    """A user likelihood written as a NumPyro model, ``log g = -0.5 sum_i w_i ||W - c_i||^2``: its sum-scale
+    step is ``lr sum_i w_i (c_i - W)``; the mean scale divides it (and log g) by ``sum_i w_i``."""
+    import numpyro
+
+    from psirl.irl.first_stage import numpyro_first_stage
+
+    centres = jnp.asarray([[1.0, 0.0], [0.0, 2.0], [-1.0, -1.0]])
+
+    def model(params, weights):
+        numpyro.factor("log_g", -0.5 * jnp.sum(weights * jnp.sum((params - centres) ** 2, axis=1)))
+
+    stage = numpyro_first_stage(model, 2, 3)
+    weights = jnp.asarray([[1.0, 1.0], [0.0, 1.0], [0.0, 1.0]])  # subsets {0} and {0, 1, 2}
+    w0 = jnp.asarray([[0.5, 0.5], [0.0, 0.0]])
+    c = np.asarray(centres, np.float64)
+    expected_sum = np.stack([np.asarray(w0[0]) + 0.1 * (c[0] - w0[0]), 0.1 * c.sum(axis=0)])
+    for scale, size in (("sum", np.array([1.0, 1.0])), ("mean", np.array([1.0, 3.0]))):
+        out = Ascent(stage, m_steps=1, learning_rate=0.1, gradient_scale=scale)(w0, weights)
+        step = (expected_sum - np.asarray(w0)) / size[:, None]
+        np.testing.assert_allclose(out.params, np.asarray(w0) + step, rtol=1e-6, atol=1e-7)
+        log_g_sum = np.array([-0.5 * np.sum((np.asarray(w0[0]) - c[0]) ** 2), -0.5 * np.sum(c**2)])
+        np.testing.assert_allclose(out.log_g, log_g_sum / size, rtol=1e-6)
