@@ -670,7 +670,8 @@ def resume_checkpoint(path, *, config: dict, fingerprint: dict) -> tuple[Any, li
         differ = [p for p in parts if saved_fingerprint.get(p) != fingerprint.get(p)]
         differ = [p for p in differ if p != "config"]  # config differences are named key by key below
         if differ:
-            problems.append(f"its {', '.join(differ)} differ from this run's")
+            verb = "differs" if len(differ) == 1 else "differ"
+            problems.append(f"its {', '.join(differ)} {verb} from this run's")
     keys = sorted((set(saved_config) | set(config)) - set(EXTENDABLE))
     changed = [k for k in keys if saved_config.get(k) != config.get(k)]
     if changed:
@@ -685,7 +686,7 @@ def resume_checkpoint(path, *, config: dict, fingerprint: dict) -> tuple[Any, li
                 f"{old_max!r})"
             )
         else:
-            notes.append(f"max_iterations changed from {old_max} to {new_max} (run extended)")
+            notes.append(f"max_iterations changed from {old_max} to {new_max}: run extended")
     if problems:
         raise ValueError(
             f"checkpoint {path} belongs to another run: {'; '.join(problems)}. Delete it or give another "

@@ -184,7 +184,7 @@ def test_checkpoint_of_another_seed_is_refused_by_the_cli(files, capsys):
     out = files["dir"] / "seed5.nc"
     argv = ["fit", "sirl", files["world"], files["demos"], *SMALL_MCEM, "--seed", "5"]
     code, _, err = run(capsys, *argv, "--checkpoint", files["ckpt"], "--out", out)
-    assert code == 1 and "its seed differ" in err and not out.exists()
+    assert code == 1 and "its seed differs from" in err and not out.exists()
 
 
 def test_checkpoint_run_extended_by_the_cli_equals_the_longer_run(files, capsys, tmp_path):
@@ -193,7 +193,7 @@ def test_checkpoint_run_extended_by_the_cli_equals_the_longer_run(files, capsys,
     ok(*argv, "--max-iterations", "1", "--checkpoint", ckpt, "--out", tmp_path / "one.nc")
     code, _, err = run(capsys, *argv, "--max-iterations", "3", "--checkpoint", ckpt, "--out", tmp_path / "ext.nc")
     assert code == 0, err
-    assert "max_iterations changed from 1 to 3 (run extended)" in err
+    assert "max_iterations changed from 1 to 3: run extended" in err
     ok(*argv, "--max-iterations", "3", "--out", tmp_path / "fresh.nc")
     ext, fresh = (xr.open_datatree(tmp_path / f"{n}.nc") for n in ("ext", "fresh"))
     for name in ("weights", "means", "covariances"):

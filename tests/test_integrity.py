@@ -67,7 +67,7 @@ def test_checkpoint_of_other_demos_is_refused(problem, checkpoint):
 
 def test_checkpoint_of_another_seed_is_refused(problem, checkpoint):
     world, demos = problem
-    with pytest.raises(ValueError, match=r"its seed differ"):
+    with pytest.raises(ValueError, match=r"its seed differs from"):
         _fit(world, demos, seed=8, checkpoint=checkpoint)
 
 
@@ -99,7 +99,7 @@ def test_extending_max_iterations_resumes_and_equals_the_longer_run(problem, che
 def test_extension_notice_is_printed(problem, checkpoint, capsys):
     world, demos = problem
     _fit(world, demos, config=sirl.SIRLConfig(max_iterations=3, n_max=40), checkpoint=checkpoint, progress=True)
-    assert "max_iterations changed from 2 to 3 (run extended)" in capsys.readouterr().err
+    assert "max_iterations changed from 2 to 3: run extended" in capsys.readouterr().err
 
 
 def test_lowering_max_iterations_below_the_checkpoint_is_refused(problem, checkpoint):

@@ -268,7 +268,7 @@ def _fit(key, stage, *, config, evd_fn, progress, state, callback, checkpoint, i
         run_id = fingerprint(**{**parts, **(identity or {})})
     if checkpoint is not None and Path(checkpoint).exists():
         state, rows, notes = resume_checkpoint(checkpoint, config=config_dict, fingerprint=run_id)
-        extra = f" ({'; '.join(notes)})" if notes else ""
+        extra = f"; {'; '.join(notes)}" if notes else ""
         message = f"resuming {checkpoint} at iteration {state.iteration}{extra}"
         if notify is not None:
             notify(message)
