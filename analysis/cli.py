@@ -2,7 +2,8 @@
 
 psirl does not import analysis/ (design.md section 2): these commands reach the CLI through the
 ``psirl.commands`` entry-point group declared in ``pyproject.toml``; each entry is a function
-``register(commands, parents)`` that adds a sub-command to the CLI's sub-parsers.
+``register(commands, parents)`` that adds a sub-command to the CLI's sub-parsers, with ``populate=`` so that
+its options (and the experiment modules, which import JAX) load only when the command is chosen.
 """
 
 from __future__ import annotations
@@ -20,28 +21,35 @@ EXPERIMENTS = {
 
 
 def register_compare(commands, parents) -> None:
-    from psirl.analysis import compare
+    def populate(parser) -> None:
+        from psirl.analysis import compare
 
-    parser = commands.add_parser(
+        parser.description = compare.__doc__.splitlines()[0]
+        compare.add_arguments(parser, quiet=False)
+        parser.set_defaults(command=compare.main_from_args)
+
+    # the options (and the experiment modules, which import JAX) load only when the command is chosen
+    commands.add_parser(
         "compare",
         parents=parents,
         help="the main job: every method on the paper's setting, with a report (quick; --full)",
-        description=compare.__doc__.splitlines()[0],
+        populate=populate,
     )
-    compare.add_arguments(parser, quiet=False)
-    parser.set_defaults(command=compare.main_from_args)
 
 
 def register_experiment(commands, parents) -> None:
-    parser = commands.add_parser(
+    def populate(parser) -> None:
+        names = parser.add_subparsers(dest="experiment", metavar="NAME", required=True)
+        for name, module_name in EXPERIMENTS.items():
+            module = importlib.import_module(module_name)
+            sub = names.add_parser(name, parents=parents, help=module.__doc__.splitlines()[0])
+            module.add_arguments(sub, quiet=False)
+            sub.set_defaults(command=module.main_from_args)
+
+    commands.add_parser(
         "experiment",
         parents=parents,
         help="run one experiment (recovery, robustness, hyperparameter, transfer, gym) and write its report",
         description="Run one of the paper's experiments (or the transfer experiment); quick by default.",
+        populate=populate,
     )
-    names = parser.add_subparsers(dest="experiment", metavar="NAME", required=True)
-    for name, module_name in EXPERIMENTS.items():
-        module = importlib.import_module(module_name)
-        sub = names.add_parser(name, parents=parents, help=module.__doc__.splitlines()[0])
-        module.add_arguments(sub, quiet=False)
-        sub.set_defaults(command=module.main_from_args)

@@ -447,17 +447,9 @@ def write_json(path, payload) -> None:
     import json
 
     from psirl.io import atomic_write
+    from psirl.jsonsafe import jsonsafe
 
-    def clean(x):
-        if isinstance(x, float) and not math.isfinite(x):
-            return None
-        if isinstance(x, dict):
-            return {k: clean(v) for k, v in x.items()}
-        if isinstance(x, list | tuple):
-            return [clean(v) for v in x]
-        return x
-
-    atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(clean(payload), indent=1, allow_nan=False)))
+    atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(jsonsafe(payload), indent=1, allow_nan=False)))
 
 
 def evd_table(summary: dict, methods, *, caption: str, paper: bool = True) -> dict:

@@ -4,7 +4,7 @@ and a comparison of two reward distributions on the same world.
 - :func:`summary`: an ArviZ summary (``arviz_stats.summary``) of the reward weights ``posterior/W``: mean,
   sd, credible interval, bulk/tail ESS, R-hat (and MCSE). For a point fit (one draw) sd, ESS and R-hat are
   undefined and come out NaN; for one chain R-hat is NaN.
-- :func:`check`: a list of :class:`Warning` s ``(code, message, threshold)``. Which checks run depends on
+- :func:`check`: a list of :class:`Finding` s ``(code, message, threshold)``. Which checks run depends on
   what the tree holds, not on its method name alone:
 
   ==============================  ==============================================================  ==========
@@ -55,10 +55,12 @@ from typing import Any, NamedTuple
 import numpy as np
 import xarray as xr
 
+from psirl.jsonsafe import jsonsafe
 from psirl.mixture import EMPTY_COMPONENT_THRESHOLD
 
 __all__ = [
-    "Warning",
+    "Finding",
+    "result_config",
     "RHAT_MAX",
     "ESS_MIN_PER_CHAIN",
     "MIN_CHAINS",
@@ -122,9 +124,10 @@ DEFAULT_REG_COVAR = 1e-6
 _SAMPLE_DIMS = ("chain", "draw")
 
 
-class Warning(NamedTuple):  # the name the issue asks for; shadows the builtin in this module only
-    """One diagnostic finding: a stable ``code`` (see the module table), a human ``message``, and the
-    ``threshold`` it was judged against (``None`` where there is none)."""
+class Finding(NamedTuple):
+    """One diagnostic warning: a stable ``code`` (see the module table), a human ``message``, and the
+    ``threshold`` it was judged against (``None`` where there is none). Named ``Finding`` so as not to shadow
+    the builtin ``Warning``; its JSON form (:meth:`as_dict`) keeps the keys ``code, message, threshold``."""
 
     code: str
     message: str
@@ -137,7 +140,8 @@ class Warning(NamedTuple):  # the name the issue asks for; shadows the builtin i
 # ------------------------------------------------------------------------------------------- accessors
 
 
-def _config(tree: xr.DataTree) -> dict:
+def result_config(tree: xr.DataTree) -> dict:
+    """The settings a result was fitted with (its ``config`` attribute, JSON), or ``{}`` when absent or unreadable."""
     text = tree.attrs.get("config")
     if not text:
         return {}
@@ -245,13 +249,13 @@ def _worst(labels, values, *, largest: bool) -> str:
     return f"{_fmt(values[i])} at {labels[i]}"
 
 
-def _check_mcmc(tree: xr.DataTree) -> list[Warning]:
-    out: list[Warning] = []
+def _check_mcmc(tree: xr.DataTree) -> list[Finding]:
+    out: list[Finding] = []
     post = _posterior(tree)
     n_chains = int(post.sizes.get("chain", 1))
     if n_chains < MIN_CHAINS:
         out.append(
-            Warning(
+            Finding(
                 "few_chains",
                 f"{n_chains} chain(s); at least {MIN_CHAINS} are recommended to assess convergence "
                 "(Vehtari et al. 2021)",
@@ -266,7 +270,7 @@ def _check_mcmc(tree: xr.DataTree) -> list[Warning]:
         bad = ~(rhat <= RHAT_MAX)  # NaN (e.g. every chain constant) counts as failing
         if bad.any():
             out.append(
-                Warning(
+                Finding(
                     "rhat",
                     f"R-hat above {RHAT_MAX} for {int(bad.sum())} of {n_weights} weights "
                     f"(largest {_worst(labels, rhat, largest=True)}): the chains have not mixed",
@@ -279,7 +283,7 @@ def _check_mcmc(tree: xr.DataTree) -> list[Warning]:
         bad = ~(ess >= floor)
         if bad.any():
             out.append(
-                Warning(
+                Finding(
                     column,
                     f"{kind} ESS below {floor} ({ESS_MIN_PER_CHAIN} per chain x {n_chains}) for "
                     f"{int(bad.sum())} of {n_weights} weights (smallest {_worst(labels, ess, largest=False)})",
@@ -292,7 +296,7 @@ def _check_mcmc(tree: xr.DataTree) -> list[Warning]:
         n_div = int(np.sum(diverging.astype(bool)))
         if n_div > MAX_DIVERGENCES:
             out.append(
-                Warning(
+                Finding(
                     "divergences",
                     f"{n_div} divergent transition(s) of {diverging.size}: estimates may be biased "
                     "(reparameterise or raise target_accept_prob)",
@@ -308,9 +312,9 @@ def _last(ds: xr.Dataset, name: str):
     return np.asarray(ds[name].values).reshape(-1)[-1]
 
 
-def _check_mcem(tree: xr.DataTree, config: dict) -> list[Warning]:
+def _check_mcem(tree: xr.DataTree, config: dict) -> list[Finding]:
     mcem = _group(tree, "mcem")
-    out: list[Warning] = []
+    out: list[Finding] = []
     if mcem is None:
         return out
     eps_mcem = config.get("eps_mcem")
@@ -319,7 +323,7 @@ def _check_mcem(tree: xr.DataTree, config: dict) -> list[Warning]:
         n_iter = mcem.attrs.get("n_iterations", mcem.sizes.get("iteration", "?"))
         change = _last(mcem, "relative_change")
         out.append(
-            Warning(
+            Finding(
                 "mcem_not_converged",
                 f"MCEM stopped after {n_iter} iterations without meeting its stopping rule "
                 f"(relative change {_fmt(change)} at the last iteration, threshold eps_mcem={_fmt(eps_mcem)}, "
@@ -331,7 +335,7 @@ def _check_mcem(tree: xr.DataTree, config: dict) -> list[Warning]:
     if em_converged is not None and not bool(em_converged):
         max_em = config.get("max_em_iter")
         out.append(
-            Warning(
+            Finding(
                 "em_not_converged",
                 f"the last iteration's EM stopped at {_last(mcem, 'em_iterations')} iterations without "
                 f"converging (tolerance {_fmt(config.get('em_tol'))})",
@@ -343,7 +347,7 @@ def _check_mcem(tree: xr.DataTree, config: dict) -> list[Warning]:
     if np.sum(n_nonfinite) > 0:
         iters = np.flatnonzero(n_nonfinite > 0) + 1
         out.append(
-            Warning(
+            Finding(
                 "nonfinite_samples",
                 f"{int(np.sum(n_nonfinite))} non-finite first-stage sample(s) were dropped from EM "
                 f"(iterations {_iterations(iters)}): the ascent diverged; {remedy}",
@@ -357,7 +361,7 @@ def _check_mcem(tree: xr.DataTree, config: dict) -> list[Warning]:
         worst = int(np.argmax(n_falling))
         of = f" of {int(n_samples[worst])}" if n_samples is not None else ""
         out.append(
-            Warning(
+            Finding(
                 "first_stage_diverging",
                 f"log g fell during the m-step ascent of up to {int(n_falling[worst])}{of} samples (iteration "
                 f"{worst + 1}; iterations {_iterations(iters)}): the learning rate is too large for the "
@@ -370,7 +374,7 @@ def _check_mcem(tree: xr.DataTree, config: dict) -> list[Warning]:
     if np.sum(degenerate[1:]) > 0:
         iters = np.flatnonzero(degenerate[1:] > 0) + 2
         out.append(
-            Warning(
+            Finding(
                 "degenerate_component",
                 f"EM refused the covariance update of a component (not positive definite in float32; it kept "
                 f"its previous mean and covariance) at iterations {_iterations(iters)}: too few or too "
@@ -394,9 +398,9 @@ def _remedy(config: dict) -> str:
     return "use a smaller --lr"
 
 
-def _check_mixture(tree: xr.DataTree, config: dict) -> list[Warning]:
+def _check_mixture(tree: xr.DataTree, config: dict) -> list[Finding]:
     mix = _group(tree, "mixture")
-    out: list[Warning] = []
+    out: list[Finding] = []
     if mix is None or not {"weights", "covariances"} <= set(mix.data_vars):
         return out
     weights = np.asarray(mix["weights"].values, dtype=np.float64)
@@ -413,7 +417,7 @@ def _check_mixture(tree: xr.DataTree, config: dict) -> list[Warning]:
         which = f" (components {sorted(empty)})" if empty else ""
         count = max(len(empty), int(n_empty_last or 0))
         out.append(
-            Warning(
+            Finding(
                 "empty_component",
                 f"{count} empty mixture component(s){which}: effective sample count below "
                 f"{EMPTY_COMPONENT_THRESHOLD} at the last EM step (their mean and covariance are stale); "
@@ -425,7 +429,7 @@ def _check_mixture(tree: xr.DataTree, config: dict) -> list[Warning]:
     light = np.flatnonzero(weights < COMPONENT_WEIGHT_MIN)
     if light.size:
         out.append(
-            Warning(
+            Finding(
                 "collapsed_component",
                 f"component(s) {light.tolist()} have weight below {COMPONENT_WEIGHT_MIN} "
                 f"(smallest {_fmt(weights.min())}): they carry almost no mass",
@@ -441,7 +445,7 @@ def _check_mixture(tree: xr.DataTree, config: dict) -> list[Warning]:
     thin = np.flatnonzero(finite & (smallest < floor))
     if thin.size:
         out.append(
-            Warning(
+            Finding(
                 "collapsed_component",
                 f"component(s) {thin.tolist()} have a covariance eigenvalue below {COLLAPSE_EIG_FACTOR:g} x "
                 f"reg_covar = {floor:.3g} (smallest {_fmt(smallest[thin].min())}): the first-stage samples it "
@@ -456,7 +460,7 @@ def _check_mixture(tree: xr.DataTree, config: dict) -> list[Warning]:
         not_pd = [int(k) for k in singular if not smallest[k] > 0]
         extra = f"; not positive definite: {not_pd}" if not_pd else ""
         out.append(
-            Warning(
+            Finding(
                 "near_singular_covariance",
                 f"component(s) {singular.tolist()} have a covariance condition number above {COND_MAX:.0e} "
                 f"(largest {_fmt(cond[singular].max())}){extra}: float32 densities and draws are unreliable",
@@ -466,7 +470,7 @@ def _check_mixture(tree: xr.DataTree, config: dict) -> list[Warning]:
     return out
 
 
-def _check_optimization(tree: xr.DataTree, config: dict) -> list[Warning]:
+def _check_optimization(tree: xr.DataTree, config: dict) -> list[Finding]:
     opt = _group(tree, "optimization")
     if opt is None:
         return []
@@ -474,7 +478,7 @@ def _check_optimization(tree: xr.DataTree, config: dict) -> list[Warning]:
     ll = np.asarray(opt["log_likelihood"].values, dtype=float) if "log_likelihood" in opt.data_vars else np.zeros(0)
     if ll.size >= 2 and np.isfinite(ll[0]) and not ll[-1] >= ll[0] - 1e-4 * abs(ll[0]) - 1e-6:
         out.append(
-            Warning(
+            Finding(
                 "optimizer_diverging",
                 f"the log-likelihood fell from {_fmt(ll[0])} to {_fmt(ll[-1])} over {ll.size} epochs (gradient "
                 f"scale {config.get('gradient_scale', 'sum')!r}): the steps are too large; {_remedy(config)}",
@@ -487,7 +491,7 @@ def _check_optimization(tree: xr.DataTree, config: dict) -> list[Warning]:
     tol = config.get("grad_tol")
     return [
         *out,
-        Warning(
+        Finding(
             "optimizer_not_converged",
             f"the optimiser stopped after {opt.sizes.get('epoch', '?')} epochs with gradient norm "
             f"{_fmt(grad)} per demo step, above grad_tol={_fmt(tol)}: more epochs or a larger rate",
@@ -496,7 +500,7 @@ def _check_optimization(tree: xr.DataTree, config: dict) -> list[Warning]:
     ]
 
 
-def _check_finite(tree: xr.DataTree) -> list[Warning]:
+def _check_finite(tree: xr.DataTree) -> list[Finding]:
     bad = []
     for group in ("posterior", "mixture", "optimization"):
         ds = _group(tree, group)
@@ -507,12 +511,12 @@ def _check_finite(tree: xr.DataTree) -> list[Warning]:
                 bad.append(f"{group}/{name} ({int(np.sum(~np.isfinite(da.values)))} of {da.size})")
     if not bad:
         return []
-    return [Warning("nonfinite_values", f"NaN or infinite values in {', '.join(bad)}", None)]
+    return [Finding("nonfinite_values", f"NaN or infinite values in {', '.join(bad)}", None)]
 
 
-def check(tree: xr.DataTree) -> list[Warning]:
+def check(tree: xr.DataTree) -> list[Finding]:
     """Every diagnostic that applies to ``tree`` (see the module docstring); an empty list when healthy."""
-    config = _config(tree)
+    config = result_config(tree)
     out = _check_finite(tree)
     if is_mcmc(tree):
         out += _check_mcmc(tree)
@@ -526,14 +530,9 @@ def check(tree: xr.DataTree) -> list[Warning]:
 
 
 def _json_number(value):
-    if value is None:
-        return None
-    if hasattr(value, "item"):
-        value = value.item()
-    if isinstance(value, bool | int):
-        return int(value)
-    value = float(value)
-    return value if math.isfinite(value) else None
+    """A number as JSON (:func:`psirl.jsonsafe.jsonsafe`: NaN -> ``None``; a bool as 0/1)."""
+    value = jsonsafe(value)
+    return int(value) if isinstance(value, bool) else value
 
 
 #: The summary statistics :func:`diagnose` reports per weight (plus the credible interval's bounds).

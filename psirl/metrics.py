@@ -211,3 +211,18 @@ def evaluate_reward(mdp: TabularMDP, true_reward, reward) -> dict:
         "reward_correlation": reward_correlation(true_reward, reward),
         "misprediction": misprediction(mdp, true_reward, reward),
     }
+
+
+#: The quantiles :func:`draws_summary` reports.
+SUMMARY_QUANTILES = (0.05, 0.50, 0.95)
+
+
+def draws_summary(values) -> dict:
+    """``{"mean", "q05", "q50", "q95"}`` of a metric over draws (e.g. EVD of each posterior draw): the one
+    summary ``psirl evaluate`` reports for every distributional method."""
+    import numpy as np
+
+    values = np.asarray(values, dtype=float).reshape(-1)
+    summary = {"mean": float(values.mean())}
+    summary.update({f"q{round(100 * q):02d}": float(np.quantile(values, q)) for q in SUMMARY_QUANTILES})
+    return summary

@@ -20,7 +20,6 @@ calls do not accumulate open figures (the returned object stays usable).
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
@@ -28,7 +27,7 @@ import numpy as np
 import xarray as xr
 from matplotlib.figure import Figure
 
-from psirl.diagnostics import weight_draws
+from psirl.diagnostics import result_config, weight_draws
 
 __all__ = [
     "plot_trace",
@@ -62,13 +61,6 @@ def _group(tree: xr.DataTree, name: str) -> xr.Dataset:
     if name not in tree.children:
         raise ValueError(f"result has no {name} group")
     return tree[name].to_dataset()
-
-
-def _config(tree: xr.DataTree) -> dict:
-    try:
-        return json.loads(tree.attrs.get("config", "{}"))
-    except (TypeError, ValueError):
-        return {}
 
 
 # ------------------------------------------------------------------------------------------------ trace
@@ -106,7 +98,7 @@ def plot_trace(tree: xr.DataTree, path=None, *, max_weights: int = MAX_TRACE_WEI
 def plot_mcem(tree: xr.DataTree, path=None) -> Figure:
     """MCEM convergence per iteration (four panels; the EVD panel says so when no EVD was recorded)."""
     mcem = _group(tree, "mcem")
-    config = _config(tree)
+    config = result_config(tree)
     t = np.arange(1, mcem.sizes["iteration"] + 1)
     fig = Figure(figsize=(10, 7), layout="constrained")
     axes = fig.subplots(2, 2, sharex=True)
@@ -158,7 +150,7 @@ def plot_optimization(tree: xr.DataTree, path=None) -> Figure:
     ax_ll.set_xlabel("epoch")
     ax_ll.set_ylabel("log-likelihood")
     ax_g.semilogy(epochs, opt["grad_norm"].values)
-    tol = _config(tree).get("grad_tol")
+    tol = result_config(tree).get("grad_tol")
     if tol is not None:
         ax_g.axhline(tol, color="C3", linestyle="--", label=f"grad_tol = {tol:g}")
         ax_g.legend(loc="best", fontsize="small")

@@ -471,14 +471,12 @@ def test_laplace_prior_fit_runs(tiny):
 # ----------------------------------------------------------------------------------------------- CLI
 
 
-def test_cli_choices_match_the_library():
-    assert cli.BIRL_SAMPLER_CHOICES == birl.SAMPLERS
-    assert cli.BIRL_CHAIN_METHOD_CHOICES == birl.CHAIN_METHODS
-    assert cli.BIRL_PRIOR_CHOICES == model_birl.PRIORS
+def test_cli_options_are_the_config_fields():
+    """``psirl fit birl``'s options come from BIRLConfig's fields: its defaults, and the flags map to fields."""
     defaults = birl.BIRLConfig()
     parser = cli.build_parser()
     args = parser.parse_args(["fit", "birl", "w.nc", "d.nc", "--out", "o.nc"])
-    assert (args.sampler, args.chains, args.draws, args.warmup, args.thin) == (
+    assert (args.sampler, args.num_chains, args.draws, args.num_warmup, args.thinning) == (
         defaults.sampler,
         defaults.num_chains,
         defaults.num_samples,
@@ -493,7 +491,20 @@ def test_cli_choices_match_the_library():
         defaults.step_size,
         defaults.bound,
     )
-    assert args.target_accept == defaults.target_accept_prob
+    assert args.target_accept_prob == defaults.target_accept_prob
+    flags = ["--sampler", "policywalk", "--chains", "2", "--warmup", "7", "--thin", "3", "--prior", "laplace"]
+    flags += ["--target-accept", "0.9", "--bound", "2.5", "--draws", "11"]
+    args = parser.parse_args(["fit", "birl", "w.nc", "d.nc", "--out", "o.nc", *flags])
+    assert (args.sampler, args.num_chains, args.num_warmup, args.thinning, args.prior) == (
+        "policywalk",
+        2,
+        7,
+        3,
+        "laplace",
+    )
+    assert (args.target_accept_prob, args.bound, args.draws) == (0.9, 2.5, 11)
+    with pytest.raises(SystemExit):
+        parser.parse_args(["fit", "birl", "w.nc", "d.nc", "--out", "o.nc", "--prior", "cauchy"])
 
 
 @pytest.fixture(scope="module")

@@ -340,12 +340,12 @@ def test_choices_match_the_library():
     from psirl.demos import EXPERTS
     from psirl.envs import PRESETS
     from psirl.envs.objectworld import OBJECTWORLD_FEATURES
-    from psirl.irl.maxent import OPTIMIZERS
 
+    # world and demos keep their own copies so that parsing them imports no JAX (the fit methods' options
+    # come from the settings dataclasses: tests/test_cli_options.py)
     assert set(cli.PRESET_CHOICES) == set(PRESETS)
     assert set(cli.FEATURE_CHOICES) == set(OBJECTWORLD_FEATURES)
     assert set(cli.EXPERT_CHOICES) == set(EXPERTS)
-    assert set(cli.OPTIMIZER_CHOICES) == set(OPTIMIZERS)
 
 
 def test_quiet_before_or_after_command():

@@ -569,4 +569,4 @@ def test_cli_diagnose_sirl_and_missing_file(sirl_fit, tmp_path, capsys):
 
 def test_thresholds_are_the_documented_values():
     assert (dg.RHAT_MAX, dg.ESS_MIN_PER_CHAIN, dg.MIN_CHAINS, dg.MAX_DIVERGENCES) == (1.01, 100, 4, 0)
-    assert dg.Warning._fields == ("code", "message", "threshold")
+    assert dg.Finding._fields == ("code", "message", "threshold")

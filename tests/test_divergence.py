@@ -146,11 +146,20 @@ def test_cli_records_the_scale_and_warns_on_a_falling_likelihood(cli_files, caps
         assert ("[optimizer_diverging]" in err) == (scale == "sum"), err
 
 
-def test_cli_gradient_scale_choices_match_the_library():
-    from psirl.cli.methods import GRADIENT_SCALE_CHOICES
+def test_cli_gradient_scale_options_are_the_library_choices():
+    """``--gradient-scale`` is generated from the settings field: exactly the library's scales, its default."""
+    from psirl.cli import build_parser
+    from psirl.irl.maxent import PointFitConfig
+    from psirl.irl.sirl import SIRLConfig
     from psirl.likelihood import GRADIENT_SCALES
 
-    assert GRADIENT_SCALE_CHOICES == GRADIENT_SCALES
+    base = ["w.nc", "d.nc", "--out", "r.nc"]
+    for method, default in (("maxent", PointFitConfig().gradient_scale), ("sirl", SIRLConfig().gradient_scale)):
+        assert build_parser().parse_args(["fit", method, *base]).gradient_scale == default == "mean"
+        for scale in GRADIENT_SCALES:
+            assert build_parser().parse_args(["fit", method, *base, "--gradient-scale", scale]).gradient_scale == scale
+        with pytest.raises(SystemExit):
+            build_parser().parse_args(["fit", method, *base, "--gradient-scale", "median"])
 
 
 @pytest.mark.slow

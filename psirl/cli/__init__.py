@@ -49,14 +49,7 @@ import sys
 from pathlib import Path
 
 from psirl.cli.commands import FOUNDATION_METRICS, evaluate_result
-from psirl.cli.methods import (
-    BIRL_CHAIN_METHOD_CHOICES,
-    BIRL_PRIOR_CHOICES,
-    BIRL_SAMPLER_CHOICES,
-    FIT_METHODS,
-    OPTIMIZER_CHOICES,
-    FitMethod,
-)
+from psirl.cli.methods import FIT_METHODS, FitMethod
 from psirl.cli.options import UsageError, _one_line
 from psirl.cli.parser import (
     COMMAND_GROUP,
@@ -67,16 +60,12 @@ from psirl.cli.parser import (
 )
 
 __all__ = [
-    "BIRL_CHAIN_METHOD_CHOICES",
-    "BIRL_PRIOR_CHOICES",
-    "BIRL_SAMPLER_CHOICES",
     "COMMAND_GROUP",
     "EXPERT_CHOICES",
     "FEATURE_CHOICES",
     "FIT_METHODS",
     "FOUNDATION_METRICS",
     "FitMethod",
-    "OPTIMIZER_CHOICES",
     "PRESET_CHOICES",
     "UsageError",
     "build_parser",

@@ -8,7 +8,8 @@ import sys
 from pathlib import Path
 
 from psirl.cli.methods import FIT_METHODS, _stage_from_tree
-from psirl.cli.options import UsageError, _check_world_fits_result, _json_value, _log
+from psirl.cli.options import UsageError, _check_world_fits_result, _log
+from psirl.jsonsafe import jsonsafe
 
 __all__ = ["FOUNDATION_METRICS", "evaluate_result"]
 
@@ -225,7 +226,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         held = heldout_metrics_of(world, tree, load_heldout(args.demos, world, args.world))
         metrics.update({f"heldout_{k}": v for k, v in held.items()})
     if args.json:
-        print(json.dumps({k: _json_value(v) for k, v in metrics.items()}, allow_nan=False))
+        print(json.dumps(jsonsafe(metrics), allow_nan=False))
     else:
         width = max(map(len, metrics))
         for key, value in metrics.items():

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -15,8 +14,38 @@ class UsageError(Exception):
     """A bad combination of command-line options found after parsing (exit status 2)."""
 
 
+class _LazySubParsers(argparse._SubParsersAction):
+    """Sub-commands whose options are added only when the sub-command is chosen.
+
+    ``add_parser(name, populate=fn, ...)`` registers ``fn(subparser)``, called just before ``name``'s own
+    arguments are parsed. Listing the sub-commands (``psirl --help``) therefore imports nothing that only a
+    sub-command's options need (JAX, the experiment modules).
+    """
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._populate: dict[str, Callable[[argparse.ArgumentParser], None]] = {}
+
+    def add_parser(self, name, *, populate=None, **kwargs):
+        parser = super().add_parser(name, **kwargs)
+        if populate is not None:
+            self._populate[name] = populate
+        return parser
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        populate = self._populate.pop(values[0], None)
+        if populate is not None:
+            populate(self._name_parser_map[values[0]])
+        super().__call__(parser, namespace, values, option_string)
+
+
 class _Parser(argparse.ArgumentParser):
-    """An ArgumentParser whose usage errors are one line on stderr (exit status 2)."""
+    """An ArgumentParser whose usage errors are one line on stderr (exit status 2) and whose sub-commands may
+    add their options lazily (:class:`_LazySubParsers`)."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.register("action", "parsers", _LazySubParsers)
 
     def error(self, message):
         self.exit(2, f"psirl: error: {message} (see '{self.prog} --help')\n")
@@ -69,15 +98,6 @@ def _one_line(err: BaseException) -> str:
     """An exception as one line of text (``KeyError`` says which entry is missing)."""
     text = f"missing entry {err}" if isinstance(err, KeyError) else str(err) or type(err).__name__
     return " ".join(text.split())
-
-
-def _json_value(value):
-    """Plain JSON: NumPy scalars become Python numbers, NaN and infinities become ``null``."""
-    if hasattr(value, "item"):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
 
 
 def _check_world_fits_result(world, tree, world_path, result_path) -> None:

@@ -229,9 +229,10 @@ def _world_for(args, trees):
 def _cmd_compare_fits(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from psirl.cli.options import _check_world_fits_result, _json_value
+    from psirl.cli.options import _check_world_fits_result
     from psirl.heldout import representative_reward
     from psirl.io import load_result
+    from psirl.jsonsafe import jsonsafe
     from psirl.metrics import evaluate_reward
 
     names = [str(p) for p in args.fits]
@@ -276,10 +277,7 @@ def _cmd_compare_fits(args: argparse.Namespace) -> int:
             import arviz as az
 
             table = az.compare(eligible, round_to="none")
-            compare = {
-                str(name): {k: _json_value(v) for k, v in record.items()}
-                for name, record in table.to_dict(orient="index").items()
-            }
+            compare = {str(name): jsonsafe(record) for name, record in table.to_dict(orient="index").items()}
         else:
             compare_note = "the fits eligible for LOO were fitted on different demos: az.compare does not apply"
     else:
@@ -292,7 +290,7 @@ def _cmd_compare_fits(args: argparse.Namespace) -> int:
         payload = {
             "demos": str(args.demos),
             "world": str(world_path),
-            "fits": [{k: _json_value(v) for k, v in r.items()} for r in rows],
+            "fits": [jsonsafe(r) for r in rows],
             "az_compare": compare,
             "az_compare_note": compare_note,
             "not_loo": notes,

@@ -7,6 +7,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
+from psirl import __version__
 from psirl.cli.commands import (
     FOUNDATION_METRICS,
     _cmd_demos,
@@ -60,6 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("-q", "--quiet", action="store_true", default=False, help="no progress messages")
     parser.add_argument("--memory-budget", type=_memory_budget, default=None, metavar="SIZE", help=MEMORY_BUDGET_HELP)
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     commands = parser.add_subparsers(dest="command_name", metavar="COMMAND", required=True)
 
     world = commands.add_parser(
@@ -136,7 +138,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     methods = fit.add_subparsers(dest="method", metavar="METHOD", required=True)
     for name, method in FIT_METHODS.items():
-        sub = methods.add_parser(name, parents=[quiet], help=method.help, description=method.help)
+        # a method's options come from its settings dataclass (a heavy import): added only when it is chosen
+        sub = methods.add_parser(
+            name, parents=[quiet], help=method.help, description=method.help, populate=method.add_arguments
+        )
         sub.add_argument("world", type=Path, help="world file")
         sub.add_argument("demos", type=Path, help="demos file")
         _add_seed(sub)
@@ -146,7 +151,6 @@ def build_parser() -> argparse.ArgumentParser:
             action="store_true",
             help="write the result even if its parameters are NaN or infinite (default: refuse, write nothing)",
         )
-        method.add_arguments(sub)
         sub.set_defaults(command=_cmd_fit, fit_method=method)
 
     evaluate = commands.add_parser(

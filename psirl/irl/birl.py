@@ -56,6 +56,7 @@ import jax.numpy as jnp
 import numpy as np
 from numpyro.infer import MCMC, NUTS
 
+from psirl.config import option
 from psirl.irl.policywalk import PolicyWalk, PolicyWalkState, metropolis_acceptance
 from psirl.mdp import Demos, TabularMDP, check_demos, check_features
 
@@ -137,21 +138,25 @@ class BIRLConfig:
     deviations 0.1-0.2 at beta = 1, acceptance about 0.6).
     """
 
-    sampler: str = "nuts"
-    num_chains: int = 4
-    num_warmup: int = 500
-    num_samples: int = 1000
-    thinning: int = 1
-    chain_method: str = CHAIN_METHOD
-    beta: float = 1.0
-    prior: str = "normal"
-    prior_scale: float = 1.0
-    planning_tol: float = PLANNING_TOL
-    target_accept_prob: float = 0.8
-    max_tree_depth: int = 10
-    dense_mass: bool = False
-    step_size: float = 0.1
-    bound: float | None = None
+    sampler: str = option("nuts", "MCMC sampler", choices=SAMPLERS)
+    num_chains: int = option(4, "number of chains", flag="--chains", minimum=1)
+    num_warmup: int = option(500, "warm-up (NUTS) / burn-in steps per chain", flag="--warmup", minimum=0)
+    num_samples: int = option(1000, "steps per chain after warm-up, before thinning", cli=False)
+    thinning: int = option(1, "keep every THIN-th step: DRAWS * THIN steps per chain", flag="--thin", minimum=1)
+    chain_method: str = option(
+        CHAIN_METHOD,
+        "how chains run (mapped: one after the other in one compiled program; no progress bar)",
+        choices=CHAIN_METHODS,
+    )
+    beta: float = option(1.0, "Boltzmann inverse temperature of the expert")
+    prior: str = option("normal", "prior over each weight", choices=PRIORS)
+    prior_scale: float = option(1.0, "prior standard deviation / Laplace scale")
+    planning_tol: float = option(PLANNING_TOL, "gamma^K bound fixing the value-iteration backups K")
+    target_accept_prob: float = option(0.8, "NUTS target acceptance probability", flag="--target-accept")
+    max_tree_depth: int = option(10, "NUTS maximum tree depth", minimum=1)
+    dense_mass: bool = option(False, "NUTS dense mass matrix")
+    step_size: float = option(0.1, "PolicyWalk grid step delta")
+    bound: float | None = option(None, "PolicyWalk box |W_d| <= BOUND", type=float, default_text="unbounded")
 
     def __post_init__(self):
         checks = [

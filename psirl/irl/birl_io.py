@@ -13,7 +13,9 @@ import numpy as np
 import xarray as xr
 
 from psirl.irl.birl import BIRLConfig, BIRLResult
+from psirl.jsonsafe import jsonsafe
 from psirl.mdp import Demos, TabularMDP
+from psirl.metrics import draws_summary
 
 __all__ = ["birl_datatree", "draws_evd", "mcmc_diagnostics", "evaluate_tree", "config_from_tree"]
 
@@ -108,9 +110,8 @@ def draws_evd(mdp: TabularMDP, true_reward, rewards, *, chunk_size: int = 256) -
     return evd_of_rewards(evd_function(mdp, true_reward), rewards, chunk_size=chunk_size).mean
 
 
-def _finite_or_none(x: float):
-    x = float(x)
-    return x if np.isfinite(x) else None
+def _finite_or_none(x) -> float | None:
+    return jsonsafe(float(x))
 
 
 def mcmc_diagnostics(tree: xr.DataTree) -> dict:
@@ -139,13 +140,7 @@ def evaluate_tree(mdp: TabularMDP, true_reward, tree: xr.DataTree) -> dict:
 
     rewards = reward_draws(tree).values
     evd = draws_evd(mdp, true_reward, rewards.reshape(-1, rewards.shape[-1]))
-    summary = {
-        "mean": float(evd.mean()),
-        "q05": float(np.quantile(evd, 0.05)),
-        "q50": float(np.quantile(evd, 0.50)),
-        "q95": float(np.quantile(evd, 0.95)),
-    }
-    return {"evd_draws": summary, "mcmc": mcmc_diagnostics(tree)}
+    return {"evd_draws": draws_summary(evd), "mcmc": mcmc_diagnostics(tree)}
 
 
 def config_from_tree(tree: xr.DataTree) -> BIRLConfig:

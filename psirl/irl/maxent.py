@@ -23,10 +23,23 @@ import jax.numpy as jnp
 import optax
 
 from psirl import rewards
-from psirl.likelihood import check_gradient_scale, demo_counts, demo_scale, maxent_reward_gradient, weighted_counts
+from psirl.config import option
+from psirl.likelihood import (
+    GRADIENT_SCALES,
+    check_gradient_scale,
+    demo_counts,
+    demo_scale,
+    maxent_reward_gradient,
+    weighted_counts,
+)
 from psirl.mdp import Demos, TabularMDP, check_demos, check_features
 
 __all__ = ["PointFitConfig", "PointFitResult", "fit_point", "fit_maxent", "fit_deep_maxent", "make_optimizer"]
+
+
+OPTIMIZERS = {"sgd": optax.sgd, "adam": optax.adam}
+#: Names of the optimisers (:data:`OPTIMIZERS`).
+OPTIMIZER_NAMES = tuple(OPTIMIZERS)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,12 +52,17 @@ class PointFitConfig:
     ``(1/n) log g`` (``"mean"``, default) or ``log g`` (``"sum"``).
     """
 
-    epochs: int = 20
-    learning_rate: float = 0.01
-    optimizer: str = "sgd"
-    init_scale: float = 1.0
-    grad_tol: float = 1e-3
-    gradient_scale: str = "mean"
+    epochs: int = option(20, "gradient steps", minimum=1)
+    learning_rate: float = option(0.01, "learning rate", flag="--lr")
+    optimizer: str = option("sgd", "optimiser (sgd: plain gradient ascent, as in the paper)", choices=OPTIMIZER_NAMES)
+    init_scale: float = option(1.0, "scale of the random initial weights")
+    grad_tol: float = option(1e-3, "per-demo-step gradient norm below which the fit counts as converged")
+    gradient_scale: str = option(
+        "mean",
+        "ascend the average per-demonstration log-likelihood (1/|O|) log g (mean) or the sum log g (sum); "
+        "see docs/design.md section 6",
+        choices=GRADIENT_SCALES,
+    )
 
     def __post_init__(self):
         if int(self.epochs) < 1:
@@ -56,9 +74,6 @@ class PointFitConfig:
         if not self.init_scale > 0:
             raise ValueError(f"init_scale must be > 0, got {self.init_scale}")
         check_gradient_scale(self.gradient_scale)
-
-
-OPTIMIZERS = {"sgd": optax.sgd, "adam": optax.adam}
 
 
 def make_optimizer(name: str, learning_rate: float) -> optax.GradientTransformation:

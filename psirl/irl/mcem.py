@@ -43,6 +43,7 @@ import jax
 import jax.numpy as jnp
 
 from psirl import mixture as gmm
+from psirl.config import option
 from psirl.irl.first_stage import Ascent, FirstStage
 from psirl.likelihood import GRADIENT_SCALES
 
@@ -63,6 +64,12 @@ __all__ = [
 ]
 
 
+#: Covariance types of the mixture components (:func:`psirl.mixture.fit_em`).
+COVARIANCE_TYPES = ("full", "diag")
+#: What the stopping rule compares: all of (alpha, mu, Sigma), or (alpha, mu).
+STOP_ON = ("all", "alpha_mu")
+
+
 @dataclasses.dataclass(frozen=True)
 class SIRLConfig:
     """MCEM hyperparameters. Paper defaults: N_0 = 10 doubling, m = 20, lambda = 0.01, eps = 0.95, K = 3,
@@ -72,25 +79,30 @@ class SIRLConfig:
     ``log g(O_i | W)`` (``"sum"``), design.md section 6; ``mean_log_likelihood`` is reported on that scale.
     """
 
-    n_components: int = 3
-    n0: int = 10
-    growth: int = 2
-    n_max: int = 5120
-    m_steps: int = 20
-    learning_rate: float = 0.01
-    eps: float = 0.95
-    max_em_iter: int = 1000
-    em_tol: float = 1e-6
-    reg_covar: float = 1e-6
-    covariance_type: str = "full"
-    delta: float = 1e-3
-    eps_mcem: float = 1e-2
-    n_consecutive: int = 3
-    max_iterations: int = 15
-    stop_on: str = "all"
-    init_scale: float = 1.0
-    n_draws: int = 1000
-    gradient_scale: str = "mean"
+    n_components: int = option(3, "mixture components K", flag="--components", minimum=1)
+    n0: int = option(10, "initial Monte Carlo sample size N_0", minimum=1)
+    growth: int = option(2, "N_{t+1} = growth * N_t", minimum=1)
+    n_max: int = option(5120, "cap on N_t", minimum=1)
+    m_steps: int = option(20, "first-stage ascent steps m", minimum=1)
+    learning_rate: float = option(0.01, "first-stage learning rate lambda", flag="--lr")
+    eps: float = option(0.95, "demo fraction of each representative subset")
+    max_em_iter: int = option(1000, "EM iterations per second stage", minimum=1)
+    em_tol: float = option(1e-6, "EM log-likelihood tolerance")
+    reg_covar: float = option(1e-6, "covariance regularisation")
+    covariance_type: str = option("full", "covariance type", flag="--covariance", choices=COVARIANCE_TYPES)
+    delta: float = option(1e-3, "delta of the stopping rule")
+    eps_mcem: float = option(1e-2, "threshold of the stopping rule")
+    n_consecutive: int = option(3, "consecutive iterations under eps-mcem", flag="--consecutive", minimum=1)
+    max_iterations: int = option(15, "MCEM iteration cap", minimum=1)
+    stop_on: str = option("all", "parameters the rule watches", choices=STOP_ON)
+    init_scale: float = option(1.0, "s0 of the initial mixture")
+    n_draws: int = option(1000, "posterior draws saved from the final mixture", flag="--draws", minimum=1)
+    gradient_scale: str = option(
+        "mean",
+        "ascend the average per-demonstration log-likelihood (1/|O|) log g (mean) or the sum log g (sum); "
+        "see docs/design.md section 6",
+        choices=GRADIENT_SCALES,
+    )
 
     def __post_init__(self):
         checks = [
@@ -104,12 +116,12 @@ class SIRLConfig:
             (self.max_em_iter >= 1, "max_em_iter must be >= 1"),
             (self.em_tol > 0, "em_tol must be > 0"),
             (self.reg_covar >= 0, "reg_covar must be >= 0"),
-            (self.covariance_type in ("full", "diag"), "covariance_type must be 'full' or 'diag'"),
+            (self.covariance_type in COVARIANCE_TYPES, "covariance_type must be 'full' or 'diag'"),
             (self.delta > 0, "delta must be > 0"),
             (self.eps_mcem > 0, "eps_mcem must be > 0"),
             (self.n_consecutive >= 1, "n_consecutive must be >= 1"),
             (self.max_iterations >= 1, "max_iterations must be >= 1"),
-            (self.stop_on in ("all", "alpha_mu"), "stop_on must be 'all' or 'alpha_mu'"),
+            (self.stop_on in STOP_ON, "stop_on must be 'all' or 'alpha_mu'"),
             (self.init_scale > 0, "init_scale must be > 0"),
             (self.n_draws >= 1, "n_draws must be >= 1"),
             (self.gradient_scale in GRADIENT_SCALES, f"gradient_scale must be one of {', '.join(GRADIENT_SCALES)}"),
