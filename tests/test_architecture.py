@@ -154,3 +154,20 @@ def test_no_private_imports_across_packages():
             if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("psirl."):
                 offenders += [f"{module}: {node.module}.{a.name}" for a in node.names if a.name.startswith("_")]
     assert offenders == []
+
+
+def test_one_top_level_name_installed():
+    """The installed distribution has one top-level package, ``psirl`` (models/ and analysis/ install as
+    ``psirl.models`` and ``psirl.analysis``); checked on the install the tests run against."""
+    import importlib.metadata
+    import tomllib
+
+    import psirl.analysis
+    import psirl.models
+
+    top = importlib.metadata.distribution("psirl").read_text("top_level.txt")
+    assert top is not None and top.split() == ["psirl"]
+    setuptools = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    assert all(p == "psirl" or p.startswith("psirl.") for p in setuptools["packages"])
+    assert Path(psirl.models.__file__).resolve().parent == ROOT / "models"
+    assert Path(psirl.analysis.__file__).resolve().parent == ROOT / "analysis"

@@ -34,21 +34,12 @@ SMALL = dict(n=40, length=8)
 LARGE = dict(n=2000, length=10)
 
 
-def _random_dense(seed: int, n_states: int = 7, n_actions: int = 3) -> np.ndarray:
-    """A stochastic dense ``T[s, a, s']`` with about half of its entries zero (every row has mass)."""
-    rng = np.random.default_rng(seed)
-    t = rng.dirichlet(np.ones(n_states), size=(n_states, n_actions))
-    t = t * (rng.random(t.shape) < 0.5)
-    t[np.arange(n_states), :, rng.integers(n_states, size=n_states)] += 0.2
-    return t / t.sum(axis=2, keepdims=True)
-
-
 @pytest.fixture(scope="module")
-def worlds():
+def worlds(random_dense):
     """``(mdp, reward)`` of a deterministic gridworld, a windy objectworld and a random sparse MDP."""
     gw = gridworld(4, goal=(3, 3), wind=0.0)
     ow = objectworld(jax.random.key(0), grid_size=5, n_objects=6)
-    dense = from_dense(_random_dense(0), 0.9)
+    dense = from_dense(random_dense(0), 0.9)
     r_dense = jax.random.normal(jax.random.key(1), (dense.n_states,))
     return {
         "gridworld": (gw.mdp, gw.true_reward),

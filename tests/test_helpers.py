@@ -54,3 +54,15 @@ def test_result_config():
     assert result_config(tree({})) == {}
     assert result_config(tree({"config": "not json"})) == {}
     assert result_config(tree({"config": "[1, 2]"})) == {}
+
+
+def test_the_test_run_keeps_the_compilation_cache_out_of_home():
+    import os
+    import tempfile
+    from pathlib import Path
+
+    from psirl.runtime import CACHE_ENV
+
+    folder = Path(os.environ[CACHE_ENV]).resolve()
+    assert folder.is_relative_to(Path(tempfile.gettempdir()).resolve())
+    assert not folder.is_relative_to(Path.home().resolve() / ".cache")

@@ -52,17 +52,8 @@ def _grid_mdp64(grid_size: int, wind: float, wind_mode: str = "uniform", discoun
     return make_mdp(succ, probs, discount, dtype=jnp.float64)
 
 
-def _random_dense(seed: int, n_states: int = 7, n_actions: int = 3) -> np.ndarray:
-    """A stochastic dense ``T[s, a, s']`` with about half of its entries zero (every row has mass)."""
-    rng = np.random.default_rng(seed)
-    t = rng.dirichlet(np.ones(n_states), size=(n_states, n_actions))
-    t = t * (rng.random(t.shape) < 0.5)
-    t[np.arange(n_states), :, rng.integers(n_states, size=n_states)] += 0.2
-    return t / t.sum(axis=2, keepdims=True)
-
-
 @pytest.fixture(scope="module")
-def worlds(x64):
+def worlds(x64, random_dense):
     """Two stochastic MDPs in float64, each with features, a reward to differentiate at, ragged demos."""
     out = {}
     # objectworld 5x5 (preset sirl, wind 0.3): demos from a Boltzmann expert of the true reward
@@ -78,7 +69,7 @@ def worlds(x64):
         demos=_ragged(mdp, demos, LENGTHS),
     )
     # random sparse-ish dense MDP, non-uniform start distribution, uniformly random expert
-    t = _random_dense(0)
+    t = random_dense(0)
     init = np.random.default_rng(1).dirichlet(np.ones(t.shape[0]))
     mdp = from_dense(t, 0.9, init, dtype=jnp.float64)
     np.testing.assert_allclose(dense_transitions(mdp), t, rtol=0, atol=1e-15)

@@ -24,13 +24,6 @@ K = 3
 ATOL = 1e-8
 
 
-@pytest.fixture
-def x64():
-    """float64 for the duration of one test only (other test modules keep JAX's float32 default)."""
-    with jax.enable_x64(True):
-        yield
-
-
 def planted_data(n_features: int, seed: int = 0) -> np.ndarray:
     """Three well-separated Gaussian clusters of different sizes, spreads and correlations."""
     rng = np.random.default_rng(seed)
