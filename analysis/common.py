@@ -33,6 +33,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from psirl.irl.birl import BIRLConfig
+from psirl.irl.mcem import SIRLConfig
+
 #: The paper's reported EVDs (Fig. 1) for MaxEnt, DeepMaxEnt, SIRL, DSIRL. Their aggregate is not stated.
 PAPER_EVD = {"maxent": 48.9, "deepmaxent": 31.1, "sirl": 33.7, "dsirl": 11.3}
 
@@ -76,16 +79,17 @@ class Budget:
     long_epochs: int = 2000
     long_lr: float = 0.05
     deep_long_lr: float = 0.005
-    sirl_max_iterations: int = 15
-    sirl_n_max: int = 5120
-    eps: float = 0.95
-    birl_sampler: str = "nuts"
-    birl_chains: int = 4
-    birl_warmup: int = 500
-    birl_draws: int = 1000
+    # the SIRL/BIRL settings an experiment may shorten: their defaults are the library's (one source)
+    sirl_max_iterations: int = SIRLConfig.max_iterations
+    sirl_n_max: int = SIRLConfig.n_max
+    eps: float = SIRLConfig.eps
+    birl_sampler: str = BIRLConfig.sampler
+    birl_chains: int = BIRLConfig.num_chains
+    birl_warmup: int = BIRLConfig.num_warmup
+    birl_draws: int = BIRLConfig.num_samples
     #: EVD over draws uses at most this many draws (evenly spaced) per fit.
     evd_draws: int = 1000
-    gradient_scale: str = "mean"
+    gradient_scale: str = SIRLConfig.gradient_scale
 
     def __post_init__(self):
         from psirl.likelihood import check_gradient_scale
