@@ -86,10 +86,22 @@ class GymConfig:
 
 
 FULL = GymConfig(envs=(dataclasses.replace(FROZENLAKE, n_demos=200), dataclasses.replace(TAXI, n_demos=200)))
+#: A first look in a few minutes: three methods, small budgets. BIRL runs PolicyWalk here: NUTS on these
+#: posteriors (64 one-hot weights on FrozenLake, a hard-max Q) took more than 7 minutes for 2 x 300 steps on
+#: the shared 2-core machine (its trees run to the maximum depth); PolicyWalk's 2 x 4000 steps mix slowly
+#: in 21-64 dimensions, so its quick numbers are a lower bound on what BIRL can do (run --full).
 QUICK = GymConfig(
     envs=(dataclasses.replace(FROZENLAKE, n_demos=40), dataclasses.replace(TAXI, n_demos=40)),
     methods=("maxent", "sirl", "birl"),
-    budget=Budget(sirl_max_iterations=4, sirl_n_max=160, birl_chains=2, birl_warmup=150, birl_draws=150),
+    budget=Budget(
+        sirl_max_iterations=4,
+        sirl_n_max=160,
+        birl_sampler="policywalk",
+        birl_chains=2,
+        birl_warmup=2000,
+        birl_draws=2000,
+        evd_draws=500,
+    ),
     n_trials=1,
 )
 
@@ -164,7 +176,7 @@ def run_trial(task: Task) -> dict:
         fit = fit_method(name, trial_key(config.seed, spec.name, task.trial, name), world, train, config.budget)
         trees[name] = fit.tree
         held = evaluate_heldout(world.mdp, fit.tree, test)
-        rows.append({**base, **fit.row, **held})
+        rows.append({**base, "fit": f"{spec.name} trial {task.trial}", **fit.row, **held})
         say(
             f"trial {task.trial} {name:<12} EVD {fit.row['evd_mean']:.4f}  held-out lpd/step "
             f"{held['lpd_per_step']:.4f}  agreement {held['action_agreement']:.3f}"
@@ -328,7 +340,7 @@ def _blocks(config: GymConfig, stats: dict, rows: list[dict], rankings: list[dic
         },
         {"type": "figure", "path": "figures/gym.png", "caption": "Held-out log predictive density against EVD."},
         {"type": "heading", "text": "Diagnostics of the fits", "level": 2},
-        *diagnostics_tables([r for r in rows if "warnings" in r]),
+        *diagnostics_tables([r for r in rows if "warnings" in r], key="fit"),
         {"type": "heading", "text": "Configuration", "level": 2},
         config_block(config),
     ]
