@@ -239,7 +239,7 @@ def run(config: GymConfig, out, *, executor: Executor | None = None, progress: b
     return payload
 
 
-KEYS = ("evd_mean", "lpd_per_step", "action_agreement", "visitation_tv", "wall_time")
+KEYS = ("evd_mean", "lpd_per_step", "lpd_per_step_se", "action_agreement", "visitation_tv", "wall_time")
 
 
 def summarise(rows: list[dict], config: GymConfig) -> dict:
@@ -255,7 +255,8 @@ def summarise(rows: list[dict], config: GymConfig) -> dict:
 
 
 def plot_gym(stats: dict, config: GymConfig):
-    """Per environment: held-out log predictive density per step against EVD, one point per method."""
+    """Per environment: held-out log predictive density per step against EVD, one point per method (error bars:
+    s.e. over trials; with one trial, the lpd's s.e. over held-out demos and no EVD bar)."""
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=(4.2 * len(config.envs), 3.8), layout="constrained")
@@ -265,11 +266,14 @@ def plot_gym(stats: dict, config: GymConfig):
             if method == CONSTANT:
                 ax.axhline(s["lpd_per_step"]["mean"], color="grey", ls=":", label="constant reward")
                 continue
+            yerr = s["lpd_per_step"]["se"]
+            if not np.isfinite(yerr):  # one trial: the standard error over held-out demos
+                yerr = s["lpd_per_step_se"]["mean"]
             ax.errorbar(
                 s["evd_mean"]["mean"],
                 s["lpd_per_step"]["mean"],
                 xerr=np.nan_to_num(s["evd_mean"]["se"]),
-                yerr=np.nan_to_num(s["lpd_per_step"]["se"]),
+                yerr=np.nan_to_num(yerr),
                 fmt="o",
                 capsize=3,
                 label=LABELS[method],
@@ -338,7 +342,12 @@ def _blocks(config: GymConfig, stats: dict, rows: list[dict], rankings: list[dic
             "columns": ["env", "trial", "held-out metric", "Kendall tau vs EVD", "same best method"],
             "rows": rank_rows,
         },
-        {"type": "figure", "path": "figures/gym.png", "caption": "Held-out log predictive density against EVD."},
+        {
+            "type": "figure",
+            "path": "figures/gym.png",
+            "caption": "Held-out log predictive density against EVD (error bars: s.e. over trials; with one trial, "
+            "over held-out demos).",
+        },
         {"type": "heading", "text": "Diagnostics of the fits", "level": 2},
         *diagnostics_tables([r for r in rows if "warnings" in r], key="fit"),
         {"type": "heading", "text": "Configuration", "level": 2},
