@@ -410,6 +410,12 @@ def fairness_text(budget: Budget, methods=ALL_METHODS) -> list[str]:
             "of plain gradient ascent at rate 0.01; 'long run' is a run towards convergence (Adam, "
             f"{budget.long_epochs} epochs, rate {budget.long_lr} for MaxEnt, {budget.deep_long_lr} for Deep MaxEnt)."
         )
+        if budget.gradient_scale == "mean" and any(m in methods for m in ("maxent", "deepmaxent")):
+            parts.append(
+                "On the mean scale the paper's budget (20 steps of 0.01 on the per-demonstration log-likelihood) "
+                "moves a baseline little from its random start: read the paper-budget rows as what that budget "
+                "buys and the long-run rows as where the likelihood leads."
+            )
     if any(m in methods for m in ("sirl", "dsirl")):
         parts.append(
             "SIRL and DSIRL use every paper default and stop by the MCEM rule or after "

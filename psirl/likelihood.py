@@ -36,6 +36,7 @@ from psirl.planning import _backup_steps, expected_next, propagate, soft_value_i
 
 __all__ = [
     "GRADIENT_SCALES",
+    "GRADIENT_SCALE_HELP",
     "check_gradient_scale",
     "demo_scale",
     "scale_description",
@@ -51,6 +52,12 @@ __all__ = [
 
 #: The gradient scales: ``"mean"`` (default) ascends ``(1/|O|) log g(O | W)``, ``"sum"`` ascends ``log g(O | W)``.
 GRADIENT_SCALES = ("mean", "sum")
+
+#: The help text of every ``gradient_scale`` config field (SIRLConfig, PointFitConfig) and CLI option.
+GRADIENT_SCALE_HELP = (
+    "ascend the average per-demonstration log-likelihood (1/|O|) log g (mean) or the sum log g (sum); "
+    "see docs/design.md section 6"
+)
 
 
 def check_gradient_scale(gradient_scale: str) -> str:

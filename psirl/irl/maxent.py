@@ -25,6 +25,7 @@ import optax
 from psirl import rewards
 from psirl.config import option
 from psirl.likelihood import (
+    GRADIENT_SCALE_HELP,
     GRADIENT_SCALES,
     check_gradient_scale,
     demo_counts,
@@ -57,12 +58,7 @@ class PointFitConfig:
     optimizer: str = option("sgd", "optimiser (sgd: plain gradient ascent, as in the paper)", choices=OPTIMIZER_NAMES)
     init_scale: float = option(1.0, "scale of the random initial weights")
     grad_tol: float = option(1e-3, "per-demo-step gradient norm below which the fit counts as converged")
-    gradient_scale: str = option(
-        "mean",
-        "ascend the average per-demonstration log-likelihood (1/|O|) log g (mean) or the sum log g (sum); "
-        "see docs/design.md section 6",
-        choices=GRADIENT_SCALES,
-    )
+    gradient_scale: str = option("mean", GRADIENT_SCALE_HELP, choices=GRADIENT_SCALES)
 
     def __post_init__(self):
         if int(self.epochs) < 1:

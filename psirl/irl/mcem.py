@@ -45,7 +45,7 @@ import jax.numpy as jnp
 from psirl import mixture as gmm
 from psirl.config import option
 from psirl.irl.first_stage import Ascent, FirstStage
-from psirl.likelihood import GRADIENT_SCALES
+from psirl.likelihood import GRADIENT_SCALE_HELP, GRADIENT_SCALES
 
 __all__ = [
     "SIRLConfig",
@@ -97,12 +97,7 @@ class SIRLConfig:
     stop_on: str = option("all", "parameters the rule watches", choices=STOP_ON)
     init_scale: float = option(1.0, "s0 of the initial mixture")
     n_draws: int = option(1000, "posterior draws saved from the final mixture", flag="--draws", minimum=1)
-    gradient_scale: str = option(
-        "mean",
-        "ascend the average per-demonstration log-likelihood (1/|O|) log g (mean) or the sum log g (sum); "
-        "see docs/design.md section 6",
-        choices=GRADIENT_SCALES,
-    )
+    gradient_scale: str = option("mean", GRADIENT_SCALE_HELP, choices=GRADIENT_SCALES)
 
     def __post_init__(self):
         checks = [
