@@ -320,15 +320,20 @@ def action_agreement(policy, demos: Demos) -> dict:
     return {"value": value, "se": se}
 
 
-@partial(jax.jit, static_argnames=("horizon",))
-def _demo_occupancies(mdp, policy, starts, mask, *, horizon):
-    """Expected visits ``[S, n]`` of a stationary ``policy[s, a]`` over each demo's own length, from its start."""
-    d = starts
-    total = d * mask[:, 0][None, :]
-    for t in range(1, horizon):
+@jax.jit
+def _demo_occupancies(mdp, policy, starts, mask):
+    """Expected visits ``[S, n]`` of a stationary ``policy[s, a]`` over each demo's own length, from its start.
+
+    One ``lax.scan`` over time (compile time independent of the demo length) of the planning core's
+    :func:`psirl.planning.propagate`, masked per demo and step.
+    """
+
+    def step(d, mask_t):
         d = propagate(mdp, d[:, None, :] * policy[:, :, None])
-        total = total + d * mask[:, t][None, :]
-    return total
+        return d, d * mask_t[None, :]
+
+    _, visits = jax.lax.scan(step, starts, mask.T[1:])
+    return starts * mask[:, 0][None, :] + visits.sum(axis=0)
 
 
 def visitation_distance(mdp: TabularMDP, policy, demos: Demos) -> dict:
@@ -346,7 +351,6 @@ def visitation_distance(mdp: TabularMDP, policy, demos: Demos) -> dict:
         jnp.asarray(policy, dtype=mdp.probs.dtype),
         jnp.asarray(starts, dtype=mdp.probs.dtype),
         jnp.asarray(mask, dtype=mdp.probs.dtype),
-        horizon=demos.horizon,
     )
     occ = np.asarray(occ, dtype=np.float64).T  # [n, S]
     lengths = mask.sum(axis=1).astype(np.float64)

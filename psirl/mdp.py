@@ -225,32 +225,6 @@ def _operator_tables(succ: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.nd
     return union, union_p, pred
 
 
-def _operator_tables_loop(succ: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per-state loop version of :func:`_operator_tables` (the reference its tests compare against)."""
-    n_states, n_actions, _ = succ.shape
-    unions = [np.unique(succ[s][p[s] > 0]) for s in range(n_states)]
-    n_union = max(1, max(len(u) for u in unions))
-    union = np.repeat(np.arange(n_states)[:, None], n_union, axis=1)
-    union_p = np.zeros((n_states, n_actions, n_union))
-    for s, u in enumerate(unions):
-        union[s, : len(u)] = u
-        # position of each original successor in the union row; zero-probability entries are dropped
-        pos = np.searchsorted(u, succ[s])
-        keep = p[s] > 0
-        a_idx = np.broadcast_to(np.arange(n_actions)[:, None], succ[s].shape)
-        np.add.at(union_p[s], (a_idx[keep], pos[keep]), p[s][keep])
-    flat = union.reshape(-1)
-    real = (union_p.sum(axis=1) > 0).reshape(-1)  # padded (s, j) pairs carry no mass
-    counts = np.bincount(flat[real], minlength=n_states)
-    pred = np.full((n_states, max(1, counts.max())), n_states * n_union)
-    fill = np.zeros(n_states, dtype=np.int64)
-    for i in np.flatnonzero(real):
-        target = flat[i]
-        pred[target, fill[target]] = i
-        fill[target] += 1
-    return union, union_p, pred
-
-
 def from_dense(transitions, discount: float, init_dist=None, *, dtype=jnp.float32) -> TabularMDP:
     """Build a :class:`TabularMDP` from a dense ``T[s, a, s']``.
 

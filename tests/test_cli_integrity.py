@@ -14,20 +14,11 @@ import pytest
 import xarray as xr
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from test_cli import ok, run
 
-from psirl.cli import build_parser, main
+from psirl.cli import build_parser
 
 SMALL_MCEM = ["--max-iterations", "2", "--n-max", "20", "--draws", "20", "--components", "2"]
-
-
-def run(capsys, *argv) -> tuple[int, str, str]:
-    code = main([str(a) for a in argv])
-    out, err = capsys.readouterr()
-    return code, out, err
-
-
-def ok(*argv) -> None:
-    assert main([str(a) for a in argv]) == 0
 
 
 @pytest.fixture(scope="module")

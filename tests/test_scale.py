@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from psirl import memory, planning
 from psirl.envs import grid_transitions, objectworld
 from psirl.envs.objectworld import _nearest_distances_pairwise, nearest_distances
-from psirl.mdp import _operator_tables, _operator_tables_loop, from_dense, make_mdp
+from psirl.mdp import _operator_tables, from_dense, make_mdp
 from psirl.metrics import evd, evd_chunk_size, evd_function, optimal_values
 from psirl.planning import greedy_policy, occupancy, policy_evaluation, soft_value_iteration, value_iteration
 
@@ -52,6 +52,32 @@ def cases(draw):
 
 
 # ------------------------------------------------------------------------------------ iterative vs dense
+
+
+def _operator_tables_loop(succ: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-state loop version of :func:`psirl.mdp._operator_tables`: the reference the vectorised one must match."""
+    n_states, n_actions, _ = succ.shape
+    unions = [np.unique(succ[s][p[s] > 0]) for s in range(n_states)]
+    n_union = max(1, max(len(u) for u in unions))
+    union = np.repeat(np.arange(n_states)[:, None], n_union, axis=1)
+    union_p = np.zeros((n_states, n_actions, n_union))
+    for s, u in enumerate(unions):
+        union[s, : len(u)] = u
+        # position of each original successor in the union row; zero-probability entries are dropped
+        pos = np.searchsorted(u, succ[s])
+        keep = p[s] > 0
+        a_idx = np.broadcast_to(np.arange(n_actions)[:, None], succ[s].shape)
+        np.add.at(union_p[s], (a_idx[keep], pos[keep]), p[s][keep])
+    flat = union.reshape(-1)
+    real = (union_p.sum(axis=1) > 0).reshape(-1)  # padded (s, j) pairs carry no mass
+    counts = np.bincount(flat[real], minlength=n_states)
+    pred = np.full((n_states, max(1, counts.max())), n_states * n_union)
+    fill = np.zeros(n_states, dtype=np.int64)
+    for i in np.flatnonzero(real):
+        target = flat[i]
+        pred[target, fill[target]] = i
+        fill[target] += 1
+    return union, union_p, pred
 
 
 @FAST
