@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from psirl.choices import EXPERTS
 from psirl.mdp import ROW_SUM_TOL, Demos, TabularMDP, make_demos
 from psirl.planning import greedy_policy, policy_matrix, value_iteration
 
@@ -31,8 +32,6 @@ __all__ = [
     "split_demos",
     "EXPERTS",
 ]
-
-EXPERTS = ("optimal", "boltzmann", "noisy")
 
 
 def optimal_policy(mdp: TabularMDP, reward) -> jax.Array:

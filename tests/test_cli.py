@@ -336,18 +336,6 @@ def test_bad_input_is_one_line_error(case, bad_files, capsys):
 # -------------------------------------------------------------------------------------------- parser
 
 
-def test_choices_match_the_library():
-    from psirl.demos import EXPERTS
-    from psirl.envs import PRESETS
-    from psirl.envs.objectworld import OBJECTWORLD_FEATURES
-
-    # world and demos keep their own copies so that parsing them imports no JAX (the fit methods' options
-    # come from the settings dataclasses: tests/test_cli_options.py)
-    assert set(cli.PRESET_CHOICES) == set(PRESETS)
-    assert set(cli.FEATURE_CHOICES) == set(OBJECTWORLD_FEATURES)
-    assert set(cli.EXPERT_CHOICES) == set(EXPERTS)
-
-
 def test_quiet_before_or_after_command():
     parser = cli.build_parser()
     assert parser.parse_args(["world", "--out", "w.nc"]).quiet is False

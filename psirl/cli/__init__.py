@@ -51,22 +51,13 @@ from pathlib import Path
 from psirl.cli.commands import FOUNDATION_METRICS, evaluate_result
 from psirl.cli.methods import FIT_METHODS, FitMethod
 from psirl.cli.options import UsageError, _one_line
-from psirl.cli.parser import (
-    COMMAND_GROUP,
-    EXPERT_CHOICES,
-    FEATURE_CHOICES,
-    PRESET_CHOICES,
-    build_parser,
-)
+from psirl.cli.parser import COMMAND_GROUP, build_parser
 
 __all__ = [
     "COMMAND_GROUP",
-    "EXPERT_CHOICES",
-    "FEATURE_CHOICES",
     "FIT_METHODS",
     "FOUNDATION_METRICS",
     "FitMethod",
-    "PRESET_CHOICES",
     "UsageError",
     "build_parser",
     "check_paths",

@@ -21,6 +21,7 @@ import json
 import math
 from pathlib import Path
 
+from psirl.choices import GYM_REWARDS
 from psirl.cli.options import UsageError, _add_seed, _log
 
 __all__ = [
@@ -60,7 +61,7 @@ def add_world_gym_arguments(parser: argparse.ArgumentParser) -> None:
     add("--gym-kwargs", default=None, metavar="JSON", help="keyword arguments of gymnasium.make, as a JSON object")
     add(
         "--gym-reward",
-        choices=("auto", "none"),
+        choices=GYM_REWARDS,
         default="auto",
         help="auto: the environment's rewards mapped to state rewards by arrival state (psirl.envs.gymnasium); "
         "none: no true reward (no EVD) (default: auto)",

@@ -8,6 +8,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from psirl import __version__
+from psirl.choices import EXPERTS, OBJECTWORLD_FEATURES, OBJECTWORLD_PRESETS
 from psirl.cli.commands import (
     FOUNDATION_METRICS,
     _cmd_demos,
@@ -23,13 +24,6 @@ from psirl.cli.options import _add_out, _add_seed, _int_at_least, _one_line, _Pa
 from psirl.cli.outside import add_compare_fits_parser, add_split_parser, add_world_gym_arguments
 
 __all__ = ["COMMAND_GROUP", "build_parser"]
-
-# Choices offered by argparse; the library's own tables (imported lazily) are the source of truth and
-# tests/test_cli.py checks these agree with them.
-PRESET_CHOICES = ("sirl", "levine")  # psirl.envs.PRESETS
-FEATURE_CHOICES = ("continuous", "discrete")  # psirl.envs.objectworld.OBJECTWORLD_FEATURES
-EXPERT_CHOICES = ("optimal", "boltzmann", "noisy")  # psirl.demos.EXPERTS
-
 
 MEMORY_BUDGET_HELP = (
     "memory the first stage's sample blocks and EVD's reward chunks may use, e.g. 4GiB "
@@ -71,7 +65,10 @@ def build_parser() -> argparse.ArgumentParser:
         description="Build an objectworld (random, or from an explicit object layout), or with --gym the world of "
         "a gymnasium environment with a tabular model, and save it.",
     )
-    world.add_argument("--preset", choices=PRESET_CHOICES, default="sirl", help="objectworld preset (default: sirl)")
+    # choice tables come from psirl.choices, the JAX-free module the library reads them from too
+    world.add_argument(
+        "--preset", choices=tuple(OBJECTWORLD_PRESETS), default="sirl", help="objectworld preset (default: sirl)"
+    )
     world.add_argument("--grid-size", type=_int_at_least(2), default=10, help="grid side N (default: 10)")
     world.add_argument(
         "--n-objects",
@@ -81,7 +78,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     world.add_argument("--n-colours", type=_int_at_least(2), default=2, help="number of colours (default: 2)")
     world.add_argument(
-        "--features", choices=FEATURE_CHOICES, default="continuous", help="feature kind (default: continuous)"
+        "--features", choices=OBJECTWORLD_FEATURES, default="continuous", help="feature kind (default: continuous)"
     )
     world.add_argument("--discount", type=float, default=0.9, help="discount gamma in [0, 1) (default: 0.9)")
     world.add_argument("--wind", type=float, default=None, help="wind in [0, 1] (default: the preset's, 0.3)")
@@ -108,7 +105,7 @@ def build_parser() -> argparse.ArgumentParser:
     demos.add_argument("world", type=Path, help="world file")
     demos.add_argument("--n", type=_int_at_least(1), default=20, help="number of demos (default: 20)")
     demos.add_argument("--length", type=_int_at_least(1), default=5, help="steps per demo (default: 5)")
-    demos.add_argument("--expert", choices=EXPERT_CHOICES, default="optimal", help="expert policy (default: optimal)")
+    demos.add_argument("--expert", choices=EXPERTS, default="optimal", help="expert policy (default: optimal)")
     demos.add_argument(
         "--temperature",
         type=float,

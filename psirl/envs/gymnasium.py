@@ -41,12 +41,13 @@ from collections import Counter
 import jax.numpy as jnp
 import numpy as np
 
+from psirl.choices import GYM_REWARDS
 from psirl.mdp import World, check_features, make_mdp
 
 __all__ = ["REWARDS", "from_env", "make_world", "tabular_model"]
 
-#: ``reward=`` choices of :func:`from_env`.
-REWARDS = ("auto", "none")
+#: ``reward=`` choices of :func:`from_env` (the one source: :data:`psirl.choices.GYM_REWARDS`).
+REWARDS = GYM_REWARDS
 
 
 def _require_gymnasium():

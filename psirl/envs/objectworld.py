@@ -23,47 +23,13 @@ import jax.numpy as jnp
 import numpy as np
 from scipy import ndimage
 
+from psirl.choices import OBJECTWORLD_FEATURES, OBJECTWORLD_PRESETS
 from psirl.envs.gridworld import cell_coords, check_grid_size, check_wind, grid_transitions
 from psirl.mdp import World, make_mdp
 from psirl.mdp import check_objects as _check_objects
 
-#: Settings of each preset.
-#:
-#: - ``wind``, ``wind_mode``: dynamics (see :func:`~psirl.envs.gridworld.grid_transitions`).
-#: - ``placement``: ``"count"`` (``n_objects`` at distinct uniform cells) or ``"bernoulli"`` (each cell holds
-#:   an object with probability ``object_prob``).
-#: - ``metric``, ``strict``, ``radius``: a state is "near" outer colour c if its ``metric`` distance to such
-#:   an object is ``< radius[c]`` (``strict``) or ``<= radius[c]``.
-#: - ``reward_both``, ``reward_first``: reward when near both colours 0 and 1 / only colour 0 (else 0).
-#: - ``discrete_offset``: discrete indicators use ``d = 1 .. N + discrete_offset``.
-PRESETS: dict[str, dict] = {
-    "sirl": {
-        "wind": 0.3,
-        "wind_mode": "uniform",
-        "placement": "count",
-        "object_prob": None,
-        "metric": "manhattan",
-        "strict": False,
-        "radius": (3.0, 2.0),
-        "reward_both": 1.0,
-        "reward_first": -1.0,
-        "discrete_offset": 0,
-    },
-    "levine": {
-        "wind": 0.3,
-        "wind_mode": "others",
-        "placement": "bernoulli",
-        "object_prob": 0.05,
-        "metric": "euclidean",
-        "strict": True,
-        "radius": (3.0, 2.0),
-        "reward_both": 5.0,
-        "reward_first": -10.0,
-        "discrete_offset": -1,
-    },
-}
-
-OBJECTWORLD_FEATURES = ("continuous", "discrete")
+#: Settings of each preset, and the feature kinds (the one source: :mod:`psirl.choices`, which the CLI reads).
+PRESETS = OBJECTWORLD_PRESETS
 
 
 def objectworld(
