@@ -121,26 +121,38 @@ def bench_sirl(repeats: int) -> None:
     """Full SIRL and DSIRL fits with the paper's defaults, to the stopping rule or the iteration cap."""
     import psirl.models.dsirl as deep_sirl
     import psirl.models.sirl as linear_sirl
+    from psirl.irl.first_stage import Ascent
 
     world, demos = _paper_world_and_demos()
     print("\n## Full MCEM fits on the paper's setting, paper defaults (N_0=10 doubling to 5120, m=20, K=3)")
-    header = f"{'method':<6} {'cold s':>8} {'warm s':>8} {'iters':>6} {'final N':>8} {'conv':>5} "
+    header = f"{'method':<6} {'cold s':>8} {'warm s':>8} {'reused s':>9} {'iters':>6} {'final N':>8} {'conv':>5} "
     print(header + f"{'steps':>10} {'steps/s whole fit':>18} {'steps/s first stage':>20}")
     for name, module in (("SIRL", linear_sirl), ("DSIRL", deep_sirl)):
-        walls = []
+        walls, reused = [], []
         for r in range(1 + repeats):
             t0 = time.perf_counter()
             result = module.fit(jax.random.key(10 + r), world.mdp, world.features, demos, progress=False)
             walls.append(time.perf_counter() - t0)
+        config = module.CONFIG
+        stage = module.first_stage(world.mdp, world.features, demos)
+        with Ascent(stage, m_steps=config.m_steps, learning_rate=config.learning_rate) as ascent:
+            for r in range(1 + repeats):  # the first call compiles the shared ascent
+                t0 = time.perf_counter()
+                module.fit(jax.random.key(10 + r), world.mdp, world.features, demos, progress=False, ascent=ascent)
+                reused.append(time.perf_counter() - t0)
         warm = statistics.median(walls[1:])
         n_samples = np.asarray(result.history["n_samples"])
         steps = int(n_samples.sum()) * result.config["m_steps"]
         stage_time = float(np.sum(result.history["first_stage_time"]))
         print(
-            f"{name:<6} {walls[0]:>8.2f} {warm:>8.2f} {len(n_samples):>6} {int(n_samples[-1]):>8} "
-            f"{str(result.converged):>5} {steps:>10,} {steps / warm:>18,.0f} {steps / stage_time:>20,.0f}"
+            f"{name:<6} {walls[0]:>8.2f} {warm:>8.2f} {statistics.median(reused[1:]):>9.2f} {len(n_samples):>6} "
+            f"{int(n_samples[-1]):>8} {str(result.converged):>5} {steps:>10,} {steps / warm:>18,.0f} "
+            f"{steps / stage_time:>20,.0f}"
         )
-    print("(cold: first fit in the process, compilation included; warm: median of later fits, new seeds)")
+    print(
+        "(cold: first fit in the process, compilation included; warm: median of later fits, new seeds, each "
+        "fit compiling its own first stage; reused: median of later fits sharing one Ascent, fit(..., ascent=))"
+    )
 
 
 def bench_birl(repeats: int) -> None:
@@ -228,6 +240,7 @@ def _scale_case(n: int, length: int, repeats: int) -> dict:
     t0 = time.perf_counter()
     world = objectworld(jax.random.key(0), grid_size=n, n_objects=n * n // 4)
     out["world_s"] = time.perf_counter() - t0
+    out["peak_world_mib"] = _peak_mib()
     mdp, s = world.mdp, n * n
     demos = sample_demos(jax.random.key(1), mdp, optimal_policy(mdp, world.true_reward), n=20, length=length)
     stage = linear_sirl.first_stage(mdp, world.features, demos)
@@ -241,6 +254,7 @@ def _scale_case(n: int, length: int, repeats: int) -> dict:
         t, c = _timed(ascent, w, weights, repeats=repeats)
         out.update(block=ascent.block, workers=ascent.workers, footprint_mib=stage.footprint / 2**20)
     out.update(fs_steps_s=n_samples * m / t, fs_updates_s=n_samples * m * s * length / t, fs_compile_s=c)
+    out["peak_first_stage_mib"] = _peak_mib()
     # one MCEM iteration of the SIRL driver at N_t = 512 (m = 2): the fit's memory is that of its blocks
     from psirl.irl.sirl import SIRLConfig
 
@@ -249,6 +263,7 @@ def _scale_case(n: int, length: int, repeats: int) -> dict:
         jax.random.key(5), mdp, world.features, demos, config=SIRLConfig(n0=512, max_iterations=1, m_steps=2)
     )
     out["sirl_iter512_s"] = time.perf_counter() - t0
+    out["peak_sirl_mib"] = _peak_mib()
     # MaxEnt: one 20-epoch fit
     t0 = time.perf_counter()
     fit_maxent(jax.random.key(2), mdp, world.features, demos)
@@ -273,6 +288,7 @@ def _scale_case(n: int, length: int, repeats: int) -> dict:
 
     t, c = _timed(value_and_grad, jnp.full(features.shape[1], 0.1), repeats=repeats)
     out.update(birl_grad_s=t, birl_grad_compile_s=c)
+    out["peak_birl_mib"] = _peak_mib()
     # EVD over 1000 posterior-like draws (rewards of random weights), V* included
     rewards = np.asarray(jax.random.normal(jax.random.key(4), (1000, features.shape[1])) @ features.T)
     t0 = time.perf_counter()
@@ -282,6 +298,7 @@ def _scale_case(n: int, length: int, repeats: int) -> dict:
     t0 = time.perf_counter()
     e = evd_of_rewards(evd_of, rewards)
     out.update(evd1000_s=time.perf_counter() - t0, evd_chunk=evd_of.chunk_size, evd_mean=float(np.mean(e.mean)))
+    out["peak_evd_mib"] = _peak_mib()
     evd_of_rewards(evd_of, rewards[:1])  # compiles the one-reward shape
     t0 = time.perf_counter()
     evd_of_rewards(evd_of, rewards[1:2])

@@ -32,7 +32,7 @@ import numpyro
 import numpyro.distributions as dist
 
 from psirl.mdp import Demos, TabularMDP
-from psirl.planning import _backup_steps, expected_next, propagate, soft_value_iteration
+from psirl.planning import expected_next, propagate, soft_backups, soft_value_iteration
 
 __all__ = [
     "GRADIENT_SCALES",
@@ -127,7 +127,7 @@ def maxent_reward_gradient(
     ``grad[s] = empirical[s] - sum_t d_t[s]``, ``d_t = propagate(d_{t-1} * pi_{t-1}) + starts[t]``.
     Returns ``(grad[S, B], log_g[B])``.
     """
-    values, policies = _backup_steps(mdp, reward, starts.shape[0], discount)  # V_t, t = 0..H-1
+    values, policies = soft_backups(mdp, reward, starts.shape[0], discount)  # V_t, t = 0..H-1
     if isinstance(values, list):  # short horizon: unrolled (planning.UNROLL_MAX_HORIZON)
         log_g = jnp.sum(empirical * reward, axis=0) - sum(
             jnp.sum(starts[t] * values[t], axis=0) for t in range(len(values))
@@ -139,13 +139,13 @@ def maxent_reward_gradient(
         return empirical - total, log_g
     log_g = jnp.sum(empirical * reward, axis=0) - jnp.sum(starts * values, axis=(0, 1))
 
-    def forward(carry, xs):
+    def forward(carry, t):
         d, total = carry
-        pi_prev, start_t = xs
-        d = discount * propagate(mdp, d[:, None, :] * pi_prev) + start_t
+        # indexed in place: slicing policies[:-1] and starts[1:] as scan inputs would copy them
+        d = discount * propagate(mdp, d[:, None, :] * policies[t - 1]) + starts[t]
         return (d, total + d), None
 
-    (_, total), _ = jax.lax.scan(forward, (starts[0], starts[0]), (policies, starts[1:]))
+    (_, total), _ = jax.lax.scan(forward, (starts[0], starts[0]), jnp.arange(1, starts.shape[0]))
     return empirical - total, log_g
 
 

@@ -45,6 +45,7 @@ __all__ = [
     "DENSE_MAX_STATES",
     "expected_next",
     "finite_horizon_backups",
+    "soft_backups",
     "UNROLL_MAX_HORIZON",
     "propagate",
     "value_iteration",
@@ -299,16 +300,24 @@ def finite_horizon_backups(
     time independent of ``H``). The policies are the memory footprint of a call: ``(H - 1) * S * A * B``
     floats.
     """
-    values, policies = _backup_steps(mdp, reward, horizon, discount)
+    values, policies = soft_backups(mdp, reward, horizon, discount)
     if isinstance(values, list):
         if not policies:  # horizon 1
             return jnp.stack(values), jnp.zeros((0, reward.shape[0], mdp.n_actions, reward.shape[1]), reward.dtype)
         return jnp.stack(values), jnp.stack(policies)
-    return values, policies
+    return values, policies[:-1]
 
 
-def _backup_steps(mdp: TabularMDP, reward: jax.Array, horizon: int, discount):
-    """:func:`finite_horizon_backups` as Python lists (short horizons, unrolled) or stacked arrays (scan)."""
+def soft_backups(mdp: TabularMDP, reward: jax.Array, horizon: int, discount=1.0):
+    """The backups of :func:`finite_horizon_backups` in the form that is cheapest for a caller that goes on to
+    a forward pass (the maxent gradient, :func:`psirl.likelihood.maxent_reward_gradient`).
+
+    Up to :data:`UNROLL_MAX_HORIZON` steps: Python lists ``values = [V_0 .. V_{H-1}]`` and ``policies =
+    [pi_0 .. pi_{H-2}]`` (unrolled). Beyond: arrays ``values[H, S, B]`` and ``policies[H, S, A, B]`` from one
+    ``lax.scan`` started at ``V_H = 0``, so the scan's stacked outputs are the result with no copy;
+    ``policies[H - 1]`` is the uniform ``pi_{H-1}`` (one extra ``[S, A, B]``, against an ``[H, S, B]`` copy to
+    join ``V_{H-1}`` to the stack).
+    """
     n_actions = mdp.successors.shape[1]
     v_last = reward + jnp.log(n_actions).astype(reward.dtype)
     horizon = int(horizon)
@@ -324,8 +333,8 @@ def _backup_steps(mdp: TabularMDP, reward: jax.Array, horizon: int, discount):
         v, pi = _soft_backup(reward[:, None, :] + discount * expected_next(mdp, v_next))
         return v, (v, pi)
 
-    _, (values, policies) = jax.lax.scan(backup, v_last, None, length=horizon - 1, reverse=True)
-    return jnp.concatenate([values, v_last[None]]), policies
+    _, (values, policies) = jax.lax.scan(backup, jnp.zeros_like(reward), None, length=horizon, reverse=True)
+    return values, policies
 
 
 def greedy_policy(q: jax.Array) -> jax.Array:

@@ -227,9 +227,8 @@ def test_first_stage_block_chosen_under_the_budget():
     world = objectworld(jax.random.key(0), grid_size=8, n_objects=16)
     demos = sample_demos(jax.random.key(1), world.mdp, optimal_policy(world.mdp, world.true_reward), n=10, length=6)
     stage = linear_sirl.first_stage(world.mdp, world.features, demos)
-    # the footprint is the H x S x A policies (plus smaller terms), in bytes of float32
+    # the footprint is at least the H x S x A float32 policies (XLA's own count is checked below)
     assert stage.footprint >= 4 * (6 - 1) * 64 * 5
-    assert stage.footprint <= 4 * 6 * 64 * 5 * 2
     budget = 40 * stage.footprint
     small = Ascent(stage, m_steps=3, learning_rate=0.01, memory_budget=budget)
     assert (small.chunk, small.workers) == memory.block_plan(stage.footprint, budget, max_workers=small.workers)
@@ -411,3 +410,25 @@ def test_end_to_end_64x64_reduced_sirl_fit():
     e = evd_of_rewards(evd_of, draws)
     span = float(np.ptp(np.asarray(world.true_reward))) / (1 - world.mdp.discount)
     assert e.mean.shape == (1000,) and np.all(np.isfinite(e.mean)) and e.mean.min() >= -1e-4 * span
+
+
+@pytest.mark.parametrize("length", [6, 12, 24])  # unrolled (H <= 8) and scanned paths
+def test_footprint_bounds_the_compiled_ascents_memory(length):
+    """The per-sample footprint that sizes the blocks against XLA's own count of the compiled block's
+    temporary memory (an independent reference): it must not under-count (a plan made from it would exceed
+    the budget) and should not over-count by much (blocks would be needlessly small)."""
+    import psirl.models.sirl as linear_sirl
+    from psirl.demos import optimal_policy, sample_demos
+    from psirl.irl.first_stage import Ascent
+
+    world = objectworld(jax.random.key(0), grid_size=16, n_objects=64)
+    policy = optimal_policy(world.mdp, world.true_reward)
+    demos = sample_demos(jax.random.key(1), world.mdp, policy, n=10, length=length)
+    stage = linear_sirl.first_stage(world.mdp, world.features, demos)
+    block = 64
+    w = jnp.zeros((block, stage.n_params))
+    subsets = jnp.ones((demos.n_demos, block))
+    with Ascent(stage, m_steps=5, learning_rate=0.01, chunk=block) as ascent:
+        temp = ascent._run.lower(stage.data, w, subsets).compile().memory_analysis().temp_size_in_bytes
+    assert temp <= stage.footprint * block
+    assert temp >= 0.6 * stage.footprint * block

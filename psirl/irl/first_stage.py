@@ -14,6 +14,9 @@ function serves every Monte Carlo sample size ``N_t``. The block size comes from
 stage's per-sample footprint (:mod:`psirl.memory`): for the maxent stage ``H x S x A`` floats per sample,
 the time-dependent policies that the backward pass hands to the forward pass. An :class:`Ascent` owns its
 compiled function and its thread pool; close it (or use it as a context manager) to release the threads.
+:meth:`Ascent.bind` gives an Ascent over another stage of the same kind (equal :attr:`FirstStage.signature`,
+e.g. the same reward model on another world) that shares the compiled function, so a loop over worlds or
+trials compiles once.
 
 ``grad`` is that of ``(1/|O_i|) log g(O_i | W)`` (``gradient_scale="mean"``, the default: the average
 per-demonstration log-likelihood) or of ``log g(O_i | W)`` (``"sum"``). A stage computes the sum and the
@@ -78,6 +81,10 @@ class FirstStage(NamedTuple):
     footprint : int, optional
         Bytes of working memory per sample of one gradient evaluation (sizes the blocks under a memory
         budget); ``None``: unknown, blocks of :data:`DEFAULT_CHUNK`.
+    signature : hashable, optional
+        What the functions compute, ``data`` aside: stages with equal signatures may share one compiled
+        ascent (:meth:`Ascent.bind`). :func:`maxent_first_stage` uses ``("maxent", model, discount)``;
+        ``None``: only a stage with the very same ``gradient`` and ``prepare`` functions may share.
     """
 
     gradient: Callable
@@ -87,17 +94,20 @@ class FirstStage(NamedTuple):
     prepare: Callable | None = None
     reward_fn: Callable | None = None
     footprint: int | None = None
+    signature: Any = None
 
     def reward(self, params) -> jax.Array:
-        """Rewards ``r[S, B]`` of parameter vectors ``params[B, P]``."""
+        """Rewards ``r[S, B]`` of parameter vectors ``params[B, P]`` (run op by op: a few calls per fit, and
+        no compiled function outlives the stage)."""
         if self.reward_fn is None:
             raise ValueError("this first stage has no reward function (reward_fn)")
-        return _jit_reward(self.reward_fn, self.data, jnp.asarray(params))
+        return self.reward_fn(self.data, jnp.asarray(params))
 
-
-@functools.partial(jax.jit, static_argnums=0)
-def _jit_reward(reward_fn, data, params):
-    return reward_fn(data, params)
+    def shares_functions_with(self, other: FirstStage) -> bool:
+        """Whether ``other`` computes the same functions of its data (so a compiled ascent serves both)."""
+        if self.signature is not None or other.signature is not None:
+            return self.signature == other.signature
+        return self.gradient is other.gradient and self.prepare is other.prepare
 
 
 def _flat_spec(model: rewards.RewardModel):
@@ -107,9 +117,8 @@ def _flat_spec(model: rewards.RewardModel):
     return n_params, rewards.unraveler(model)
 
 
-@functools.lru_cache(maxsize=64)
 def _maxent_functions(model: rewards.RewardModel, discount: float):
-    """The maxent first stage's functions for one reward model (shared by every world: cached)."""
+    """The maxent first stage's functions for one reward model (pure functions of the stage's data)."""
     unravel = rewards.unraveler(model)
 
     def reward_fn(data, params):
@@ -140,15 +149,20 @@ def maxent_first_stage(
     n_params, _ = _flat_spec(model)
     gradient, prepare, reward_fn = _maxent_functions(model, float(discount))
     footprint = maxent_footprint(mdp.n_states, mdp.n_actions, demos.horizon, n_params, features.dtype.itemsize)
-    return FirstStage(gradient, n_params, demos.n_demos, (mdp, features, counts), prepare, reward_fn, footprint)
+    data = (mdp, features, counts)
+    signature = ("maxent", model, float(discount))
+    return FirstStage(gradient, n_params, demos.n_demos, data, prepare, reward_fn, footprint, signature)
 
 
 def maxent_footprint(n_states: int, n_actions: int, horizon: int, n_params: int, itemsize: int = 4) -> int:
-    """Working bytes per sample of the maxent gradient: the policies ``pi_t[S, A]`` for t < H - 1 (kept from
-    the backward to the forward pass), the values and start masses ``[H, S]``, and a few ``[S]`` and
-    ``[S, A]`` temporaries of one backup (the exponentials of ``Q``)."""
+    """Working bytes per sample of the maxent gradient: the policies ``pi_t[S, A]`` (kept from the backward to
+    the forward pass; ``H`` of them on the scanned path, :func:`psirl.planning.soft_backups`), the values and
+    start masses ``[H, S]``, and a few ``[S]`` and ``[S, A]`` temporaries of one backup (the exponentials of
+    ``Q``). It matches XLA's own count of the compiled ascent's temporary memory to 0.1 % on the scanned path
+    (64x64 world, length 32; 128x128, length 64) and over-counts by about 20 % on the unrolled one
+    (``H <= 8``), so block plans made from it hold."""
     h, s, a = int(horizon), int(n_states), int(n_actions)
-    return itemsize * (max(h - 1, 0) * s * a + 2 * h * s + 3 * s * a + 6 * s + 4 * int(n_params))
+    return itemsize * (h * s * a + 2 * h * s + 3 * s * a + 6 * s + 4 * int(n_params))
 
 
 def numpyro_first_stage(
@@ -171,27 +185,30 @@ def numpyro_first_stage(
     return FirstStage(gradient, int(n_params), int(n_demos), data, None, reward)
 
 
-@functools.lru_cache(maxsize=64)
-def _ascent_fn(gradient: Callable, prepare: Callable | None, m_steps: int, learning_rate: float, gradient_scale: str):
+def _ascent_program(
+    gradient: Callable, prepare: Callable | None, m_steps: int, learning_rate: float, gradient_scale: str
+) -> Callable:
+    """``run(data, params[B, P], demo_weights[n, B]) -> (W^m, log_g, log_g_start)``: one block's m steps."""
+
     def run(data, params, demo_weights):
         context = demo_weights if prepare is None else prepare(data, demo_weights)
         # per-sample 1/|O_i| (mean scale) or 1 (sum): the step is lr * scale * grad of the sum log g
         scale = demo_scale(demo_weights, gradient_scale)
         rate = learning_rate * scale[:, None]
 
-        def body(_, p):
-            return p + rate * gradient(data, p, context)[0]
+        def body(i, carry):
+            p, log_g_start, _ = carry
+            g, log_g = gradient(data, p, context)
+            # log g at the first step's start (W^0) and at the last step's (a falling log g flags divergence)
+            return p + rate * g, jnp.where(i == 0, log_g, log_g_start), log_g
 
-        # log g is computed at the first and the last step only (a falling log g flags a diverging ascent);
-        # leaving it out of the loop lets XLA drop its computation there
-        g, log_g_start = gradient(data, params, context)
-        if m_steps == 1:
-            return params + rate * g, log_g_start * scale, log_g_start * scale
-        p = jax.lax.fori_loop(0, m_steps - 2, body, params + rate * g)
-        g, log_g = gradient(data, p, context)
-        return p + rate * g, log_g * scale, log_g_start * scale
+        # one gradient call site in one loop: XLA then reuses one set of buffers for every step (a separate
+        # first and last call each kept their own, 1.7x the working memory at 64x64, length 32)
+        nan = jnp.full(params.shape[:1], jnp.nan, params.dtype)
+        p, log_g_start, log_g = jax.lax.fori_loop(0, m_steps, body, (params, nan, nan))
+        return p, log_g * scale, log_g_start * scale
 
-    return jax.jit(run)
+    return run
 
 
 class AscentResult(NamedTuple):
@@ -254,12 +271,32 @@ class Ascent:
             block = int(chunk)
             workers = max(1, min(max_workers, self.memory_budget // max(1, block * per_sample * jax.device_count())))
         self.chunk, self.workers = block, workers
-        # compiled functions are cached per (gradient, prepare, m, lr, scale): one compilation per shape serves
-        # every Ascent and every world
-        self._run = _ascent_fn(stage.gradient, stage.prepare, int(m_steps), float(learning_rate), gradient_scale)
+        self.m_steps, self.learning_rate = int(m_steps), float(learning_rate)
+        # the compiled m-step ascent is owned by this Ascent (and the ones bind() derives from it): one
+        # compilation per block shape, whatever the world's data
+        program = _ascent_program(stage.gradient, stage.prepare, self.m_steps, self.learning_rate, gradient_scale)
+        self._run = jax.jit(program)
         self._pool: ThreadPoolExecutor | None = None
         self._lock = threading.Lock()
         self._closed = False
+
+    def bind(self, stage: FirstStage) -> Ascent:
+        """An Ascent over ``stage`` with this one's compiled function, settings and block plan (a new thread
+        pool). ``stage`` must compute the same functions (:meth:`FirstStage.shares_functions_with`); data of
+        other shapes compile once more, in the shared function. Raises ``ValueError`` otherwise."""
+        if not self.stage.shares_functions_with(stage):
+            raise ValueError(
+                "Ascent.bind: the stage computes other functions than this Ascent's "
+                f"(signature {stage.signature!r}, this Ascent's {self.stage.signature!r})"
+            )
+        if stage.n_params != self.stage.n_params:
+            raise ValueError(
+                f"Ascent.bind: the stage has {stage.n_params} parameters, this Ascent's {self.stage.n_params}"
+            )
+        other = object.__new__(Ascent)
+        other.__dict__.update(self.__dict__)
+        other.stage, other._pool, other._lock, other._closed = stage, None, threading.Lock(), False
+        return other
 
     @property
     def block(self) -> int:
@@ -296,15 +333,20 @@ class Ascent:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def __call__(self, params: jax.Array, demo_weights: jax.Array) -> AscentResult:
+    def __call__(self, params: jax.Array, demo_weights: jax.Array, *, n_valid: int | None = None) -> AscentResult:
         """``params[N, P]``, ``demo_weights[n, N]`` -> :class:`AscentResult` ``(W^m[N, P], log_g[N],
         n_nonfinite, log_g_start[N])``.
 
         Samples run in blocks of :attr:`block` (the last one padded), so the ascent compiles once for every
         ``N``; callers that pass ``N = padded_size(N)`` avoid the padding copies. ``log_g`` is the
         log-likelihood at the start of the m-th (last) ascent step, ``log_g_start`` at ``W^0``, both on the
-        gradient scale. The result does not depend on the thread
-        schedule (blocks are independent and joined in order).
+        gradient scale. The result does not depend on the thread schedule (blocks are independent and joined
+        in order).
+
+        ``n_valid``: only the first ``n_valid`` samples are wanted. The blocks covering them are run and the
+        outputs keep the input's ``N`` rows (one compiled shape for every ``n_valid``: MCEM passes arrays of a
+        fixed capacity); rows past the last run block keep ``W^0`` and get NaN ``log_g``, and ``n_nonfinite``
+        counts the first ``n_valid`` rows only.
         """
         if self._closed:
             raise RuntimeError("this Ascent is closed")
@@ -313,19 +355,26 @@ class Ascent:
         padded = -(-n // size) * size
         if padded != n:
             params, demo_weights = _pad_samples(params, demo_weights, padded)
+        wanted = n if n_valid is None else max(0, min(int(n_valid), n))
+        n_blocks = -(-wanted // size)
         place = _sample_sharding(size, jax.device_count())
 
         def run_block(i):
-            args = place(_block(params, i, size, 0), 0), place(_block(demo_weights, i, size, 1), 1)
+            args = place(_block(params, i * size, size, 0), 0), place(_block(demo_weights, i * size, size, 1), 1)
             return jax.block_until_ready(self._run(self.stage.data, *args))
 
-        n_blocks = padded // size
         pool = self._executor() if n_blocks > 1 else None
         outs = list(pool.map(run_block, range(n_blocks))) if pool else [run_block(i) for i in range(n_blocks)]
-        p, log_g, n_bad, log_g_start = _join(
-            tuple(o[0] for o in outs), tuple(o[1] for o in outs), tuple(o[2] for o in outs), n
-        )
-        return AscentResult(p, log_g, n_bad, log_g_start)
+        if n_blocks == 1 and padded == size:  # one block: its outputs are the result
+            p, log_g, log_g_start = outs[0]
+        else:  # written in order into buffers of the input's (padded) size: one compiled shape for every N
+            buffers = _buffers(params)
+            for i, out in enumerate(outs):
+                buffers = _write(buffers, out, i * size)
+            p, log_g, log_g_start = buffers
+        if padded != n:
+            p, log_g, log_g_start = p[:n], log_g[:n], log_g_start[:n]
+        return AscentResult(p, log_g, _count_nonfinite(p, wanted), log_g_start)
 
 
 @functools.partial(jax.jit, static_argnums=2)
@@ -337,16 +386,29 @@ def _pad_samples(params, demo_weights, size):
     )
 
 
-@functools.partial(jax.jit, static_argnums=(1, 2, 3))
-def _block(x, i, size, axis):
-    return jax.lax.slice_in_dim(x, i * size, (i + 1) * size, axis=axis)
+@functools.partial(jax.jit, static_argnums=(2, 3))
+def _block(x, start, size, axis):
+    # the start is traced: one compilation per (array, block) shape serves every block
+    return jax.lax.dynamic_slice_in_dim(x, start, size, axis=axis)
 
 
-@functools.partial(jax.jit, static_argnums=3)
-def _join(params, log_g, log_g_start, n):
-    p = jnp.concatenate(params)[:n]
-    n_bad = jnp.sum(~jnp.all(jnp.isfinite(p), axis=1))
-    return p, jnp.concatenate(log_g)[:n], n_bad, jnp.concatenate(log_g_start)[:n]
+@jax.jit
+def _buffers(params):
+    """Output buffers ``(W^m, log_g, log_g_start)`` of a call: ``W^0`` and NaN until blocks are written."""
+    nan = jnp.full(params.shape[:1], jnp.nan, params.dtype)
+    return jnp.array(params, copy=True), nan, nan
+
+
+@functools.partial(jax.jit, donate_argnums=0)
+def _write(buffers, out, start):
+    return tuple(jax.lax.dynamic_update_slice_in_dim(b, o, start, axis=0) for b, o in zip(buffers, out, strict=True))
+
+
+@jax.jit
+def _count_nonfinite(params, n):
+    """Rows among the first ``n`` with a non-finite entry."""
+    rows = jnp.arange(params.shape[0]) < n
+    return jnp.sum(rows & ~jnp.all(jnp.isfinite(params), axis=1))
 
 
 def _cpu_workers() -> int:

@@ -44,7 +44,7 @@ import jax.numpy as jnp
 
 from psirl import mixture as gmm
 from psirl.config import option
-from psirl.irl.first_stage import Ascent, FirstStage
+from psirl.irl.first_stage import DEFAULT_CHUNK, Ascent, FirstStage
 from psirl.likelihood import GRADIENT_SCALE_HELP, GRADIENT_SCALES
 
 __all__ = [
@@ -60,6 +60,8 @@ __all__ = [
     "next_sample_size",
     "subset_size",
     "draw_subsets",
+    "draw",
+    "capacity",
     "mixture_mean",
 ]
 
@@ -217,6 +219,7 @@ def first_stage_ascent(
     learning_rate: float,
     gradient_scale: str = "mean",
     ascent: Any = None,
+    n_valid: int | None = None,
 ):
     """The first stage ``W_i^m``: ``m`` steps ``W <- W + lambda * grad c_i log g(O_i | W)`` from each
     ``W_i^0``, with ``c_i = 1/|O_i|`` (``gradient_scale="mean"``) or 1 (``"sum"``).
@@ -236,6 +239,9 @@ def first_stage_ascent(
     ascent : Ascent, optional
         The compiled ascent for ``(stage, m_steps, learning_rate, gradient_scale)`` (a loop passes the same one
         each call to avoid recompiling); built here when not given.
+    n_valid : int, optional
+        Only the first ``n_valid`` samples are wanted (:meth:`Ascent.__call__`): MCEM passes arrays of a fixed
+        capacity, so every iteration reuses one compilation.
 
     Returns an :class:`~psirl.irl.first_stage.AscentResult` ``(W^m[N, P], log_g[N], n_nonfinite,
     log_g_start[N])``; ``log_g`` is the log-likelihood at the start of the last step, ``log_g_start`` at
@@ -244,8 +250,8 @@ def first_stage_ascent(
     if ascent is None:
         options = dict(m_steps=m_steps, learning_rate=learning_rate, gradient_scale=gradient_scale)
         with Ascent(stage, **options) as owned:
-            return owned(params, demo_weights)
-    return ascent(params, demo_weights)
+            return owned(params, demo_weights, n_valid=n_valid)
+    return ascent(params, demo_weights, n_valid=n_valid)
 
 
 def fit_em(samples: jax.Array, sample_weight: jax.Array, init_mixture: gmm.GaussianMixture, config: SIRLConfig):
@@ -277,32 +283,54 @@ def init(key: jax.Array, *, n_params: int, config: SIRLConfig = SIRLConfig()) ->
 def count_falling(log_g, log_g_start, valid):
     """Valid samples whose log g fell during the ascent, from ``log_g_start`` to ``log_g``, by more than the
     round-off tolerance ``FALLING_TOLERANCE |log_g_start| + 1e-3`` (a JAX scalar)."""
+    return _count_falling(log_g, log_g_start, valid)
+
+
+def _count_falling(log_g, log_g_start, valid):
     drop = log_g_start - log_g
     tol = FALLING_TOLERANCE * jnp.abs(log_g_start) + 1e-3
     return jnp.sum(valid & jnp.isfinite(log_g_start) & ~(drop <= tol))
 
 
 @jax.jit
-def _usable(w_m, n):
-    """Rows to fit: the first ``n`` (the rest pad the block) that are finite. Non-finite rows are zeroed,
-    because a zero weight does not cancel a NaN. Returns ``(x, weight, n_nonfinite among the first n)``."""
+def _usable(w_m, log_g, log_g_start, n):
+    """Rows to fit: the first ``n`` (the rest fill the fixed capacity) that are finite. Non-finite rows are
+    zeroed, because a zero weight does not cancel a NaN. Returns ``(x, weight, n_nonfinite among the first n,
+    mean log g of the fitted rows, n_falling)``; ``n`` is traced, so one compilation serves every ``N_t``."""
     valid = jnp.arange(w_m.shape[0]) < n
     finite = jnp.all(jnp.isfinite(w_m), axis=1)
     x = jnp.where(finite[:, None], w_m, 0.0)
-    return x, (valid & finite).astype(w_m.dtype), jnp.sum(valid & ~finite)
+    fitted = valid & finite
+    mean_log_g = jnp.sum(jnp.where(fitted, log_g, 0.0)) / jnp.sum(fitted)
+    return x, fitted.astype(w_m.dtype), jnp.sum(valid & ~finite), mean_log_g, _count_falling(log_g, log_g_start, fitted)
+
+
+def capacity(n_samples: int, config: SIRLConfig, ascent: Ascent) -> int:
+    """Rows of every iteration's arrays: ``max(N_t, n_max)`` rounded up to whole blocks
+    (:meth:`Ascent.padded_size`). A fixed size makes the draws, the first stage's bookkeeping and EM one
+    compilation each for the whole run; rows past ``N_t`` have weight 0 (and past its blocks, no ascent)."""
+    return ascent.padded_size(max(int(n_samples), int(config.n_max)))
+
+
+def draw(key: jax.Array, mixture: gmm.GaussianMixture, size: int, n_demos: int, subset: int):
+    """``size`` weight draws ``W[size, P]`` from the mixture and a demo subset ``[n_demos, size]`` for each.
+
+    Drawn in blocks of :data:`~psirl.irl.first_stage.DEFAULT_CHUNK` (``size`` must be a multiple), block ``b``
+    from ``fold_in(key, b)``: the first rows do not depend on ``size``, so the draws of an iteration do not
+    depend on the capacity (nor on ``n_max``)."""
+    if size % DEFAULT_CHUNK:
+        raise ValueError(f"draw: size {size} is not a multiple of {DEFAULT_CHUNK}")
+    return _draw(key, mixture, int(size), int(n_demos), int(subset))
 
 
 @functools.partial(jax.jit, static_argnums=(2, 3, 4))
 def _draw(key, mixture, size, n_demos, subset):
-    """``size`` weight draws from the mixture and a demo subset for each (one compiled call)."""
-    k_draw, k_subset = jax.random.split(key)
-    return gmm.sample(k_draw, mixture, size), draw_subsets(k_subset, n_demos, size, subset)
+    def one(b):
+        k_draw, k_subset = jax.random.split(jax.random.fold_in(key, b))
+        return gmm.sample(k_draw, mixture, DEFAULT_CHUNK), draw_subsets(k_subset, n_demos, DEFAULT_CHUNK, subset)
 
-
-@jax.jit
-def _mean_log_likelihood(log_g, weight):
-    valid = weight > 0
-    return jnp.sum(jnp.where(valid, log_g, 0.0)) / jnp.sum(valid)
+    w, weights = jax.vmap(one)(jnp.arange(size // DEFAULT_CHUNK))  # [blocks, chunk, P], [blocks, n, chunk]
+    return w.reshape(size, -1), jnp.moveaxis(weights, 0, 1).reshape(n_demos, size)
 
 
 def step(
@@ -324,8 +352,10 @@ def step(
         )
     key, k_step = jax.random.split(state.key)
     n = int(state.n_samples)
-    padded = ascent.padded_size(n)  # draw whole blocks: the padding samples are real draws, never used
-    w, weights = _draw(k_step, state.mixture, padded, stage.n_demos, subset_size(stage.n_demos, config.eps))
+    # every iteration's arrays have one size (the capacity): N_t rows are used, the rest are real draws that
+    # get weight 0, so the run compiles each function once
+    size = capacity(n, config, ascent)
+    w, weights = draw(k_step, state.mixture, size, stage.n_demos, subset_size(stage.n_demos, config.eps))
     w_m, log_g, _, log_g_start = first_stage_ascent(
         stage,
         w,
@@ -334,24 +364,25 @@ def step(
         learning_rate=config.learning_rate,
         gradient_scale=config.gradient_scale,
         ascent=ascent,
+        n_valid=n,
     )
     if owned:
         ascent.close()  # its worker threads (the results are already computed: Ascent waits for its blocks)
-    x, weight, n_bad = _usable(w_m, n)
+    x, weight, n_bad, mean_log_g, n_falling = _usable(w_m, log_g, log_g_start, n)
     new_mixture, em_info = fit_em(x, weight, state.mixture, config)
     change = mcem_relative_change(new_mixture, state.mixture, config.delta, stop_on=config.stop_on)
     stable = jnp.where(change < config.eps_mcem, state.stable_count + 1, 0)
     info = MCEMInfo(
         n_samples=n,
         relative_change=change,
-        mean_log_likelihood=_mean_log_likelihood(log_g, weight),
+        mean_log_likelihood=mean_log_g,
         em_iterations=em_info.n_iter,
         em_converged=em_info.converged,
         n_empty=em_info.n_empty,
         n_nonfinite=n_bad + em_info.n_nonfinite,
         wall_time=math.nan,
         first_stage_time=math.nan,
-        n_falling=count_falling(log_g, log_g_start, weight > 0),
+        n_falling=n_falling,
         em_degenerate=em_info.n_degenerate,
         em_log_likelihood=em_info.log_likelihood,
     )

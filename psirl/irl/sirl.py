@@ -32,6 +32,8 @@ from psirl.irl.mcem import (
     MCEMInfo,
     MCEMState,
     SIRLConfig,
+    capacity,
+    draw,
     draw_subsets,
     first_stage_ascent,
     fit_em,
@@ -140,9 +142,9 @@ class _TimedAscent:
     def padded_size(self, n: int) -> int:
         return self.ascent.padded_size(n)
 
-    def __call__(self, params, demo_weights):
+    def __call__(self, params, demo_weights, *, n_valid=None):
         t0 = time.perf_counter()
-        out = jax.block_until_ready(self.ascent(params, demo_weights))
+        out = jax.block_until_ready(self.ascent(params, demo_weights, n_valid=n_valid))
         self.seconds = time.perf_counter() - t0
         return out
 
@@ -199,6 +201,7 @@ def fit(
     identity: dict | None = None,
     notify: Any = None,
     memory_budget: int | str | None = None,
+    ascent: Ascent | None = None,
 ) -> SIRLResult:
     """Run MCEM to the stopping rule or ``max_iterations``.
 
@@ -235,6 +238,11 @@ def fit(
         default half the available memory, at most 2 GiB). It sets the block size, not the result: draws are made
         in whole blocks of :data:`~psirl.irl.first_stage.DEFAULT_CHUNK` whatever the budget, and blocks of 32
         or more samples give bit-identical ascents (:data:`psirl.memory.MIN_PARALLEL_BLOCK`).
+    ascent : Ascent, optional
+        A compiled first stage to reuse, e.g. from an earlier fit on another world with the same reward model
+        (:meth:`~psirl.irl.first_stage.Ascent.bind` is applied to ``stage``; its ``m_steps``, learning rate and
+        gradient scale must be the config's). The caller keeps it open; by default ``fit`` builds and closes
+        its own, compiling once per fit.
     """
     with checkpoint_lock(checkpoint):  # two runs must not share a checkpoint
         return _fit(
@@ -249,10 +257,27 @@ def fit(
             identity=identity,
             notify=notify,
             memory_budget=memory_budget,
+            ascent=ascent,
         )
 
 
-def _fit(key, stage, *, config, evd_fn, progress, state, callback, checkpoint, identity, notify, memory_budget):
+def _own_ascent(stage: FirstStage, config: SIRLConfig, memory_budget, ascent: Ascent | None):
+    """The fit's Ascent: ``ascent`` bound to ``stage`` (sharing its compiled function) or a new one."""
+    if ascent is None:
+        options = dict(m_steps=config.m_steps, learning_rate=config.learning_rate, memory_budget=memory_budget)
+        return Ascent(stage, gradient_scale=config.gradient_scale, **options)
+    wanted = (config.m_steps, config.learning_rate, config.gradient_scale)
+    given = (ascent.m_steps, ascent.learning_rate, ascent.gradient_scale)
+    if given != wanted:
+        raise ValueError(
+            f"fit: the ascent runs (m_steps, learning_rate, gradient_scale) = {given}, the config asks {wanted}"
+        )
+    return ascent.bind(stage)  # a new thread pool, closed with the fit; the compiled function stays shared
+
+
+def _fit(
+    key, stage, *, config, evd_fn, progress, state, callback, checkpoint, identity, notify, memory_budget, ascent
+):
     k_init, k_draws = jax.random.split(key)
     config_dict = dataclasses.asdict(config)
     rows: list[dict] = []
@@ -277,19 +302,13 @@ def _fit(key, stage, *, config, evd_fn, progress, state, callback, checkpoint, i
     elif state is None:
         state = init(k_init, n_params=stage.n_params, config=config)
     show = _progress(progress, config.gradient_scale)
-    with Ascent(
-        stage,
-        m_steps=config.m_steps,
-        learning_rate=config.learning_rate,
-        gradient_scale=config.gradient_scale,
-        memory_budget=memory_budget,
-    ) as compiled:
-        ascent = _TimedAscent(compiled)
+    with _own_ascent(stage, config, memory_budget, ascent) as compiled:
+        timed = _TimedAscent(compiled)
         while not state.converged and state.iteration < config.max_iterations:
             t0 = time.perf_counter()
             previous = state
-            state, info = step(state, stage, config=config, ascent=ascent)
-            state, info = _on_host(state, info, t0, ascent.seconds)
+            state, info = step(state, stage, config=config, ascent=timed)
+            state, info = _on_host(state, info, t0, timed.seconds)
             trouble = _divergence(state, info, config)
             if trouble is not None:  # stop at the first non-finite mixture; the checkpoint keeps the last good one
                 raise DivergenceError(trouble, iteration=state.iteration, info=info, state=previous, history=rows)
@@ -303,6 +322,9 @@ def _fit(key, stage, *, config, evd_fn, progress, state, callback, checkpoint, i
                 save_checkpoint(checkpoint, state, rows, config_dict, fingerprint=run_id)
             if callback is not None:
                 callback(state, info)
+        # the posterior draws: the first n_draws rows of one iteration's draw (the same compiled function)
+        size = max(capacity(state.n_samples, config, compiled), compiled.padded_size(config.n_draws))
+        draws = draw(k_draws, state.mixture, size, stage.n_demos, subset_size(stage.n_demos, config.eps))[0]
     history = {k: np.asarray([r[k] for r in rows]) for k in rows[0]} if rows else {}
-    draws = gmm.sample(k_draws, state.mixture, config.n_draws)
+    draws = draws[: config.n_draws]
     return SIRLResult(state.mixture, bool(state.converged), history, draws, state, config_dict)
