@@ -91,11 +91,13 @@ class DemoCounts(NamedTuple):
     """Per-demo sufficient statistics of the maxent form.
 
     ``visits[s, n]``: visits of demo ``n`` to ``s`` (valid steps); ``starts[t, s, n]``: 1 where demo ``n``
-    starts at ``s`` and its scoring begins at time index ``t = H - L_n``.
+    starts at ``s`` and its scoring begins at time index ``t = H - L_n``; ``start_index[n]``: that entry's
+    flat index ``t * S + s`` (:func:`weighted_counts` scatters the weights there instead of a dense product).
     """
 
     visits: jax.Array
     starts: jax.Array
+    start_index: jax.Array
 
 
 def demo_counts(demos: Demos, n_states: int, *, dtype=jnp.float32) -> DemoCounts:
@@ -108,12 +110,19 @@ def demo_counts(demos: Demos, n_states: int, *, dtype=jnp.float32) -> DemoCounts
     starts = np.zeros((horizon, n_states, n))
     offsets = horizon - mask.sum(axis=1)
     starts[offsets, states[:, 0], np.arange(n)] = 1.0
-    return DemoCounts(jnp.asarray(visits, dtype), jnp.asarray(starts, dtype))
+    start_index = (offsets * n_states + states[:, 0]).astype(np.int32)
+    return DemoCounts(jnp.asarray(visits, dtype), jnp.asarray(starts, dtype), jnp.asarray(start_index))
 
 
 def weighted_counts(counts: DemoCounts, weights: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Empirical visits ``[S, B]`` and start mass ``[H, S, B]`` of demo weights ``weights[n, B]``."""
-    return counts.visits @ weights, jnp.einsum("tsn,nb->tsb", counts.starts, weights)
+    """Empirical visits ``[S, B]`` and start mass ``[H, S, B]`` of demo weights ``weights[n, B]``.
+
+    The start mass ``sum_n starts[t, s, n] weights[n, b]`` is a scatter-add of each demo's weights at its one
+    start entry: ``O(n B)`` work instead of the dense product's ``O(H S n B)`` (a fifth of a 2-step ascent's
+    time at 128x128, length 64)."""
+    horizon, n_states = counts.starts.shape[:2]
+    mass = jnp.zeros((horizon * n_states, weights.shape[1]), weights.dtype).at[counts.start_index].add(weights)
+    return counts.visits @ weights, mass.reshape(horizon, n_states, -1)
 
 
 def maxent_reward_gradient(

@@ -55,8 +55,9 @@ CONFIG = sirl.SIRLConfig(n0=100, n_max=640, max_iterations=5, m_steps=3, eps_mce
 
 
 def test_mcem_iterations_after_the_first_trace_nothing():
-    """N_t grows 100 -> 640 over the run (256 to 768 rows in whole blocks), but every iteration's arrays have the run's capacity: after the
-    first iteration nothing is traced (draws, ascent, bookkeeping and EM reuse their compilations)."""
+    """N_t grows 100 -> 640 over the run (256 to 768 rows in whole blocks), but every iteration's arrays have
+    the run's capacity: after the first iteration nothing is traced (draws, ascent, bookkeeping and EM reuse
+    their compilations)."""
     world, demos = _world(0)
     stage = linear_sirl.first_stage(world.mdp, world.features, demos)
     counts = []
