@@ -4,7 +4,8 @@
 - :class:`Budget`: how long each method runs. Baselines have two budgets, the paper's (``maxent``,
   ``deepmaxent``: 20 epochs of plain gradient ascent at rate 0.01) and a long run towards convergence
   (``maxent_long``, ``deepmaxent_long``: Adam); SIRL and DSIRL run every paper default to the MCEM rule or
-  ``sirl_max_iterations``; BIRL samples by NUTS.
+  ``Budget.sirl.max_iterations``; BIRL samples by NUTS (``Budget.birl``).
+- :class:`BIRLSamplers`: a run's compiled BIRL programs, one per config and shapes.
 - :func:`fit_method`: one method on one world; returns a :class:`MethodFit` with the result DataTree, the
   headline reward, functions that map *new* features to rewards (for transfer) and a row of metrics.
 - :func:`trial_key`: seeds derive from the config, the trial's position and the method's name, never from
@@ -72,21 +73,22 @@ class Setting:
 
 @dataclasses.dataclass(frozen=True)
 class Budget:
-    """How long each method runs (see the module docstring). ``eps`` is SIRL/DSIRL's subset portion;
-    ``gradient_scale`` is the likelihood scale every gradient-based method ascends (MaxEnt, Deep MaxEnt, the
-    SIRL/DSIRL first stage): ``"mean"`` (default, ``(1/|O|) log g``) or ``"sum"`` (design.md section 6)."""
+    """How long each method runs (see the module docstring).
+
+    ``sirl`` is the MCEM config SIRL runs (:class:`psirl.irl.mcem.SIRLConfig`; its defaults are the
+    library's) and DSIRL runs with its model's own settings on top (:data:`psirl.models.dsirl.CONFIG`: diagonal
+    covariances); ``birl`` is BIRL's :class:`psirl.irl.birl.BIRLConfig`. An experiment shortens them with
+    configs of its own, e.g. ``Budget(sirl=SIRLConfig(max_iterations=8))``. ``gradient_scale`` is the
+    likelihood scale every gradient-based method ascends (MaxEnt, Deep MaxEnt, the SIRL/DSIRL first stage):
+    ``"mean"`` (default, ``(1/|O|) log g``) or ``"sum"`` (design.md section 6); it is the one place the scale
+    is set: it flows into ``sirl`` (whose own ``gradient_scale`` is replaced by it).
+    """
 
     long_epochs: int = 2000
     long_lr: float = 0.05
     deep_long_lr: float = 0.005
-    # the SIRL/BIRL settings an experiment may shorten: their defaults are the library's (one source)
-    sirl_max_iterations: int = SIRLConfig.max_iterations
-    sirl_n_max: int = SIRLConfig.n_max
-    eps: float = SIRLConfig.eps
-    birl_sampler: str = BIRLConfig.sampler
-    birl_chains: int = BIRLConfig.num_chains
-    birl_warmup: int = BIRLConfig.num_warmup
-    birl_draws: int = BIRLConfig.num_samples
+    sirl: SIRLConfig = SIRLConfig()
+    birl: BIRLConfig = BIRLConfig()
     #: EVD over draws uses at most this many draws (evenly spaced) per fit.
     evd_draws: int = 1000
     gradient_scale: str = SIRLConfig.gradient_scale
@@ -95,6 +97,55 @@ class Budget:
         from psirl.likelihood import check_gradient_scale
 
         check_gradient_scale(self.gradient_scale)
+        if not isinstance(self.sirl, SIRLConfig):
+            raise TypeError(f"Budget.sirl must be a SIRLConfig, got {type(self.sirl).__name__}")
+        if not isinstance(self.birl, BIRLConfig):
+            raise TypeError(f"Budget.birl must be a BIRLConfig, got {type(self.birl).__name__}")
+        if self.sirl.gradient_scale != self.gradient_scale:
+            object.__setattr__(self, "sirl", dataclasses.replace(self.sirl, gradient_scale=self.gradient_scale))
+
+    def mcem_config(self, name: str) -> SIRLConfig:
+        """The config method ``name`` (``"sirl"`` or ``"dsirl"``) runs: :attr:`sirl` with the settings in which
+        the method's model module's ``CONFIG`` differs from the library's defaults (DSIRL: its covariance type)."""
+        import psirl.models.dsirl as deep_sirl
+        import psirl.models.sirl as linear_sirl
+
+        module = {"sirl": linear_sirl, "dsirl": deep_sirl}[name]
+        library = SIRLConfig()
+        own = {
+            f.name: getattr(module.CONFIG, f.name)
+            for f in dataclasses.fields(SIRLConfig)
+            if getattr(module.CONFIG, f.name) != getattr(library, f.name)
+        }
+        return dataclasses.replace(self.sirl, **own)
+
+
+class BIRLSamplers:
+    """The BIRL samplers of one experiment run: one compiled MCMC program (:class:`psirl.irl.birl.BIRLSampler`)
+    per model, config and shapes, reused by every BIRL fit of the run's trials and worlds in this process.
+
+    Owned by the run, passed to :func:`fit_method`; not module state. Compiled programs do not cross
+    processes: a copy sent to another process (the ``process`` or ``ray`` executor) starts empty and fills
+    there.
+    """
+
+    def __init__(self):
+        self._samplers: dict = {}
+
+    def __reduce__(self):
+        return (BIRLSamplers, ())
+
+    def __len__(self) -> int:
+        return len(self._samplers)
+
+    def get(self, model, config: BIRLConfig, mdp, features, demos):
+        """The sampler for a fit of ``model`` with ``config`` on ``(mdp, features, demos)`` (built on first use)."""
+        from psirl.irl.birl import BIRLSampler, program_signature
+
+        key = (model, config, program_signature(config, mdp, features, demos))
+        if key not in self._samplers:
+            self._samplers[key] = BIRLSampler(model, config)
+        return self._samplers[key]
 
 
 class MethodFit(NamedTuple):
@@ -221,13 +272,7 @@ def _mcem(name: str, key, world, demos, budget: Budget, evd_of, progress: bool =
     from psirl.irl.sirl import mixture_mean
 
     module = deep_sirl if name == "dsirl" else linear_sirl
-    config = dataclasses.replace(
-        module.CONFIG,
-        max_iterations=budget.sirl_max_iterations,
-        n_max=budget.sirl_n_max,
-        eps=budget.eps,
-        gradient_scale=budget.gradient_scale,
-    )
+    config = budget.mcem_config(name)
     stage = module.first_stage(world.mdp, world.features, demos)
     result = module.fit(
         key,
@@ -265,18 +310,16 @@ def _mcem(name: str, key, world, demos, budget: Budget, evd_of, progress: bool =
     )
 
 
-def _birl(key, world, demos, budget: Budget, progress: bool = False) -> MethodFit:
-    from psirl.irl.birl import BIRLConfig, fit_birl
+def _birl(key, world, demos, budget: Budget, progress: bool = False, samplers: BIRLSamplers | None = None):
+    from psirl.irl.birl import fit_birl
     from psirl.irl.birl_io import birl_datatree, mcmc_diagnostics
     from psirl.models.birl import model as birl_model
 
-    config = BIRLConfig(
-        sampler=budget.birl_sampler,
-        num_chains=budget.birl_chains,
-        num_warmup=budget.birl_warmup,
-        num_samples=budget.birl_draws,
+    config = budget.birl
+    sampler = None if samplers is None else samplers.get(birl_model, config, world.mdp, world.features, demos)
+    result = fit_birl(
+        key, world.mdp, world.features, demos, model=birl_model, config=config, progress=progress, sampler=sampler
     )
-    result = fit_birl(key, world.mdp, world.features, demos, model=birl_model, config=config, progress=progress)
     tree = birl_datatree(result, demos, world.features)
     w = np.asarray(result.W).reshape(-1, np.asarray(result.W).shape[-1])
     mean_w = w.mean(axis=0)
@@ -292,7 +335,16 @@ def _birl(key, world, demos, budget: Budget, progress: bool = False) -> MethodFi
     return fit._replace(reward=fit.reward_on(world.features))
 
 
-def fit_method(name: str, key: jax.Array, world, demos, budget: Budget, *, progress: bool = False) -> MethodFit:
+def fit_method(
+    name: str,
+    key: jax.Array,
+    world,
+    demos,
+    budget: Budget,
+    *,
+    progress: bool = False,
+    samplers: BIRLSamplers | None = None,
+) -> MethodFit:
     """Fit method ``name`` (one of :data:`ALL_METHODS`) and evaluate it on ``world``'s true reward.
 
     The row holds :func:`psirl.metrics.evaluate_reward` of the headline reward (mixture mean for SIRL/DSIRL,
@@ -300,7 +352,8 @@ def fit_method(name: str, key: jax.Array, world, demos, budget: Budget, *, progr
     distributional methods ``evd_mean_draws`` / ``evd_l2_draws`` (EVD averaged over draws) and
     ``cov_diag_max`` / ``cov_diag_mean``; the diagnostics' warning codes are under ``warnings``. With
     ``progress``, long methods report as they go on stderr (SIRL/DSIRL: a line per MCEM iteration; BIRL:
-    its sampling progress).
+    its sampling progress). ``samplers`` (BIRL only): the run's :class:`BIRLSamplers`, so that BIRL fits of
+    one config on worlds of one shape compile once; without it each BIRL fit compiles its own (same draws).
     """
     from psirl.diagnostics import check
     from psirl.metrics import evaluate_reward, evd_function, evd_of_rewards
@@ -312,7 +365,7 @@ def fit_method(name: str, key: jax.Array, world, demos, budget: Budget, *, progr
     if name in ("sirl", "dsirl"):
         fit = _mcem(name, key, world, demos, budget, evd_of, progress)
     elif name == "birl":
-        fit = _birl(key, world, demos, budget, progress)
+        fit = _birl(key, world, demos, budget, progress, samplers)
     else:
         fit = _point(name, key, world, demos, budget)
     wall = time.perf_counter() - t0
@@ -419,13 +472,14 @@ def fairness_text(budget: Budget, methods=ALL_METHODS) -> list[str]:
     if any(m in methods for m in ("sirl", "dsirl")):
         parts.append(
             "SIRL and DSIRL use every paper default and stop by the MCEM rule or after "
-            f"{budget.sirl_max_iterations} iterations (N_t capped at {budget.sirl_n_max}, eps {budget.eps} "
+            f"{budget.sirl.max_iterations} iterations (N_t capped at {budget.sirl.n_max}, eps {budget.sirl.eps} "
             "unless swept); their headline EVD is that of the mixture mean, as in the paper."
         )
     if "birl" in methods:
         parts.append(
-            f"BIRL draws {budget.birl_chains} chains x {budget.birl_draws} by {budget.birl_sampler.upper()} after "
-            f"{budget.birl_warmup} warm-up steps; its headline is the posterior-mean reward."
+            f"BIRL draws {budget.birl.num_chains} chains x {budget.birl.num_samples} by "
+            f"{budget.birl.sampler.upper()} after {budget.birl.num_warmup} warm-up steps; its headline is the "
+            "posterior-mean reward."
         )
     if any(m in methods for m in ("deepmaxent", "deepmaxent_long")):
         parts.append(

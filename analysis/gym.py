@@ -33,6 +33,7 @@ from psirl.analysis import driver
 from psirl.analysis.common import (
     ALL_METHODS,
     METHOD_LABELS,
+    BIRLSamplers,
     Budget,
     config_block,
     diagnostics_tables,
@@ -47,6 +48,8 @@ from psirl.analysis.common import (
     writes_output,
 )
 from psirl.analysis.executor import Executor, InProcess
+from psirl.irl.birl import BIRLConfig
+from psirl.irl.mcem import SIRLConfig
 
 #: The reference floor: a constant reward (every action ties: a uniform policy).
 CONSTANT = "constant"
@@ -94,12 +97,8 @@ QUICK = GymConfig(
     envs=(dataclasses.replace(FROZENLAKE, n_demos=40), dataclasses.replace(TAXI, n_demos=40)),
     methods=("maxent", "sirl", "birl"),
     budget=Budget(
-        sirl_max_iterations=4,
-        sirl_n_max=160,
-        birl_sampler="policywalk",
-        birl_chains=2,
-        birl_warmup=2000,
-        birl_draws=2000,
+        sirl=SIRLConfig(max_iterations=4, n_max=160),
+        birl=BIRLConfig(sampler="policywalk", num_chains=2, num_warmup=2000, num_samples=2000),
         evd_draws=500,
     ),
     n_trials=1,
@@ -141,6 +140,8 @@ class Task(NamedTuple):
     env: EnvSpec
     trial: int
     progress: bool
+    #: the run's BIRL samplers (one compiled program per config and shapes, shared by the tasks)
+    samplers: BIRLSamplers | None = None
 
 
 def kendall(a, b) -> float:
@@ -173,7 +174,8 @@ def run_trial(task: Task) -> dict:
     rows, trees = [], {}
     base = {"env": spec.name, "trial": task.trial, "n_train": train.n_demos, "n_test": test.n_demos}
     for name in config.methods:
-        fit = fit_method(name, trial_key(config.seed, spec.name, task.trial, name), world, train, config.budget)
+        key = trial_key(config.seed, spec.name, task.trial, name)
+        fit = fit_method(name, key, world, train, config.budget, samplers=task.samplers)
         trees[name] = fit.tree
         held = evaluate_heldout(world.mdp, fit.tree, test)
         rows.append({**base, "fit": f"{spec.name} trial {task.trial}", **fit.row, **held})
@@ -207,8 +209,9 @@ def run(config: GymConfig, out, *, executor: Executor | None = None, progress: b
     out = prepare_output(out)
     executor = executor or InProcess()
     say = progress_printer(progress, "gym")
+    samplers = BIRLSamplers()
     tasks = [
-        Task(config, e, t, progress and executor.name == "inprocess")
+        Task(config, e, t, progress and executor.name == "inprocess", samplers)
         for e in config.envs
         for t in range(config.n_trials)
     ]

@@ -47,6 +47,7 @@ from psirl.analysis.common import (
     writes_output,
 )
 from psirl.analysis.executor import Executor, InProcess
+from psirl.irl.mcem import SIRLConfig
 
 SWEEPS = ("n_demos", "demo_length", "eps")
 AXIS_LABELS = {"n_demos": "number of demonstrations", "demo_length": "demonstration length", "eps": "eps"}
@@ -75,7 +76,7 @@ QUICK = HyperparameterConfig(
     demo_length=(1, 4, 16),
     eps=(0.65, 0.80, 0.95),
     n_trials=2,
-    budget=Budget(sirl_max_iterations=8),
+    budget=Budget(sirl=SIRLConfig(max_iterations=8)),
 )
 
 
@@ -89,7 +90,8 @@ class Task(NamedTuple):
 
 def _point_setting(config: HyperparameterConfig, sweep: str, value) -> tuple[Setting, Budget]:
     if sweep == "eps":
-        return config.setting, dataclasses.replace(config.budget, eps=float(value))
+        budget = config.budget
+        return config.setting, dataclasses.replace(budget, sirl=dataclasses.replace(budget.sirl, eps=float(value)))
     return dataclasses.replace(config.setting, **{sweep: int(value)}), config.budget
 
 
@@ -212,7 +214,7 @@ def _blocks(config, stats, rows, figures) -> list[dict]:
             "type": "text",
             "text": f"Paper setting ({config.setting.grid_size}x{config.setting.grid_size} objectworld, "
             f"{config.setting.n_objects} objects; {config.setting.n_demos} demos of length "
-            f"{config.setting.demo_length}, eps {config.budget.eps} unless swept); {config.n_trials} trials "
+            f"{config.setting.demo_length}, eps {config.budget.sirl.eps} unless swept); {config.n_trials} trials "
             "(random worlds), the same world at every grid point of a trial. SIRL/DSIRL at every point; MaxEnt "
             "and Deep MaxEnt (paper budget and long run) as dashed reference lines, fitted once per trial in the "
             "eps sweep, which they do not use.",

@@ -29,6 +29,7 @@ from psirl.analysis.common import (
     DISTRIBUTIONAL,
     METHOD_LABELS,
     PAIRED_BASELINE,
+    BIRLSamplers,
     Budget,
     Setting,
     config_block,
@@ -51,6 +52,7 @@ from psirl.analysis.common import (
     writes_output,
 )
 from psirl.analysis.executor import Executor, InProcess
+from psirl.irl.birl import BIRLConfig
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,13 +69,15 @@ class RecoveryConfig:
 #: The paper's scale.
 FULL = RecoveryConfig()
 #: A first look: 2 worlds, BIRL with 4 chains x 300 draws after 300 warm-up steps.
-QUICK = RecoveryConfig(n_trials=2, budget=Budget(birl_warmup=300, birl_draws=300))
+QUICK = RecoveryConfig(n_trials=2, budget=Budget(birl=BIRLConfig(num_warmup=300, num_samples=300)))
 
 
 class Task(NamedTuple):
     config: RecoveryConfig
     trial: int
     progress: bool
+    #: the run's BIRL samplers (one compiled program per config and shapes, shared by the trials)
+    samplers: BIRLSamplers | None = None
 
 
 def run_trial(task: Task) -> dict:
@@ -88,7 +92,13 @@ def run_trial(task: Task) -> dict:
     for name in config.methods:
         say(f"trial {task.trial} {name:<16} fitting ...")
         fit = fit_method(
-            name, trial_key(config.seed, task.trial, name), world, demos, config.budget, progress=task.progress
+            name,
+            trial_key(config.seed, task.trial, name),
+            world,
+            demos,
+            config.budget,
+            progress=task.progress,
+            samplers=task.samplers,
         )
         row = {"trial": task.trial, **fit.row}
         rows.append(row)
@@ -114,7 +124,8 @@ def run(config: RecoveryConfig, out, *, executor: Executor | None = None, progre
     out = prepare_output(out)
     executor = executor or InProcess()
     say = progress_printer(progress, "recovery")
-    tasks = [Task(config, t, progress and executor.name == "inprocess") for t in range(config.n_trials)]
+    samplers = BIRLSamplers()
+    tasks = [Task(config, t, progress and executor.name == "inprocess", samplers) for t in range(config.n_trials)]
     results = executor.map(run_trial, tasks, on_done=lambda i, r: say(f"trial {i + 1}/{len(tasks)} done"))
 
     rows = []

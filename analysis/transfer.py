@@ -26,6 +26,7 @@ from psirl.analysis import driver
 from psirl.analysis.common import (
     ALL_METHODS,
     METHOD_LABELS,
+    BIRLSamplers,
     Budget,
     Setting,
     config_block,
@@ -45,6 +46,7 @@ from psirl.analysis.common import (
     writes_output,
 )
 from psirl.analysis.executor import Executor, InProcess
+from psirl.irl.birl import BIRLConfig
 
 #: The no-information reference (a constant reward).
 CONSTANT = "constant"
@@ -64,13 +66,15 @@ class TransferConfig:
 
 
 FULL = TransferConfig()
-QUICK = TransferConfig(n_trials=2, n_test=3, budget=Budget(birl_warmup=300, birl_draws=300))
+QUICK = TransferConfig(n_trials=2, n_test=3, budget=Budget(birl=BIRLConfig(num_warmup=300, num_samples=300)))
 
 
 class Task(NamedTuple):
     config: TransferConfig
     trial: int
     progress: bool
+    #: the run's BIRL samplers (one compiled program per config and shapes, shared by the trials)
+    samplers: BIRLSamplers | None = None
 
 
 def run_trial(task: Task) -> dict:
@@ -86,7 +90,13 @@ def run_trial(task: Task) -> dict:
         maps.append((np.asarray(tests[0].true_reward), "test world 0: true reward"))
     for name in config.methods:
         fit = fit_method(
-            name, trial_key(config.seed, task.trial, name), world, demos, config.budget, progress=task.progress
+            name,
+            trial_key(config.seed, task.trial, name),
+            world,
+            demos,
+            config.budget,
+            progress=task.progress,
+            samplers=task.samplers,
         )
         trees[name] = fit.tree
         for j, test in enumerate(tests):
@@ -150,7 +160,8 @@ def run(config: TransferConfig, out, *, executor: Executor | None = None, progre
     out = prepare_output(out)
     executor = executor or InProcess()
     say = progress_printer(progress, "transfer")
-    tasks = [Task(config, t, progress and executor.name == "inprocess") for t in range(config.n_trials)]
+    samplers = BIRLSamplers()
+    tasks = [Task(config, t, progress and executor.name == "inprocess", samplers) for t in range(config.n_trials)]
     results = executor.map(run_trial, tasks, on_done=lambda i, r: say(f"trial {i + 1}/{len(tasks)} done"))
     rows = []
     for res in results:

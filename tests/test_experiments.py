@@ -10,10 +10,15 @@ import xarray as xr
 from psirl.analysis import hyperparameter, recovery, robustness, transfer
 from psirl.analysis.common import ALL_METHODS, METHOD_LABELS, Budget, Setting, mean_se, summarise, trial_key
 from psirl.analysis.executor import InProcess, ProcessPool, make_executor
+from psirl.irl.birl import BIRLConfig
+from psirl.irl.mcem import SIRLConfig
 
 TINY = Setting(grid_size=5, n_objects=6, n_demos=6, demo_length=4)
 TINY_BUDGET = Budget(
-    long_epochs=30, sirl_max_iterations=2, sirl_n_max=40, birl_chains=2, birl_warmup=30, birl_draws=30, evd_draws=50
+    long_epochs=30,
+    sirl=SIRLConfig(max_iterations=2, n_max=40),
+    birl=BIRLConfig(num_chains=2, num_warmup=30, num_samples=30),
+    evd_draws=50,
 )
 
 
@@ -105,11 +110,54 @@ def test_gradient_scale_flag_reaches_the_budget():
     args = parser.parse_args(["--gradient-scale", "sum", "--trials", "3"])
     config = driver.config_from_args(args, quick=recovery.QUICK, full=recovery.FULL)
     assert config.budget.gradient_scale == "sum" and config.n_trials == 3
-    assert config.budget.birl_draws == recovery.QUICK.budget.birl_draws  # the rest of the budget is kept
+    assert config.budget.birl == recovery.QUICK.budget.birl  # the rest of the budget is kept
+    assert config.budget.sirl.gradient_scale == "sum"  # the scale flows into the SIRL config
     default = driver.config_from_args(parser.parse_args([]), quick=recovery.QUICK, full=recovery.FULL)
     assert default.budget.gradient_scale == "mean"
     with pytest.raises(ValueError, match="gradient_scale must be one of"):
         Budget(gradient_scale="median")
+
+
+def test_budget_holds_the_library_configs():
+    """``Budget.sirl`` / ``Budget.birl`` are the library's configs; each method's fit config is what the
+    budget's former copied fields produced (``module.CONFIG`` with max_iterations, n_max, eps, gradient_scale)."""
+    import dataclasses
+
+    import psirl.models.dsirl as deep_sirl
+    import psirl.models.sirl as linear_sirl
+
+    assert Budget().sirl == SIRLConfig() and Budget().birl == BIRLConfig()
+    short = Budget(sirl=SIRLConfig(max_iterations=2, n_max=40, eps=0.8), gradient_scale="sum")
+    assert short.sirl.gradient_scale == "sum"  # one scale: the budget's flows into the SIRL config
+    for name, module in (("sirl", linear_sirl), ("dsirl", deep_sirl)):
+        former = dataclasses.replace(module.CONFIG, max_iterations=2, n_max=40, eps=0.8, gradient_scale="sum")
+        assert short.mcem_config(name) == former, name
+    assert short.mcem_config("dsirl").covariance_type == "diag" and short.mcem_config("sirl").covariance_type == "full"
+    with pytest.raises(TypeError, match="Budget.birl must be a BIRLConfig"):
+        Budget(birl={"num_chains": 2})
+    with pytest.raises(TypeError, match="Budget.sirl must be a SIRLConfig"):
+        Budget(sirl=BIRLConfig())
+
+
+def test_birl_trials_share_one_compiled_sampler():
+    """A run's trials fit BIRL through one sampler per config and shapes; the draws are those of fits that
+    each compile their own."""
+    import pickle
+
+    from psirl.analysis.common import BIRLSamplers
+
+    config = recovery.RecoveryConfig(setting=TINY, budget=TINY_BUDGET, methods=("birl",), n_trials=2)
+    samplers = BIRLSamplers()
+    shared = [recovery.run_trial(recovery.Task(config, t, False, samplers)) for t in range(2)]
+    assert len(samplers) == 1
+    alone = [recovery.run_trial(recovery.Task(config, t, False)) for t in range(2)]
+    for a, b in zip(shared, alone, strict=True):
+        w = a["trees"]["birl"]["posterior"]["W"].values
+        np.testing.assert_array_equal(w, b["trees"]["birl"]["posterior"]["W"].values)
+        assert a["rows"][0]["evd_mean"] == b["rows"][0]["evd_mean"]
+    assert not np.array_equal(shared[0]["trees"]["birl"]["posterior"]["W"].values, w)  # two different worlds
+    # compiled programs do not cross processes: a task sent to a worker carries an empty set of samplers
+    assert len(pickle.loads(pickle.dumps(samplers))) == 0
 
 
 def test_robustness_tiny(tmp_path):

@@ -12,11 +12,17 @@ from psirl.analysis.cli import EXPERIMENTS  # noqa: E402
 from psirl.analysis.common import Budget  # noqa: E402
 from psirl.heldout import evaluate_heldout  # noqa: E402
 from psirl.io import load_demos, load_result, load_world  # noqa: E402
+from psirl.irl.birl import BIRLConfig  # noqa: E402
+from psirl.irl.mcem import SIRLConfig  # noqa: E402
 
 TINY_LAKE = gym.EnvSpec(
     "lake4", "FrozenLake-v1", (("map_name", "4x4"), ("is_slippery", True)), n_demos=12, max_steps=20
 )
-TINY_BUDGET = Budget(sirl_max_iterations=2, sirl_n_max=40, birl_chains=2, birl_warmup=30, birl_draws=30, evd_draws=50)
+TINY_BUDGET = Budget(
+    sirl=SIRLConfig(max_iterations=2, n_max=40),
+    birl=BIRLConfig(num_chains=2, num_warmup=30, num_samples=30),
+    evd_draws=50,
+)
 
 
 def test_gym_tiny(tmp_path):

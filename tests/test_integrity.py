@@ -490,7 +490,7 @@ def test_compare_reports_progress_within_a_long_method(capsys):
     from psirl.analysis.common import Budget
 
     setting, _ = _tiny()
-    budget = Budget(sirl_max_iterations=2, sirl_n_max=40)
+    budget = Budget(sirl=sirl.SIRLConfig(max_iterations=2, n_max=40))
     config = recovery.RecoveryConfig(setting=setting, budget=budget, methods=("sirl",), n_trials=1)
     recovery.run_trial(recovery.Task(config, 0, True))
     err = capsys.readouterr().err.splitlines()
