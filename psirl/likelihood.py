@@ -32,7 +32,7 @@ import numpyro
 import numpyro.distributions as dist
 
 from psirl.mdp import Demos, TabularMDP
-from psirl.planning import expected_next, propagate, soft_backups, soft_value_iteration
+from psirl.planning import UNROLL_MAX_HORIZON, expected_next, propagate, soft_backups, soft_policy, soft_value_iteration
 
 __all__ = [
     "GRADIENT_SCALES",
@@ -136,8 +136,12 @@ def maxent_reward_gradient(
     ``grad[s] = empirical[s] - sum_t d_t[s]``, ``d_t = propagate(d_{t-1} * pi_{t-1}) + starts[t]``.
     Returns ``(grad[S, B], log_g[B])``.
     """
-    values, policies = soft_backups(mdp, reward, starts.shape[0], discount)  # V_t, t = 0..H-1
-    if isinstance(values, list):  # short horizon: unrolled (planning.UNROLL_MAX_HORIZON)
+    horizon = starts.shape[0]
+    unrolled = horizon <= UNROLL_MAX_HORIZON
+    # scanned: only the values are kept from the backward pass and the forward pass recomputes each policy
+    # from them, A times less memory than stacking the policies (and faster where memory traffic dominates)
+    values, policies = soft_backups(mdp, reward, horizon, discount, keep_policies=unrolled)  # V_t, t = 0..H-1
+    if unrolled:
         log_g = jnp.sum(empirical * reward, axis=0) - sum(
             jnp.sum(starts[t] * values[t], axis=0) for t in range(len(values))
         )
@@ -150,11 +154,12 @@ def maxent_reward_gradient(
 
     def forward(carry, t):
         d, total = carry
-        # indexed in place: slicing policies[:-1] and starts[1:] as scan inputs would copy them
-        d = discount * propagate(mdp, d[:, None, :] * policies[t - 1]) + starts[t]
+        # pi_{t-1} from V_{t-1} and V_t, indexed in place (slices as scan inputs would copy the stacks)
+        pi_prev = soft_policy(mdp, reward, values[t - 1], values[t], discount)
+        d = discount * propagate(mdp, d[:, None, :] * pi_prev) + starts[t]
         return (d, total + d), None
 
-    (_, total), _ = jax.lax.scan(forward, (starts[0], starts[0]), jnp.arange(1, starts.shape[0]))
+    (_, total), _ = jax.lax.scan(forward, (starts[0], starts[0]), jnp.arange(1, horizon))
     return empirical - total, log_g
 
 

@@ -46,6 +46,7 @@ __all__ = [
     "expected_next",
     "finite_horizon_backups",
     "soft_backups",
+    "soft_policy",
     "UNROLL_MAX_HORIZON",
     "propagate",
     "value_iteration",
@@ -308,7 +309,7 @@ def finite_horizon_backups(
     return values, policies[:-1]
 
 
-def soft_backups(mdp: TabularMDP, reward: jax.Array, horizon: int, discount=1.0):
+def soft_backups(mdp: TabularMDP, reward: jax.Array, horizon: int, discount=1.0, *, keep_policies: bool = True):
     """The backups of :func:`finite_horizon_backups` in the form that is cheapest for a caller that goes on to
     a forward pass (the maxent gradient, :func:`psirl.likelihood.maxent_reward_gradient`).
 
@@ -316,7 +317,9 @@ def soft_backups(mdp: TabularMDP, reward: jax.Array, horizon: int, discount=1.0)
     [pi_0 .. pi_{H-2}]`` (unrolled). Beyond: arrays ``values[H, S, B]`` and ``policies[H, S, A, B]`` from one
     ``lax.scan`` started at ``V_H = 0``, so the scan's stacked outputs are the result with no copy;
     ``policies[H - 1]`` is the uniform ``pi_{H-1}`` (one extra ``[S, A, B]``, against an ``[H, S, B]`` copy to
-    join ``V_{H-1}`` to the stack).
+    join ``V_{H-1}`` to the stack). ``keep_policies=False`` (scanned path only): ``policies`` is ``None`` and
+    only the values are stacked, ``A`` times less memory; a forward pass recomputes
+    ``pi_t = exp(r + discount * E[V_{t+1}] - V_t)`` from them (:func:`soft_policy`).
     """
     n_actions = mdp.successors.shape[1]
     v_last = reward + jnp.log(n_actions).astype(reward.dtype)
@@ -331,10 +334,17 @@ def soft_backups(mdp: TabularMDP, reward: jax.Array, horizon: int, discount=1.0)
 
     def backup(v_next, _):
         v, pi = _soft_backup(reward[:, None, :] + discount * expected_next(mdp, v_next))
-        return v, (v, pi)
+        return v, (v, pi) if keep_policies else v
 
-    _, (values, policies) = jax.lax.scan(backup, jnp.zeros_like(reward), None, length=horizon, reverse=True)
-    return values, policies
+    _, out = jax.lax.scan(backup, jnp.zeros_like(reward), None, length=horizon, reverse=True)
+    return out if keep_policies else (out, None)
+
+
+def soft_policy(mdp: TabularMDP, reward: jax.Array, v: jax.Array, v_next: jax.Array, discount=1.0) -> jax.Array:
+    """``pi_t[s, a, b] = exp(Q_t - V_t)``, ``Q_t = r + discount * E[V_{t+1}]``, from the values ``V_t = v`` and
+    ``V_{t+1} = v_next`` (``[S, B]``) of a finite-horizon soft backup (recomputed rather than stored)."""
+    q = reward[:, None, :] + discount * expected_next(mdp, v_next)
+    return jnp.exp(q - v[:, None, :])
 
 
 def greedy_policy(q: jax.Array) -> jax.Array:

@@ -11,8 +11,9 @@ Builders:
 
 :class:`Ascent` runs ``m`` steps ``W <- W + lr * grad`` for all samples at once, in blocks so one compiled
 function serves every Monte Carlo sample size ``N_t``. The block size comes from a memory budget and the
-stage's per-sample footprint (:mod:`psirl.memory`): for the maxent stage ``H x S x A`` floats per sample,
-the time-dependent policies that the backward pass hands to the forward pass. An :class:`Ascent` owns its
+stage's per-sample footprint (:mod:`psirl.memory`, :func:`maxent_footprint`): for the maxent stage about
+``H x S x A`` floats per sample for short demos (the policies the backward pass hands to the forward pass)
+and ``2 H x S`` for long ones (values and start masses; the policies are recomputed). An :class:`Ascent` owns its
 compiled function and its thread pool; close it (or use it as a context manager) to release the threads.
 :meth:`Ascent.bind` gives an Ascent over another stage of the same kind (equal :attr:`FirstStage.signature`,
 e.g. the same reward model on another world) that shares the compiled function, so a loop over worlds or
@@ -41,6 +42,7 @@ from numpyro.infer.util import log_density
 from psirl import memory, rewards
 from psirl.likelihood import check_gradient_scale, demo_counts, demo_scale, maxent_reward_gradient, weighted_counts
 from psirl.mdp import Demos, TabularMDP, check_demos, check_features
+from psirl.planning import UNROLL_MAX_HORIZON
 
 __all__ = [
     "FirstStage",
@@ -155,14 +157,17 @@ def maxent_first_stage(
 
 
 def maxent_footprint(n_states: int, n_actions: int, horizon: int, n_params: int, itemsize: int = 4) -> int:
-    """Working bytes per sample of the maxent gradient: the policies ``pi_t[S, A]`` (kept from the backward to
-    the forward pass; ``H`` of them on the scanned path, :func:`psirl.planning.soft_backups`), the values and
-    start masses ``[H, S]``, and a few ``[S]`` and ``[S, A]`` temporaries of one backup (the exponentials of
-    ``Q``). It matches XLA's own count of the compiled ascent's temporary memory to 0.1 % on the scanned path
-    (64x64 world, length 32; 128x128, length 64) and over-counts by about 20 % on the unrolled one
-    (``H <= 8``), so block plans made from it hold."""
+    """Working bytes per sample of the maxent gradient (:func:`psirl.likelihood.maxent_reward_gradient`).
+
+    Both paths keep the values and start masses ``[H, S]``. The unrolled one (``H <=``
+    :data:`psirl.planning.UNROLL_MAX_HORIZON`) also keeps the policies ``pi_t[S, A]`` for t < H - 1 from the
+    backward to the forward pass, plus a few ``[S, A]`` temporaries of one backup; the scanned one recomputes
+    each policy in the forward pass and needs only about three ``[S, A]`` temporaries (XLA's own count of the
+    compiled ascent's temporary memory: 3.0-3.1 ``S x A`` floats beyond the ``2 H S``, at 16x16 to 128x128;
+    a test holds the footprint against that count), so block plans made from it hold."""
     h, s, a = int(horizon), int(n_states), int(n_actions)
-    return itemsize * (h * s * a + 2 * h * s + 3 * s * a + 6 * s + 4 * int(n_params))
+    policies = max(h - 1, 0) * s * a + 3 * s * a if h <= UNROLL_MAX_HORIZON else 4 * s * a
+    return itemsize * (policies + 2 * h * s + 6 * s + 4 * int(n_params))
 
 
 def numpyro_first_stage(
