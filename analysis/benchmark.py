@@ -244,8 +244,9 @@ def _scale_case(n: int, length: int, repeats: int) -> dict:
     mdp, s = world.mdp, n * n
     demos = sample_demos(jax.random.key(1), mdp, optimal_policy(mdp, world.true_reward), n=20, length=length)
     stage = linear_sirl.first_stage(mdp, world.features, demos)
-    # first stage: m steps on one round of concurrent blocks
-    m = 20 if s * length <= 32 * 32 * 16 else 2
+    # first stage: the paper's m = 20 steps on one round of concurrent blocks (the same m on every row, so the
+    # per-update figures compare)
+    m = 20
     with Ascent(stage, m_steps=m, learning_rate=0.01) as ascent:
         n_samples = ascent.block * ascent.workers
         mix = gmm.init_mixture(jax.random.key(0), n_components=3, n_features=stage.n_params)
@@ -344,6 +345,12 @@ def bench_scale(repeats: int, sizes=(10, 32, 64, 128)) -> None:
             f"{r['birl_grad_compile_s']:.2f} | {r['evd1_s']:.3f} | {r['evaluate_reward_s']:.3f} | "
             f"{r['evd1000_s']:.1f} | {r['sirl_iter512_s']:.1f} | {r['peak_mib']:,.0f} |"
         )
+    print("\nPeak RSS (MiB) of each row's process after each part (cumulative: the process's peak so far)")
+    print("| N | H | world | + first stage | + SIRL iteration | + MaxEnt, BIRL grad | + EVD 1000 |")
+    print("|---|---|---|---|---|---|---|")
+    for r in rows:
+        parts = ("peak_world_mib", "peak_first_stage_mib", "peak_sirl_mib", "peak_birl_mib", "peak_evd_mib")
+        print(f"| {r['N']} | {r['H']} | " + " | ".join(f"{r[k]:,.0f}" for k in parts) + " |")
     base = rows[0]["fs_updates_s"] if rows else float("nan")
     for r in rows:
         print(f"N={r['N']} H={r['H']}: first-stage updates/s relative to the first row: {r['fs_updates_s'] / base:.2f}")
