@@ -74,6 +74,10 @@ def test_draws_are_made_block_by_block_independent_of_the_size():
     np.testing.assert_array_equal(s_small, s_big[:, :DEFAULT_CHUNK])
     assert np.all(np.asarray(s_big).sum(axis=0) == 6)  # every column is a subset of 6 of the 8 demos
     assert not np.array_equal(w_big[:DEFAULT_CHUNK], w_big[DEFAULT_CHUNK : 2 * DEFAULT_CHUNK])
+    part_w, part_s = mcem.draw(jax.random.key(1), mix, 3 * DEFAULT_CHUNK, 8, 6, n_valid=DEFAULT_CHUNK + 1)
+    np.testing.assert_array_equal(part_w[: 2 * DEFAULT_CHUNK], w_big[: 2 * DEFAULT_CHUNK])  # blocks 0 and 1 drawn
+    assert not np.any(np.asarray(part_w[2 * DEFAULT_CHUNK :]))  # not drawn: zeros, empty subsets
+    assert not np.any(np.asarray(part_s[:, 2 * DEFAULT_CHUNK :]))
     with pytest.raises(ValueError, match="multiple of"):
         mcem.draw(jax.random.key(1), mix, 300, 8, 6)
 

@@ -312,25 +312,39 @@ def capacity(n_samples: int, config: SIRLConfig, ascent: Ascent) -> int:
     return ascent.padded_size(max(int(n_samples), int(config.n_max)))
 
 
-def draw(key: jax.Array, mixture: gmm.GaussianMixture, size: int, n_demos: int, subset: int):
+def draw(
+    key: jax.Array, mixture: gmm.GaussianMixture, size: int, n_demos: int, subset: int, *, n_valid: int | None = None
+):
     """``size`` weight draws ``W[size, P]`` from the mixture and a demo subset ``[n_demos, size]`` for each.
 
     Drawn in blocks of :data:`~psirl.irl.first_stage.DEFAULT_CHUNK` (``size`` must be a multiple), block ``b``
     from ``fold_in(key, b)``: the first rows do not depend on ``size``, so the draws of an iteration do not
-    depend on the capacity (nor on ``n_max``)."""
+    depend on the capacity (nor on ``n_max``). ``n_valid``: only the blocks covering the first ``n_valid`` rows
+    are drawn (the rest are 0, with empty subsets); one compilation serves every ``n_valid``."""
     if size % DEFAULT_CHUNK:
         raise ValueError(f"draw: size {size} is not a multiple of {DEFAULT_CHUNK}")
-    return _draw(key, mixture, int(size), int(n_demos), int(subset))
+    n_blocks = size // DEFAULT_CHUNK
+    if n_valid is not None:
+        n_blocks = min(n_blocks, -(-int(n_valid) // DEFAULT_CHUNK))
+    return _draw(key, mixture, int(size), int(n_demos), int(subset), n_blocks)
 
 
 @functools.partial(jax.jit, static_argnums=(2, 3, 4))
-def _draw(key, mixture, size, n_demos, subset):
-    def one(b):
+def _draw(key, mixture, size, n_demos, subset, n_blocks):
+    def body(b, buffers):
+        w, weights = buffers
         k_draw, k_subset = jax.random.split(jax.random.fold_in(key, b))
-        return gmm.sample(k_draw, mixture, DEFAULT_CHUNK), draw_subsets(k_subset, n_demos, DEFAULT_CHUNK, subset)
+        w_b = gmm.sample(k_draw, mixture, DEFAULT_CHUNK)
+        s_b = draw_subsets(k_subset, n_demos, DEFAULT_CHUNK, subset)
+        start = b * DEFAULT_CHUNK
+        return (
+            jax.lax.dynamic_update_slice_in_dim(w, w_b.astype(w.dtype), start, axis=0),
+            jax.lax.dynamic_update_slice_in_dim(weights, s_b, start, axis=1),
+        )
 
-    w, weights = jax.vmap(one)(jnp.arange(size // DEFAULT_CHUNK))  # [blocks, chunk, P], [blocks, n, chunk]
-    return w.reshape(size, -1), jnp.moveaxis(weights, 0, 1).reshape(n_demos, size)
+    # a traced trip count: the work is that of the wanted blocks, the compilation one for every N_t
+    init = (jnp.zeros((size, mixture.means.shape[1]), mixture.means.dtype), jnp.zeros((n_demos, size), jnp.float32))
+    return jax.lax.fori_loop(0, n_blocks, body, init)
 
 
 def step(
@@ -355,7 +369,7 @@ def step(
     # every iteration's arrays have one size (the capacity): N_t rows are used, the rest are real draws that
     # get weight 0, so the run compiles each function once
     size = capacity(n, config, ascent)
-    w, weights = draw(k_step, state.mixture, size, stage.n_demos, subset_size(stage.n_demos, config.eps))
+    w, weights = draw(k_step, state.mixture, size, stage.n_demos, subset_size(stage.n_demos, config.eps), n_valid=n)
     w_m, log_g, _, log_g_start = first_stage_ascent(
         stage,
         w,

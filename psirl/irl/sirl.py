@@ -324,7 +324,8 @@ def _fit(
                 callback(state, info)
         # the posterior draws: the first n_draws rows of one iteration's draw (the same compiled function)
         size = max(capacity(state.n_samples, config, compiled), compiled.padded_size(config.n_draws))
-        draws = draw(k_draws, state.mixture, size, stage.n_demos, subset_size(stage.n_demos, config.eps))[0]
+        subset = subset_size(stage.n_demos, config.eps)
+        draws = draw(k_draws, state.mixture, size, stage.n_demos, subset, n_valid=config.n_draws)[0]
     history = {k: np.asarray([r[k] for r in rows]) for k in rows[0]} if rows else {}
     draws = draws[: config.n_draws]
     return SIRLResult(state.mixture, bool(state.converged), history, draws, state, config_dict)
