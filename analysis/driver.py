@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 from psirl.analysis.executor import add_executor_arguments, executor_from_args
+from psirl.choices import GRADIENT_SCALES
 
 
 def add_arguments(
@@ -27,7 +28,7 @@ def add_arguments(
         parser.add_argument("--methods", default=None, help=f"comma-separated subset of {','.join(methods)}")
     parser.add_argument(
         "--gradient-scale",
-        choices=("mean", "sum"),
+        choices=GRADIENT_SCALES,
         default=None,
         help="likelihood scale every gradient-based method ascends: the average per-demonstration (1/|O|) log g "
         "(mean, default) or the sum log g (sum); see docs/design.md",

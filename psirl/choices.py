@@ -11,11 +11,16 @@ the one source of its choices, re-exported where the library documents it.
   ``psirl demos --expert``).
 - :data:`GYM_REWARDS`: how a gymnasium environment's rewards become a true reward
   (:func:`psirl.envs.gymnasium.from_env`, ``psirl world --gym-reward``).
+- :data:`GRADIENT_SCALES`: the likelihood scales the fits ascend (:data:`psirl.likelihood.GRADIENT_SCALES`,
+  ``--gradient-scale`` of ``psirl fit``, ``psirl compare`` and ``psirl experiment``).
 """
 
 from __future__ import annotations
 
-__all__ = ["OBJECTWORLD_PRESETS", "OBJECTWORLD_FEATURES", "EXPERTS", "GYM_REWARDS"]
+__all__ = ["OBJECTWORLD_PRESETS", "OBJECTWORLD_FEATURES", "EXPERTS", "GYM_REWARDS", "GRADIENT_SCALES"]
+
+#: ``"mean"`` (default) ascends ``(1/|O|) log g(O | W)``, ``"sum"`` ascends ``log g(O | W)`` (design.md section 6).
+GRADIENT_SCALES = ("mean", "sum")
 
 #: Settings of each objectworld preset.
 #:

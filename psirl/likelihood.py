@@ -31,6 +31,7 @@ import numpy as np
 import numpyro
 import numpyro.distributions as dist
 
+from psirl import choices
 from psirl.mdp import Demos, TabularMDP
 from psirl.planning import UNROLL_MAX_HORIZON, expected_next, propagate, soft_backups, soft_policy, soft_value_iteration
 
@@ -50,8 +51,9 @@ __all__ = [
 ]
 
 
-#: The gradient scales: ``"mean"`` (default) ascends ``(1/|O|) log g(O | W)``, ``"sum"`` ascends ``log g(O | W)``.
-GRADIENT_SCALES = ("mean", "sum")
+#: The gradient scales: ``"mean"`` (default) ascends ``(1/|O|) log g(O | W)``, ``"sum"`` ascends ``log g(O | W)``
+#: (one source: :data:`psirl.choices.GRADIENT_SCALES`).
+GRADIENT_SCALES = choices.GRADIENT_SCALES
 
 #: The help text of every ``gradient_scale`` config field (SIRLConfig, PointFitConfig) and CLI option.
 GRADIENT_SCALE_HELP = (
