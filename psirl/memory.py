@@ -19,6 +19,8 @@ __all__ = [
     "BUDGET_ENV",
     "DEFAULT_FRACTION",
     "MAX_BLOCK",
+    "CACHE_BLOCK_STATES",
+    "cache_block",
     "available_bytes",
     "default_budget",
     "parse_bytes",
@@ -46,6 +48,19 @@ MIN_PARALLEL_BLOCK = 32
 #: The largest block: on 2 CPU cores blocks of 128-256 samples gave the highest first-stage throughput
 #: (about 280,000 steps/s; 512: 256,000; 5120: 156,000) on the paper's world.
 MAX_BLOCK = 256
+
+#: Cache-aware cap of a block over a world of S states: at most ``CACHE_BLOCK_STATES / S`` samples (a power of
+#: two, at least :data:`MIN_PARALLEL_BLOCK`), so one step's ``[S, A, block]`` arrays stay a few MiB. Measured
+#: (analysis/benchmark.py, 2 CPU cores, m = 20): at 128x128, length 64, blocks of 32 ran 12 % faster than 64;
+#: at 64x64, length 32, 128 ran 15 % faster than 256; smaller than 32, the short batch axis vectorises poorly.
+CACHE_BLOCK_STATES = 2**19
+
+
+def cache_block(n_states: int) -> int:
+    """The largest useful block over ``n_states`` states (:data:`CACHE_BLOCK_STATES`), within
+    ``[MIN_PARALLEL_BLOCK, MAX_BLOCK]``."""
+    fit = max(1, CACHE_BLOCK_STATES // max(1, int(n_states)))
+    return min(MAX_BLOCK, max(MIN_PARALLEL_BLOCK, 1 << (fit.bit_length() - 1)))
 
 _FALLBACK_AVAILABLE = 4 * 2**30
 _UNITS = {"": 1, "b": 1, "k": 2**10, "kb": 10**3, "kib": 2**10, "m": 2**20, "mb": 10**6, "mib": 2**20}

@@ -432,3 +432,26 @@ def test_footprint_bounds_the_compiled_ascents_memory(length):
         temp = ascent._run.lower(stage.data, w, subsets).compile().memory_analysis().temp_size_in_bytes
     assert temp <= stage.footprint * block
     assert temp >= 0.6 * stage.footprint * block
+
+
+def test_blocks_are_capped_by_the_worlds_size():
+    """The cache-aware cap (psirl.memory.cache_block): at most CACHE_BLOCK_STATES / S samples per block, a power
+    of two within [MIN_PARALLEL_BLOCK, MAX_BLOCK]; the Ascent's plan respects it under a budget that would allow
+    more, and an explicit chunk overrides it."""
+    import psirl.models.sirl as linear_sirl
+    from psirl.demos import optimal_policy, sample_demos
+    from psirl.irl.first_stage import Ascent
+
+    assert memory.cache_block(100) == memory.MAX_BLOCK
+    assert memory.cache_block(64 * 64) == memory.CACHE_BLOCK_STATES // 4096 == 128
+    assert memory.cache_block(128 * 128) == memory.MIN_PARALLEL_BLOCK == memory.cache_block(10**9)
+    world = objectworld(jax.random.key(0), grid_size=64, n_objects=16)
+    policy = optimal_policy(world.mdp, world.true_reward)
+    demos = sample_demos(jax.random.key(1), world.mdp, policy, n=4, length=3)
+    stage = linear_sirl.first_stage(world.mdp, world.features, demos)
+    assert stage.max_block == 128
+    with Ascent(stage, m_steps=1, learning_rate=0.01, memory_budget="8GiB") as capped:
+        assert capped.chunk == 128
+        assert capped.padded_size(300) == 512  # draws stay in whole 256-sample blocks
+    with Ascent(stage, m_steps=1, learning_rate=0.01, memory_budget="8GiB", chunk=256) as explicit:
+        assert explicit.chunk == 256

@@ -83,6 +83,9 @@ class FirstStage(NamedTuple):
     footprint : int, optional
         Bytes of working memory per sample of one gradient evaluation (sizes the blocks under a memory
         budget); ``None``: unknown, blocks of :data:`DEFAULT_CHUNK`.
+    max_block : int, optional
+        The largest useful block (e.g. :func:`psirl.memory.cache_block` of the world's states); ``None``:
+        :data:`DEFAULT_CHUNK`. Blocks of 32 or more samples give bit-identical ascents, so this sets speed only.
     signature : hashable, optional
         What the functions compute, ``data`` aside: stages with equal signatures may share one compiled
         ascent (:meth:`Ascent.bind`). :func:`maxent_first_stage` uses ``("maxent", model, discount)``;
@@ -97,6 +100,7 @@ class FirstStage(NamedTuple):
     reward_fn: Callable | None = None
     footprint: int | None = None
     signature: Any = None
+    max_block: int | None = None
 
     def reward(self, params) -> jax.Array:
         """Rewards ``r[S, B]`` of parameter vectors ``params[B, P]`` (run op by op: a few calls per fit, and
@@ -153,7 +157,8 @@ def maxent_first_stage(
     footprint = maxent_footprint(mdp.n_states, mdp.n_actions, demos.horizon, n_params, features.dtype.itemsize)
     data = (mdp, features, counts)
     signature = ("maxent", model, float(discount))
-    return FirstStage(gradient, n_params, demos.n_demos, data, prepare, reward_fn, footprint, signature)
+    max_block = memory.cache_block(mdp.n_states)
+    return FirstStage(gradient, n_params, demos.n_demos, data, prepare, reward_fn, footprint, signature, max_block)
 
 
 def maxent_footprint(n_states: int, n_actions: int, horizon: int, n_params: int, itemsize: int = 4) -> int:
@@ -241,8 +246,9 @@ class Ascent:
         with ``|O_i| = sum_n demo_weights[n, i]``; ``"sum"`` ascends ``log g(O_i | W)`` itself (see
         :mod:`psirl.likelihood`).
     chunk : int, optional
-        Samples per compiled call on each device. Default: the largest power of two ``<= DEFAULT_CHUNK``
-        whose working memory (``stage.footprint`` per sample) fits ``memory_budget``.
+        Samples per compiled call on each device. Default: the largest power of two ``<= DEFAULT_CHUNK`` and
+        ``<= stage.max_block`` (cache-aware) whose working memory (``stage.footprint`` per sample) fits
+        ``memory_budget``.
     memory_budget : int or str, optional
         Bytes (or ``"4GiB"``) the blocks in flight may use together; default
         :func:`psirl.memory.default_budget` (half the available memory). On a CPU backend, blocks run
@@ -267,8 +273,9 @@ class Ascent:
         per_sample = stage.footprint or 1
         max_workers = _cpu_workers()
         if chunk is None:
+            largest = min(DEFAULT_CHUNK, stage.max_block or DEFAULT_CHUNK)
             block, workers = memory.block_plan(
-                per_sample * jax.device_count(), self.memory_budget, max_block=DEFAULT_CHUNK, max_workers=max_workers
+                per_sample * jax.device_count(), self.memory_budget, max_block=largest, max_workers=max_workers
             )
         else:
             if int(chunk) < 1:
