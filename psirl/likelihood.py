@@ -120,8 +120,9 @@ def weighted_counts(counts: DemoCounts, weights: jax.Array) -> tuple[jax.Array, 
     """Empirical visits ``[S, B]`` and start mass ``[H, S, B]`` of demo weights ``weights[n, B]``.
 
     The start mass ``sum_n starts[t, s, n] weights[n, b]`` is a scatter-add of each demo's weights at its one
-    start entry: ``O(n B)`` work instead of the dense product's ``O(H S n B)`` (a fifth of a 2-step ascent's
-    time at 128x128, length 64)."""
+    start entry: ``O(n B)`` work instead of the dense product's ``O(H S n B)`` (it is computed once per
+    ascent, so the measured first-stage throughput at 128x128, length 64 did not change: 2.25e7 vs 2.26e7
+    sample-state-horizon updates/s with m = 2)."""
     horizon, n_states = counts.starts.shape[:2]
     mass = jnp.zeros((horizon * n_states, weights.shape[1]), weights.dtype).at[counts.start_index].add(weights)
     return counts.visits @ weights, mass.reshape(horizon, n_states, -1)

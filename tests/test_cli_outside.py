@@ -9,17 +9,13 @@ import pytest
 
 gym = pytest.importorskip("gymnasium")
 
+from test_cli import run  # noqa: E402
+
 from psirl.cli import main  # noqa: E402
 from psirl.demos import noisy_policy, rollout  # noqa: E402
 from psirl.io import load_demos, load_result, load_world  # noqa: E402
 
 LAKE = ["--gym", "FrozenLake-v1", "--gym-kwargs", '{"map_name": "4x4", "is_slippery": true}']
-
-
-def run(capsys, *argv):
-    code = main([str(a) for a in argv])
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 @pytest.fixture(scope="module")

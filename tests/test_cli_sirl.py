@@ -5,16 +5,11 @@ import json
 import numpy as np
 import pytest
 import xarray as xr
+from test_cli import run
 
 from psirl.cli import main
 
 SMALL_MCEM = ["--max-iterations", "2", "--n-max", "20", "--draws", "50"]
-
-
-def run(capsys, *argv):
-    code = main([str(a) for a in argv])
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 @pytest.fixture(scope="module")
