@@ -48,6 +48,8 @@ __all__ = [
     "soft_backups",
     "soft_policy",
     "UNROLL_MAX_HORIZON",
+    "UNROLL_MAX_FANIN",
+    "WRITTEN_OUT_MIN_ELEMENTS",
     "propagate",
     "value_iteration",
     "optimal_q",
@@ -62,6 +64,20 @@ __all__ = [
 #: successive approximation on the successor table above (analysis/benchmark.py, ``--only solve``: on 2 CPU
 #: cores the iterative path overtakes the dense one between 256 and 1024 states for a batch of 256 policies).
 DENSE_MAX_STATES = 512
+
+#: Sparse sums over at most this many actions (:func:`propagate`) or predecessors per state are written out
+#: term by term when the arrays outgrow the cache (at least :data:`WRITTEN_OUT_MIN_ELEMENTS` state-batch
+#: entries ``S x B``): XLA fuses the terms into one loop over ``[S, B]`` rows instead of materialising the
+#: ``[S, J, B]`` / ``[S, I, B]`` intermediates of a batched einsum over tiny ``A x J`` matrices and a padded
+#: gather. On 2 CPU cores (in-process A/B of the maxent first stage, m = 20 / 4) this was 1.28x faster at
+#: 32x32 (length 16, 256 samples per block) and at 128x128 (length 64, 32 per block) with results equal up to
+#: float summation order; at 10x10 (length 5) it ran 1.07x faster but its extra terms compiled 0.25 s longer
+#: per fit, more than they saved, so cache-sized arrays keep the einsum.
+UNROLL_MAX_FANIN = 16
+
+#: The smallest ``S x B`` for which :func:`propagate` writes its sums out (see :data:`UNROLL_MAX_FANIN`):
+#: 2^17 floats, 512 KiB per ``[S, B]`` array and 2.5 MiB per ``[S, 5, B]``, beyond a core's share of cache.
+WRITTEN_OUT_MIN_ELEMENTS = 2**17
 
 #: Relative tolerance of the iterative policy-evaluation / occupancy solve: stop when the bound on the
 #: remaining error, ``gamma / (1 - gamma) * max_s |x_new - x|``, is below ``tol * max_s |x|`` (or at round-off).
@@ -104,18 +120,42 @@ def expected_next(mdp: TabularMDP, values: jax.Array) -> jax.Array:
 def propagate(mdp: TabularMDP, mass: jax.Array) -> jax.Array:
     """Push state-action mass ``mass[s, a, b]`` through the dynamics; returns next-state mass ``[S, B]``.
 
-    ``d'[s'] = sum_{s, a} mass[s, a] T[s, a, s']``, computed by a gather over the predecessor table (a
-    scatter-add is several times slower on CPU).
+    ``d'[s'] = sum_{s, a} mass[s, a] T[s, a, s']``: per ``(s, j)`` pair ``sum_a probs[s, a, j] mass[s, a]``,
+    then a gather over the predecessor table (a scatter-add is several times slower on CPU). For arrays
+    beyond the cache both sums are written out term by term (:data:`UNROLL_MAX_FANIN`).
     """
-    n_states, _, n_union = mdp.union_probs.shape
-    per_pair = jnp.einsum("saj,sab->sjb", mdp.union_probs, mass).reshape(n_states * n_union, -1)
-    return _gather_predecessors(mdp, per_pair)
+    n_states, n_actions, n_union = mdp.union_probs.shape
+    written_out = _written_out(n_states, mass.shape[-1])
+    if written_out and n_actions <= UNROLL_MAX_FANIN:
+        per_pair = mdp.union_probs[:, 0, :, None] * mass[:, 0, None, :]
+        for a in range(1, n_actions):
+            per_pair = per_pair + mdp.union_probs[:, a, :, None] * mass[:, a, None, :]
+    else:
+        per_pair = jnp.einsum("saj,sab->sjb", mdp.union_probs, mass)
+    return _gather_predecessors(mdp, per_pair.reshape(n_states * n_union, -1), written_out=written_out)
 
 
-def _gather_predecessors(mdp: TabularMDP, per_pair: jax.Array) -> jax.Array:
+def _written_out(n_states: int, n_batch: int) -> bool:
+    """Whether sums over ``[S, ..., B]`` arrays are written out term by term (:data:`WRITTEN_OUT_MIN_ELEMENTS`)."""
+    return n_states * n_batch >= WRITTEN_OUT_MIN_ELEMENTS
+
+
+def _gather_predecessors(mdp: TabularMDP, per_pair: jax.Array, *, written_out: bool | None = None) -> jax.Array:
     """``sum`` of ``per_pair[(s, j), b]`` over the pairs leading to each state: ``[S, B]``."""
-    # the pad index S * J is out of range: "fill" reads it as 0 (no copy of per_pair with a zero row)
-    return per_pair.at[mdp.predecessors].get(mode="fill", fill_value=0).sum(axis=1)
+    pred = mdp.predecessors
+    if written_out is None:
+        written_out = _written_out(pred.shape[0], per_pair.shape[1])
+    if not written_out or pred.shape[1] > UNROLL_MAX_FANIN:
+        # the pad index S * J is out of range: "fill" reads it as 0 (no copy of per_pair with a zero row)
+        return per_pair.at[pred].get(mode="fill", fill_value=0).sum(axis=1)
+    # one whole-row gather per predecessor slot, summed: XLA fuses them into one loop over [S, B] (no
+    # [S, I, B] intermediate, no per-element bounds check); pad slots read row 0 and are masked to 0
+    valid = pred < per_pair.shape[0]
+    index = jnp.where(valid, pred, 0)
+    total = jnp.where(valid[:, 0, None], per_pair.at[index[:, 0]].get(mode="promise_in_bounds"), 0)
+    for i in range(1, pred.shape[1]):
+        total = total + jnp.where(valid[:, i, None], per_pair.at[index[:, i]].get(mode="promise_in_bounds"), 0)
+    return total
 
 
 def _soft_backup(q: jax.Array) -> tuple[jax.Array, jax.Array]:

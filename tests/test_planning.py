@@ -692,3 +692,57 @@ def test_make_demos_ignores_padding():
     np.testing.assert_array_equal(demos.states, [[0, 3, 0], [1, 2, 3]])
     np.testing.assert_array_equal(demos.actions, [[1, 0, 0], [0, 1, 1]])
     np.testing.assert_array_equal(demos.lengths, [2, 3])
+
+
+@pytest.mark.parametrize("written_out", [True, False])
+@pytest.mark.parametrize(
+    "n_states, n_actions, hub",
+    [
+        (6, 3, False),  # few actions and predecessors: the written-out sums when the arrays are large
+        (7, 20, False),  # more actions than UNROLL_MAX_FANIN: the einsum over actions
+        (24, 2, True),  # every state leads to state 0: more predecessors than UNROLL_MAX_FANIN, the padded gather
+    ],
+)
+def test_propagate_matches_dense_on_every_path(n_states, n_actions, hub, written_out, monkeypatch):
+    from psirl import planning
+
+    # the written-out sums are chosen for S x B >= WRITTEN_OUT_MIN_ELEMENTS: a threshold of 0 selects them here
+    monkeypatch.setattr(planning, "WRITTEN_OUT_MIN_ELEMENTS", 0 if written_out else planning.WRITTEN_OUT_MIN_ELEMENTS)
+    rng = np.random.default_rng(n_states * 100 + n_actions)
+    t = rng.dirichlet(np.ones(n_states), size=(n_states, n_actions))
+    t[t < 0.1] = 0.0
+    if hub:
+        t[:, :, 0] += 0.5
+    t /= t.sum(axis=2, keepdims=True)
+    mass = rng.random((n_states, n_actions, 3))
+    with jax.enable_x64(True):
+        mdp = from_dense(t, 0.9, dtype=jnp.float64)
+        assert (n_actions > planning.UNROLL_MAX_FANIN) == (n_actions == 20)
+        assert (mdp.predecessors.shape[1] > planning.UNROLL_MAX_FANIN) == hub
+        n_pairs = mdp.union_probs.shape[0] * mdp.union_probs.shape[2]
+        if n_actions < 20:  # in-degrees differ, so padded predecessor slots exist (the masked reads are tested)
+            assert len(set(np.sum(np.asarray(mdp.predecessors) < n_pairs, axis=1))) > 1
+        got = np.asarray(planning.propagate(mdp, jnp.asarray(mass)))
+    np.testing.assert_allclose(got, np.einsum("sab,sap->pb", mass, t), rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(got.sum(axis=0), mass.sum(axis=(0, 1)), rtol=1e-12)  # mass is conserved
+
+
+def test_written_out_first_stage_matches_einsum(monkeypatch):
+    """The maxent gradient through the written-out sums equals the einsum path's (float64, an objectworld)."""
+    from psirl import planning
+    from psirl.envs import objectworld
+    from psirl.likelihood import maxent_reward_gradient
+
+    with jax.enable_x64(True):
+        world = objectworld(jax.random.key(0), grid_size=6, n_objects=6)
+        mdp = world.mdp._replace(**{k: getattr(world.mdp, k).astype(jnp.float64) for k in ("probs", "union_probs")})
+        horizon = 12
+        reward = jax.random.normal(jax.random.key(1), (36, 4), dtype=jnp.float64)
+        starts = jnp.zeros((horizon, 36, 4), jnp.float64).at[0, 3].set(1.0).at[5, 20].set(2.0)
+        empirical = jnp.ones((36, 4), jnp.float64)
+        results = []
+        for threshold in (planning.WRITTEN_OUT_MIN_ELEMENTS, 0):
+            monkeypatch.setattr(planning, "WRITTEN_OUT_MIN_ELEMENTS", threshold)
+            results.append(maxent_reward_gradient(mdp, reward, empirical, starts))
+    for a, b in zip(*results, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
