@@ -59,6 +59,12 @@ __all__ = [
 #: blocks are used when the memory budget requires it. MCEM draws samples in whole blocks of this size.
 DEFAULT_CHUNK = memory.MAX_BLOCK
 
+#: XLA compile options of the compiled ascent on a CPU backend: let LLVM use 512-bit vectors where the CPU has
+#: them (AVX-512; elsewhere the widest available). On the 2-core AVX-512 development machine this made the
+#: ascent 1.08x faster at 10x10 (length 5, 256 samples) and 1.05x at 128x128 (length 64, 32 samples), with
+#: the same compile time (in-process A/B, medians of 21 and 3 calls).
+CPU_COMPILER_OPTIONS = {"xla_cpu_prefer_vector_width": 512}
+
 
 class FirstStage(NamedTuple):
     """A batched likelihood gradient over flat parameters.
@@ -287,7 +293,8 @@ class Ascent:
         # the compiled m-step ascent is owned by this Ascent (and the ones bind() derives from it): one
         # compilation per block shape, whatever the world's data
         program = _ascent_program(stage.gradient, stage.prepare, self.m_steps, self.learning_rate, gradient_scale)
-        self._run = jax.jit(program)
+        options = dict(CPU_COMPILER_OPTIONS) if jax.default_backend() == "cpu" else None
+        self._run = jax.jit(program, compiler_options=options)
         self._pool: ThreadPoolExecutor | None = None
         self._lock = threading.Lock()
         self._closed = False
