@@ -28,12 +28,15 @@ import jax.numpy as jnp
 import numpy as np
 
 
-def _timed(fn, *args, repeats: int):
+def _timed(fn, *args, repeats: int, min_time: float = 1.0, max_calls: int = 200):
+    """``(median, compile)`` of ``fn(*args)``: the median of at least ``repeats`` calls after the first, and of
+    more (up to ``max_calls``) until they add up to ``min_time`` seconds, so that calls of a few milliseconds
+    are not timed from three samples of a shared machine's noise; compile = first call minus the median."""
     t0 = time.perf_counter()
     jax.block_until_ready(fn(*args))
     first = time.perf_counter() - t0
-    times = []
-    for _ in range(repeats):
+    times: list[float] = []
+    while len(times) < repeats or (sum(times) < min_time and len(times) < max_calls):
         t0 = time.perf_counter()
         jax.block_until_ready(fn(*args))
         times.append(time.perf_counter() - t0)
@@ -155,6 +158,39 @@ def bench_sirl(repeats: int) -> None:
     )
 
 
+def bench_numpy_maxent(repeats: int, checkout: str) -> None:
+    """The N = 10 target of issue 9: a SIRL fit (paper defaults, each fit compiling its own ascent) against one
+    20-epoch MaxEnt fit of the widely used NumPy implementation, interleaved in this process.
+
+    ``checkout`` is a local clone of github.com/MatthewJA/Inverse-Reinforcement-Learning (not shipped with
+    psirl; nothing is fetched): its ``irl.maxent.irl`` runs on the paper world's dense ``T[s, a, s']`` and the
+    same 20 demos, learning rate 0.01 as in its objectworld example."""
+    import psirl.models.sirl as linear_sirl
+    from psirl.mdp import dense_transitions
+
+    sys.path.insert(0, os.path.abspath(checkout))
+    from irl import maxent as numpy_maxent  # the checkout's module
+
+    world, demos = _paper_world_and_demos()
+    transitions = np.asarray(dense_transitions(world.mdp), dtype=np.float64)
+    features = np.asarray(world.features, dtype=np.float64)
+    states = np.asarray(demos.states)
+    trajectories = np.stack([states, np.asarray(demos.actions), np.zeros_like(states)], axis=-1)  # (T, L, 3)
+    linear_sirl.fit(jax.random.key(9), world.mdp, world.features, demos, progress=False)  # compiles the rest
+    reference, fits = [], []
+    for r in range(repeats):
+        np.random.seed(r)  # noqa: NPY002 (the reference draws its initial weights from the global generator)
+        t0 = time.perf_counter()
+        numpy_maxent.irl(features, transitions.shape[1], world.mdp.discount, transitions, trajectories, 20, 0.01)
+        reference.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        linear_sirl.fit(jax.random.key(10 + r), world.mdp, world.features, demos, progress=False)
+        fits.append(time.perf_counter() - t0)
+    ref, fit = statistics.median(reference), statistics.median(fits)
+    print("\n## N = 10 target: SIRL fit vs the NumPy MaxEnt (MatthewJA), 20 epochs, interleaved")
+    print(f"NumPy MaxEnt 20 epochs: {ref:.2f} s; SIRL fit, paper defaults: {fit:.2f} s; ratio {fit / ref:.2f}")
+
+
 def bench_birl(repeats: int) -> None:
     """BIRL by NUTS and by PolicyWalk on the paper's world: 4 chains x 1000 draws (one run each; ``repeats``
     is not used, a run is long). Wall time includes compilation; "compile" is the wall time of the same fit
@@ -218,6 +254,19 @@ def bench_birl(repeats: int) -> None:
         )
 
 
+def _ladder_problem(n: int, length: int):
+    """``(world, demos, stage)`` of a ladder row: objectworld N x N with N^2/4 objects, 20 optimal demos, SIRL's
+    first stage."""
+    import psirl.models.sirl as linear_sirl
+    from psirl.demos import optimal_policy, sample_demos
+    from psirl.envs import objectworld
+
+    world = objectworld(jax.random.key(0), grid_size=n, n_objects=n * n // 4)
+    policy = optimal_policy(world.mdp, world.true_reward)
+    demos = sample_demos(jax.random.key(1), world.mdp, policy, n=20, length=length)
+    return world, demos, linear_sirl.first_stage(world.mdp, world.features, demos)
+
+
 def _scale_case(n: int, length: int, repeats: int) -> dict:
     """One rung of the scale ladder, in this process (see :func:`bench_scale`)."""
     from numpyro.infer.util import log_density
@@ -245,16 +294,41 @@ def _scale_case(n: int, length: int, repeats: int) -> dict:
     demos = sample_demos(jax.random.key(1), mdp, optimal_policy(mdp, world.true_reward), n=20, length=length)
     stage = linear_sirl.first_stage(mdp, world.features, demos)
     # first stage: the paper's m = 20 steps on one round of concurrent blocks (the same m on every row, so the
-    # per-update figures compare)
+    # per-update figures compare). The 10x10, length-5 reference is timed in this process too, alternating with
+    # this row's calls, so the ratio of the two is measured in one run (a shared machine's speed drifts by tens
+    # of percent between the rows' processes).
     m = 20
-    with Ascent(stage, m_steps=m, learning_rate=0.01) as ascent:
-        n_samples = ascent.block * ascent.workers
-        mix = gmm.init_mixture(jax.random.key(0), n_components=3, n_features=stage.n_params)
-        w = gmm.sample(jax.random.key(1), mix, n_samples)
-        weights = draw_subsets(jax.random.key(2), demos.n_demos, n_samples, 19)
-        t, c = _timed(ascent, w, weights, repeats=repeats)
+    reference = _ladder_problem(10, 5) if (n, length) != (10, 5) else None
+
+    def ascent_case(stage_, demos_):
+        ascent_ = Ascent(stage_, m_steps=m, learning_rate=0.01)
+        n_samples_ = ascent_.block * ascent_.workers
+        mix = gmm.init_mixture(jax.random.key(0), n_components=3, n_features=stage_.n_params)
+        w = gmm.sample(jax.random.key(1), mix, n_samples_)
+        weights = draw_subsets(jax.random.key(2), demos_.n_demos, n_samples_, 19)
+        return ascent_, n_samples_, (w, weights)
+
+    ascent, n_samples, args = ascent_case(stage, demos)
+    with ascent:
+        t, c = _timed(ascent, *args, repeats=1, min_time=0.0)
+        times = [t]
+        ref_rates = []
+        if reference is not None:
+            _, ref_demos, ref_stage = reference
+            ref_s = 100
+            ref_ascent, ref_n, ref_args = ascent_case(ref_stage, ref_demos)
+            with ref_ascent:
+                for r in range(repeats):
+                    ref_t, _ = _timed(ref_ascent, *ref_args, repeats=3)
+                    ref_rates.append(ref_n * m * ref_s * 5 / ref_t)
+                    if r:
+                        times.append(_timed(ascent, *args, repeats=1, min_time=0.0)[0])
+        else:
+            times = [_timed(ascent, *args, repeats=repeats)[0]]
+        t = statistics.median(times)
         out.update(block=ascent.block, workers=ascent.workers, footprint_mib=stage.footprint / 2**20)
     out.update(fs_steps_s=n_samples * m / t, fs_updates_s=n_samples * m * s * length / t, fs_compile_s=c)
+    out["fs_ref_updates_s"] = statistics.median(ref_rates) if ref_rates else out["fs_updates_s"]
     out["peak_first_stage_mib"] = _peak_mib()
     # one MCEM iteration of the SIRL driver at N_t = 512 (m = 2): the fit's memory is that of its blocks
     from psirl.irl.sirl import SIRLConfig
@@ -351,9 +425,11 @@ def bench_scale(repeats: int, sizes=(10, 32, 64, 128)) -> None:
     for r in rows:
         parts = ("peak_world_mib", "peak_first_stage_mib", "peak_sirl_mib", "peak_birl_mib", "peak_evd_mib")
         print(f"| {r['N']} | {r['H']} | " + " | ".join(f"{r[k]:,.0f}" for k in parts) + " |")
-    base = rows[0]["fs_updates_s"] if rows else float("nan")
     for r in rows:
-        print(f"N={r['N']} H={r['H']}: first-stage updates/s relative to the first row: {r['fs_updates_s'] / base:.2f}")
+        print(
+            f"N={r['N']} H={r['H']}: first-stage updates/s relative to 10x10, length 5 timed alternately in the "
+            f"same process: {r['fs_updates_s'] / r['fs_ref_updates_s']:.2f} ({r['fs_ref_updates_s']:.3g} there)"
+        )
 
 
 def bench_cli(repeats: int) -> None:
@@ -394,6 +470,12 @@ def main(argv=None) -> None:
     parser.add_argument("--scale", action="store_true", help="the scale ladder (N = 10, 32, 64, 128) instead")
     parser.add_argument("--sizes", default="10,32,64,128", help="grid sides of the scale ladder")
     parser.add_argument("--repeats", type=int, default=None, help="timing repeats (default 7, --quick 3)")
+    parser.add_argument(
+        "--numpy-maxent",
+        default=None,
+        metavar="DIR",
+        help="a local clone of MatthewJA/Inverse-Reinforcement-Learning: time its 20-epoch MaxEnt against a SIRL fit",
+    )
     parser.add_argument("--scale-case", default=None, help=argparse.SUPPRESS)  # "N,length": one rung, JSON out
     args = parser.parse_args(argv)
     repeats = args.repeats if args.repeats is not None else (3 if args.quick else 7)
@@ -409,6 +491,8 @@ def main(argv=None) -> None:
     print(f"jax {jax.__version__} on {jax.devices()[0].platform}, {jax.device_count()} device(s); repeats={repeats}")
     for name in args.only.split(","):
         BENCHES[name.strip()](repeats if name != "sirl" else (1 if args.quick else 2))
+    if args.numpy_maxent is not None:
+        bench_numpy_maxent(repeats, args.numpy_maxent)
     print(f"\npeak resident memory: {_peak_mib():,.0f} MiB")
 
 

@@ -140,3 +140,24 @@ def test_fit_with_a_shared_ascent_matches_a_fresh_fit():
     for a, b in zip(fresh.mixture, shared.mixture, strict=True):
         np.testing.assert_array_equal(a, b)
     np.testing.assert_array_equal(fresh.draws, shared.draws)
+
+
+def test_ascent_falls_back_when_jaxlib_rejects_a_speed_option(monkeypatch):
+    """An XLA option this jaxlib does not know makes the ascent compile without the options (a warning) and give
+    the same results up to float rounding."""
+    from psirl.irl import first_stage
+
+    world = objectworld(jax.random.key(0), grid_size=4, n_objects=4)
+    demos = sample_demos(jax.random.key(1), world.mdp, optimal_policy(world.mdp, world.true_reward), n=6, length=4)
+    stage = linear_sirl.first_stage(world.mdp, world.features, demos)
+    params = jax.random.normal(jax.random.key(2), (32, stage.n_params))
+    weights = jnp.ones((demos.n_demos, 32))
+    with Ascent(stage, m_steps=3, learning_rate=0.05) as plain:
+        expected = plain(params, weights)
+    monkeypatch.setattr(first_stage, "CPU_COMPILER_OPTIONS", {"xla_cpu_no_such_option_psirl": True})
+    with Ascent(stage, m_steps=3, learning_rate=0.05) as ascent:
+        with pytest.warns(RuntimeWarning, match="without its XLA speed options"):
+            got = ascent(params, weights)
+    # the options change float rounding only (vector widths, fusion boundaries)
+    np.testing.assert_allclose(got.params, expected.params, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(got.log_g, expected.log_g, rtol=1e-5)

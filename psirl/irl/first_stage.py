@@ -30,6 +30,7 @@ import functools
 import math
 import os
 import threading
+import warnings
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, NamedTuple
@@ -59,11 +60,19 @@ __all__ = [
 #: blocks are used when the memory budget requires it. MCEM draws samples in whole blocks of this size.
 DEFAULT_CHUNK = memory.MAX_BLOCK
 
-#: XLA compile options of the compiled ascent on a CPU backend: let LLVM use 512-bit vectors where the CPU has
-#: them (AVX-512; elsewhere the widest available). On the 2-core AVX-512 development machine this made the
-#: ascent 1.08x faster at 10x10 (length 5, 256 samples) and 1.05x at 128x128 (length 64, 32 samples), with
-#: the same compile time (in-process A/B, medians of 21 and 3 calls).
+#: XLA compile options of every compiled ascent on a CPU backend: let LLVM use 512-bit vectors where the CPU
+#: has them (AVX-512; elsewhere the widest available). On the 2-core AVX-512 development machine this made the
+#: ascent 1.16x faster at 10x10 (length 5, 2 x 256 samples) and 1.06x at 128x128 (length 64, 2 x 32), with
+#: the same compile time and bit-identical results (in-process A/B, medians of 21 and 3 calls).
 CPU_COMPILER_OPTIONS = {"xla_cpu_prefer_vector_width": 512}
+
+#: Added for stages whose gradient is unrolled over time (maxent, ``H <=`` UNROLL_MAX_HORIZON): XLA's YNNPACK
+#: fusions take single dots only, not the reductions and elementwise tails around them. Same machine and A/B:
+#: 1.34x faster at 10x10, length 5 and 1.14x at 32x32, length 5, bit-identical, about 0.08 s longer to
+#: compile; the scanned gradient ran 0.84-0.93x as fast with it (32x32 / 128x128), so it is not used there.
+#: The option is experimental in XLA: where a jaxlib does not know an option, the ascent compiles without
+#: the options (with a warning) instead of failing.
+UNROLLED_CPU_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"}
 
 
 class FirstStage(NamedTuple):
@@ -92,6 +101,9 @@ class FirstStage(NamedTuple):
     max_block : int, optional
         The largest useful block (e.g. :func:`psirl.memory.cache_block` of the world's states); ``None``:
         :data:`DEFAULT_CHUNK`. Blocks of 32 or more samples give bit-identical ascents, so this sets speed only.
+    compiler_options : dict, optional
+        XLA CPU compile options that suit this stage's program, added to :data:`CPU_COMPILER_OPTIONS` on a CPU
+        backend (speed only; e.g. :data:`UNROLLED_CPU_COMPILER_OPTIONS` for short maxent demos).
     signature : hashable, optional
         What the functions compute, ``data`` aside: stages with equal signatures may share one compiled
         ascent (:meth:`Ascent.bind`). :func:`maxent_first_stage` uses ``("maxent", model, discount)``;
@@ -107,6 +119,7 @@ class FirstStage(NamedTuple):
     footprint: int | None = None
     signature: Any = None
     max_block: int | None = None
+    compiler_options: dict | None = None
 
     def reward(self, params) -> jax.Array:
         """Rewards ``r[S, B]`` of parameter vectors ``params[B, P]`` (run op by op: a few calls per fit, and
@@ -164,7 +177,10 @@ def maxent_first_stage(
     data = (mdp, features, counts)
     signature = ("maxent", model, float(discount))
     max_block = memory.cache_block(mdp.n_states)
-    return FirstStage(gradient, n_params, demos.n_demos, data, prepare, reward_fn, footprint, signature, max_block)
+    options = UNROLLED_CPU_COMPILER_OPTIONS if demos.horizon <= UNROLL_MAX_HORIZON else None
+    return FirstStage(
+        gradient, n_params, demos.n_demos, data, prepare, reward_fn, footprint, signature, max_block, options
+    )
 
 
 def maxent_footprint(n_states: int, n_actions: int, horizon: int, n_params: int, itemsize: int = 4) -> int:
@@ -225,6 +241,43 @@ def _ascent_program(
         return p, log_g * scale, log_g_start * scale
 
     return run
+
+
+def _compiler_options(stage: FirstStage) -> dict | None:
+    """The XLA options of a stage's compiled ascent: :data:`CPU_COMPILER_OPTIONS` and the stage's own, on CPU."""
+    if jax.default_backend() != "cpu":
+        return None
+    return {**CPU_COMPILER_OPTIONS, **(stage.compiler_options or {})}
+
+
+class _CompiledAscent:
+    """``jax.jit(program)`` with XLA compile options, falling back to none where this jaxlib rejects one (the
+    options set speed, and float rounding at most)."""
+
+    def __init__(self, program: Callable, options: dict | None):
+        self._program, self._lock = program, threading.Lock()
+        self._fn = jax.jit(program, compiler_options=options) if options else jax.jit(program)
+        self._plain = not options
+
+    def lower(self, *args):
+        """The jitted program's ``lower`` (``.compile().memory_analysis()`` in the footprint test)."""
+        return self._fn.lower(*args)
+
+    def __call__(self, *args):
+        try:
+            return self._fn(*args)
+        except jax.errors.JaxRuntimeError as err:
+            if self._plain or "compile option" not in str(err):
+                raise
+            with self._lock:
+                if not self._plain:
+                    warnings.warn(
+                        f"first stage compiled without its XLA speed options ({err}); results differ by rounding only",
+                        RuntimeWarning,
+                        stacklevel=2,
+                    )
+                    self._fn, self._plain = jax.jit(self._program), True
+            return self._fn(*args)
 
 
 class AscentResult(NamedTuple):
@@ -293,8 +346,7 @@ class Ascent:
         # the compiled m-step ascent is owned by this Ascent (and the ones bind() derives from it): one
         # compilation per block shape, whatever the world's data
         program = _ascent_program(stage.gradient, stage.prepare, self.m_steps, self.learning_rate, gradient_scale)
-        options = dict(CPU_COMPILER_OPTIONS) if jax.default_backend() == "cpu" else None
-        self._run = jax.jit(program, compiler_options=options)
+        self._run = _CompiledAscent(program, _compiler_options(stage))
         self._pool: ThreadPoolExecutor | None = None
         self._lock = threading.Lock()
         self._closed = False
