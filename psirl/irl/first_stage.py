@@ -66,13 +66,17 @@ DEFAULT_CHUNK = memory.MAX_BLOCK
 #: the same compile time and bit-identical results (in-process A/B, medians of 21 and 3 calls).
 CPU_COMPILER_OPTIONS = {"xla_cpu_prefer_vector_width": 512}
 
-#: Added for stages whose gradient is unrolled over time (maxent, ``H <=`` UNROLL_MAX_HORIZON): XLA's YNNPACK
-#: fusions take single dots only, not the reductions and elementwise tails around them. Same machine and A/B:
-#: 1.34x faster at 10x10, length 5 and 1.14x at 32x32, length 5, bit-identical, about 0.08 s longer to
-#: compile; the scanned gradient ran 0.84-0.93x as fast with it (32x32 / 128x128), so it is not used there.
+#: Added for stages whose gradient is unrolled over time (maxent, ``H <=`` UNROLL_MAX_HORIZON) on worlds of at
+#: most :data:`UNROLLED_OPTIONS_MAX_STATES` states: XLA's YNNPACK fusions take single dots only, not the
+#: reductions and elementwise tails around them. Same machine, in-process A/B at length 5: 1.34x faster at
+#: 10x10, 1.14x at 32x32 and 1.19x at 64x64, bit-identical, about 0.08 s longer to compile; at 128x128 it
+#: ran 0.68x as fast, and the scanned gradient (longer demos) 0.84-0.93x (32x32, 128x128), so neither uses it.
 #: The option is experimental in XLA: where a jaxlib does not know an option, the ascent compiles without
 #: the options (with a warning) instead of failing.
 UNROLLED_CPU_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"}
+
+#: The largest world that gets :data:`UNROLLED_CPU_COMPILER_OPTIONS`.
+UNROLLED_OPTIONS_MAX_STATES = 4096
 
 
 class FirstStage(NamedTuple):
@@ -177,7 +181,8 @@ def maxent_first_stage(
     data = (mdp, features, counts)
     signature = ("maxent", model, float(discount))
     max_block = memory.cache_block(mdp.n_states)
-    options = UNROLLED_CPU_COMPILER_OPTIONS if demos.horizon <= UNROLL_MAX_HORIZON else None
+    unrolled_small = demos.horizon <= UNROLL_MAX_HORIZON and mdp.n_states <= UNROLLED_OPTIONS_MAX_STATES
+    options = UNROLLED_CPU_COMPILER_OPTIONS if unrolled_small else None
     return FirstStage(
         gradient, n_params, demos.n_demos, data, prepare, reward_fn, footprint, signature, max_block, options
     )
