@@ -69,10 +69,11 @@ DENSE_MAX_STATES = 512
 #: term by term when the arrays outgrow the cache (at least :data:`WRITTEN_OUT_MIN_ELEMENTS` state-batch
 #: entries ``S x B``): XLA fuses the terms into one loop over ``[S, B]`` rows instead of materialising the
 #: ``[S, J, B]`` / ``[S, I, B]`` intermediates of a batched einsum over tiny ``A x J`` matrices and a padded
-#: gather. On 2 CPU cores (in-process A/B of the maxent first stage, m = 20 / 4) this was 1.28x faster at
-#: 32x32 (length 16, 256 samples per block) and at 128x128 (length 64, 32 per block) with results equal up to
-#: float summation order; at 10x10 (length 5) it ran 1.07x faster but its extra terms compiled 0.25 s longer
-#: per fit, more than they saved, so cache-sized arrays keep the einsum.
+#: gather. On 2 CPU cores (in-process A/B of the maxent first stage, m = 20 / 4) this was 1.22-1.28x faster at
+#: 32x32 (length 16, 256 samples per block), 1.17x at 64x64 (length 32, 128) and 1.20-1.28x at 128x128
+#: (length 64, 32), with results equal up to float summation order; at 10x10 (length 5) it ran 1.07x faster
+#: but its extra terms compiled 0.25 s longer per fit, more than they saved, so cache-sized arrays keep the
+#: einsum.
 UNROLL_MAX_FANIN = 16
 
 #: The smallest ``S x B`` for which :func:`propagate` writes its sums out (see :data:`UNROLL_MAX_FANIN`):
