@@ -274,7 +274,6 @@ def _scale_case(n: int, length: int, repeats: int) -> dict:
     import psirl.models.birl as birl_model
     import psirl.models.sirl as linear_sirl
     from psirl import mixture as gmm
-    from psirl.demos import optimal_policy, sample_demos
     from psirl.envs import objectworld
     from psirl.irl.birl import planning_iterations
     from psirl.irl.first_stage import Ascent
@@ -290,9 +289,8 @@ def _scale_case(n: int, length: int, repeats: int) -> dict:
     world = objectworld(jax.random.key(0), grid_size=n, n_objects=n * n // 4)
     out["world_s"] = time.perf_counter() - t0
     out["peak_world_mib"] = _peak_mib()
+    world, demos, stage = _ladder_problem(n, length)
     mdp, s = world.mdp, n * n
-    demos = sample_demos(jax.random.key(1), mdp, optimal_policy(mdp, world.true_reward), n=20, length=length)
-    stage = linear_sirl.first_stage(mdp, world.features, demos)
     # first stage: the paper's m = 20 steps on one round of concurrent blocks (the same m on every row, so the
     # per-update figures compare). The 10x10, length-5 reference is timed in this process too, alternating with
     # this row's calls, so the ratio of the two is measured in one run (a shared machine's speed drifts by tens
@@ -314,13 +312,13 @@ def _scale_case(n: int, length: int, repeats: int) -> dict:
         times = [t]
         ref_rates = []
         if reference is not None:
-            _, ref_demos, ref_stage = reference
-            ref_s = 100
+            ref_world, ref_demos, ref_stage = reference
             ref_ascent, ref_n, ref_args = ascent_case(ref_stage, ref_demos)
+            ref_updates = ref_n * m * ref_world.mdp.n_states * ref_demos.horizon
             with ref_ascent:
                 for r in range(repeats):
                     ref_t, _ = _timed(ref_ascent, *ref_args, repeats=3)
-                    ref_rates.append(ref_n * m * ref_s * 5 / ref_t)
+                    ref_rates.append(ref_updates / ref_t)
                     if r:
                         times.append(_timed(ascent, *args, repeats=1, min_time=0.0)[0])
         else:
