@@ -254,14 +254,15 @@ def bench_birl(repeats: int) -> None:
         )
 
 
-def _ladder_problem(n: int, length: int):
-    """``(world, demos, stage)`` of a ladder row: objectworld N x N with N^2/4 objects, 20 optimal demos, SIRL's
-    first stage."""
+def _ladder_problem(n: int, length: int, world=None):
+    """``(world, demos, stage)`` of a ladder row: objectworld N x N with N^2/4 objects (``world`` if given, else
+    built), 20 optimal demos, SIRL's first stage."""
     import psirl.models.sirl as linear_sirl
     from psirl.demos import optimal_policy, sample_demos
     from psirl.envs import objectworld
 
-    world = objectworld(jax.random.key(0), grid_size=n, n_objects=n * n // 4)
+    if world is None:
+        world = objectworld(jax.random.key(0), grid_size=n, n_objects=n * n // 4)
     policy = optimal_policy(world.mdp, world.true_reward)
     demos = sample_demos(jax.random.key(1), world.mdp, policy, n=20, length=length)
     return world, demos, linear_sirl.first_stage(world.mdp, world.features, demos)
@@ -289,7 +290,7 @@ def _scale_case(n: int, length: int, repeats: int) -> dict:
     world = objectworld(jax.random.key(0), grid_size=n, n_objects=n * n // 4)
     out["world_s"] = time.perf_counter() - t0
     out["peak_world_mib"] = _peak_mib()
-    world, demos, stage = _ladder_problem(n, length)
+    world, demos, stage = _ladder_problem(n, length, world)  # the world just timed, not a third build
     mdp, s = world.mdp, n * n
     # first stage: the paper's m = 20 steps on one round of concurrent blocks (the same m on every row, so the
     # per-update figures compare). The 10x10, length-5 reference is timed in this process too, alternating with

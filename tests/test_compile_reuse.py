@@ -142,7 +142,14 @@ def test_fit_with_a_shared_ascent_matches_a_fresh_fit():
     np.testing.assert_array_equal(fresh.draws, shared.draws)
 
 
-def test_ascent_falls_back_when_jaxlib_rejects_a_speed_option(monkeypatch):
+@pytest.mark.parametrize(
+    "options",
+    [
+        {"xla_cpu_no_such_option_psirl": True},  # an option this jaxlib does not know
+        {"xla_cpu_prefer_vector_width": "wide"},  # a value it rejects
+    ],
+)
+def test_ascent_falls_back_when_jaxlib_rejects_a_speed_option(monkeypatch, options):
     """An XLA option this jaxlib does not know makes the ascent compile without the options (a warning) and give
     the same results up to float rounding."""
     from psirl.irl import first_stage
@@ -154,7 +161,7 @@ def test_ascent_falls_back_when_jaxlib_rejects_a_speed_option(monkeypatch):
     weights = jnp.ones((demos.n_demos, 32))
     with Ascent(stage, m_steps=3, learning_rate=0.05) as plain:
         expected = plain(params, weights)
-    monkeypatch.setattr(first_stage, "CPU_COMPILER_OPTIONS", {"xla_cpu_no_such_option_psirl": True})
+    monkeypatch.setattr(first_stage, "CPU_COMPILER_OPTIONS", options)
     with Ascent(stage, m_steps=3, learning_rate=0.05) as ascent:
         with pytest.warns(RuntimeWarning, match="without its XLA speed options"):
             got = ascent(params, weights)

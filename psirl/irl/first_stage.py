@@ -272,7 +272,9 @@ class _CompiledAscent:
         try:
             return self._fn(*args)
         except jax.errors.JaxRuntimeError as err:
-            if self._plain or "compile option" not in str(err):
+            # jaxlib names an option it does not know ("No such compile option") or a value it rejects ("While
+            # setting option ..."); any other error is the program's own
+            if self._plain or not any(m in str(err) for m in ("compile option", "setting option")):
                 raise
             with self._lock:
                 if not self._plain:
