@@ -47,8 +47,18 @@ __all__ = [
     "maxent_log_likelihood",
     "causal_log_likelihood",
     "maxent_reward_gradient",
+    "KEEP_POLICIES_MAX_STATES",
     "trajectory_likelihood",
 ]
+
+#: The unrolled maxent gradient (``H <=`` :data:`psirl.planning.UNROLL_MAX_HORIZON`) keeps the backward pass's
+#: policies for the forward pass on worlds of at most this many states; on larger worlds it keeps only the
+#: values (each backup written out, :func:`psirl.planning.soft_backup_values`) and the forward pass recomputes
+#: each policy, as the scanned path does. Measured on 2 CPU cores, in-process A/B of the first stage at length
+#: 5: 1.33x faster at 128x128 (2 x 32 samples), but 0.61-0.63x at 32x32 and 64x64, where the kept policies
+#: go with XLA's single-dot fusion option (:data:`psirl.irl.first_stage.UNROLLED_CPU_COMPILER_OPTIONS`, used
+#: on the same worlds).
+KEEP_POLICIES_MAX_STATES = 4096
 
 
 #: The gradient scales: ``"mean"`` (default) ascends ``(1/|O|) log g(O | W)``, ``"sum"`` ascends ``log g(O | W)``
@@ -141,16 +151,19 @@ def maxent_reward_gradient(
     """
     horizon = starts.shape[0]
     unrolled = horizon <= UNROLL_MAX_HORIZON
-    # scanned: only the values are kept from the backward pass and the forward pass recomputes each policy
-    # from them, A times less memory than stacking the policies (and faster where memory traffic dominates)
-    values, policies = soft_backups(mdp, reward, horizon, discount, keep_policies=unrolled)  # V_t, t = 0..H-1
+    # scanned, or unrolled on a large world: only the values are kept from the backward pass and the forward
+    # pass recomputes each policy from them, A times less memory than keeping the policies (and faster where
+    # memory traffic dominates)
+    keep = unrolled and mdp.n_states <= KEEP_POLICIES_MAX_STATES
+    values, policies = soft_backups(mdp, reward, horizon, discount, keep_policies=keep)  # V_t, t = 0..H-1
     if unrolled:
         log_g = jnp.sum(empirical * reward, axis=0) - sum(
             jnp.sum(starts[t] * values[t], axis=0) for t in range(len(values))
         )
         d = total = starts[0]
         for t in range(1, len(values)):
-            d = discount * propagate(mdp, d[:, None, :] * policies[t - 1]) + starts[t]
+            pi = policies[t - 1] if keep else soft_policy(mdp, reward, values[t - 1], values[t], discount)
+            d = discount * propagate(mdp, d[:, None, :] * pi) + starts[t]
             total = total + d
         return empirical - total, log_g
     log_g = jnp.sum(empirical * reward, axis=0) - jnp.sum(starts * values, axis=(0, 1))

@@ -727,22 +727,47 @@ def test_propagate_matches_dense_on_every_path(n_states, n_actions, hub, written
     np.testing.assert_allclose(got.sum(axis=0), mass.sum(axis=(0, 1)), rtol=1e-12)  # mass is conserved
 
 
-def test_written_out_first_stage_matches_einsum(monkeypatch):
-    """The maxent gradient through the written-out sums equals the einsum path's (float64, an objectworld)."""
+@pytest.mark.parametrize("written_out", [True, False])
+@pytest.mark.parametrize("n_states, n_actions", [(6, 3), (7, 20)])  # 20 actions: past UNROLL_MAX_FANIN, einsum
+def test_soft_backup_values_matches_dense(n_states, n_actions, written_out, monkeypatch):
+    """One values-only soft backup, written out or not, against the dense float64 ``logsumexp_a (r + T V')``."""
     from psirl import planning
+
+    monkeypatch.setattr(planning, "WRITTEN_OUT_MIN_ELEMENTS", 0 if written_out else planning.WRITTEN_OUT_MIN_ELEMENTS)
+    rng = np.random.default_rng(n_states * 10 + n_actions)
+    t = np.zeros((n_states, n_actions, n_states))
+    for state in range(n_states):  # 2 or 3 successors per state: union rows of unequal width, some padded
+        near = rng.choice(n_states, size=2 + state % 2, replace=False)
+        t[state][:, near] = rng.dirichlet(np.ones(len(near)), size=n_actions)
+    reward = rng.normal(size=(n_states, 3)) * 5.0
+    v_next = rng.normal(size=(n_states, 3)) * 50.0  # large values: the max shift must keep exp finite
+    with jax.enable_x64(True):
+        mdp = from_dense(t, 0.9, dtype=jnp.float64)
+        assert mdp.union_probs.shape[2] == 3  # a sparse table; states with 2 successors have a padded slot
+        got = np.asarray(planning.soft_backup_values(mdp, jnp.asarray(reward), jnp.asarray(v_next), 0.7))
+    q = reward[:, None, :] + 0.7 * np.einsum("sap,pb->sab", t, v_next)
+    np.testing.assert_allclose(got, logsumexp(q, axis=1), rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("horizon", [5, 12])  # unrolled and scanned gradient
+def test_written_out_first_stage_matches_einsum(horizon, monkeypatch):
+    """The maxent gradient through the written-out sums and backups, with the unrolled path's policies kept or
+    recomputed (KEEP_POLICIES_MAX_STATES), equals the einsum path's (float64, an objectworld)."""
+    from psirl import likelihood, planning
     from psirl.envs import objectworld
     from psirl.likelihood import maxent_reward_gradient
 
     with jax.enable_x64(True):
         world = objectworld(jax.random.key(0), grid_size=6, n_objects=6)
         mdp = world.mdp._replace(**{k: getattr(world.mdp, k).astype(jnp.float64) for k in ("probs", "union_probs")})
-        horizon = 12
         reward = jax.random.normal(jax.random.key(1), (36, 4), dtype=jnp.float64)
-        starts = jnp.zeros((horizon, 36, 4), jnp.float64).at[0, 3].set(1.0).at[5, 20].set(2.0)
+        starts = jnp.zeros((horizon, 36, 4), jnp.float64).at[0, 3].set(1.0).at[4, 20].set(2.0)
         empirical = jnp.ones((36, 4), jnp.float64)
         results = []
-        for threshold in (planning.WRITTEN_OUT_MIN_ELEMENTS, 0):
+        for threshold, keep in ((planning.WRITTEN_OUT_MIN_ELEMENTS, 10**9), (0, 10**9), (0, 0)):
             monkeypatch.setattr(planning, "WRITTEN_OUT_MIN_ELEMENTS", threshold)
+            monkeypatch.setattr(likelihood, "KEEP_POLICIES_MAX_STATES", keep)
             results.append(maxent_reward_gradient(mdp, reward, empirical, starts))
-    for a, b in zip(*results, strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+    for other in results[1:]:
+        for a, b in zip(results[0], other, strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)

@@ -412,8 +412,12 @@ def test_end_to_end_64x64_reduced_sirl_fit():
     assert e.mean.shape == (1000,) and np.all(np.isfinite(e.mean)) and e.mean.min() >= -1e-4 * span
 
 
-@pytest.mark.parametrize("length", [6, 12, 24])  # unrolled (H <= 8) and scanned paths
-def test_footprint_bounds_the_compiled_ascents_memory(length):
+# unrolled (H <= 8) and scanned paths; 65x65 with 32 samples: written-out backups, and the unrolled path
+# recomputes its policies (more than KEEP_POLICIES_MAX_STATES states)
+@pytest.mark.parametrize(
+    ("grid", "length", "block"), [(16, 6, 64), (16, 12, 64), (16, 24, 64), (65, 6, 32), (65, 12, 32)]
+)
+def test_footprint_bounds_the_compiled_ascents_memory(grid, length, block):
     """The per-sample footprint that sizes the blocks against XLA's own count of the compiled block's
     temporary memory (an independent reference): it must not under-count (a plan made from it would exceed
     the budget) and should not over-count by much (blocks would be needlessly small)."""
@@ -421,11 +425,10 @@ def test_footprint_bounds_the_compiled_ascents_memory(length):
     from psirl.demos import optimal_policy, sample_demos
     from psirl.irl.first_stage import Ascent
 
-    world = objectworld(jax.random.key(0), grid_size=16, n_objects=64)
+    world = objectworld(jax.random.key(0), grid_size=grid, n_objects=grid * grid // 4)
     policy = optimal_policy(world.mdp, world.true_reward)
     demos = sample_demos(jax.random.key(1), world.mdp, policy, n=10, length=length)
     stage = linear_sirl.first_stage(world.mdp, world.features, demos)
-    block = 64
     w = jnp.zeros((block, stage.n_params))
     subsets = jnp.ones((demos.n_demos, block))
     with Ascent(stage, m_steps=5, learning_rate=0.01, chunk=block) as ascent:

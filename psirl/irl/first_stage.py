@@ -41,7 +41,14 @@ import numpy as np
 from numpyro.infer.util import log_density
 
 from psirl import memory, rewards
-from psirl.likelihood import check_gradient_scale, demo_counts, demo_scale, maxent_reward_gradient, weighted_counts
+from psirl.likelihood import (
+    KEEP_POLICIES_MAX_STATES,
+    check_gradient_scale,
+    demo_counts,
+    demo_scale,
+    maxent_reward_gradient,
+    weighted_counts,
+)
 from psirl.mdp import Demos, TabularMDP, check_demos, check_features
 from psirl.planning import UNROLL_MAX_HORIZON
 
@@ -75,8 +82,9 @@ CPU_COMPILER_OPTIONS = {"xla_cpu_prefer_vector_width": 512}
 #: the options (with a warning) instead of failing.
 UNROLLED_CPU_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"}
 
-#: The largest world that gets :data:`UNROLLED_CPU_COMPILER_OPTIONS`.
-UNROLLED_OPTIONS_MAX_STATES = 4096
+#: The largest world that gets :data:`UNROLLED_CPU_COMPILER_OPTIONS`: the worlds on which the unrolled gradient
+#: keeps its policies (:data:`psirl.likelihood.KEEP_POLICIES_MAX_STATES`), the program the option suits.
+UNROLLED_OPTIONS_MAX_STATES = KEEP_POLICIES_MAX_STATES
 
 
 class FirstStage(NamedTuple):
@@ -193,10 +201,13 @@ def maxent_footprint(n_states: int, n_actions: int, horizon: int, n_params: int,
 
     Both paths keep the values and start masses ``[H, S]``. The unrolled one (``H <=``
     :data:`psirl.planning.UNROLL_MAX_HORIZON`) also keeps the policies ``pi_t[S, A]`` for t < H - 1 from the
-    backward to the forward pass, plus a few ``[S, A]`` temporaries of one backup; the scanned one recomputes
-    each policy in the forward pass and needs only about three ``[S, A]`` temporaries (XLA's own count of the
-    compiled ascent's temporary memory: 3.0-3.1 ``S x A`` floats beyond the ``2 H S``, at 16x16 to 128x128;
-    a test holds the footprint against that count), so block plans made from it hold."""
+    backward to the forward pass, plus a few ``[S, A]`` temporaries of one backup; on worlds of more than
+    :data:`psirl.likelihood.KEEP_POLICIES_MAX_STATES` states it recomputes them instead, but XLA's schedule of
+    the unrolled steps keeps about as much (4.3-6.7 ``S x A`` floats beyond the ``2 H S`` at lengths 5-8, 65x65
+    and 128x128), so the count stays. The scanned one recomputes each policy in the forward pass and needs only
+    about three ``[S, A]`` temporaries (XLA's own count of the compiled ascent's temporary memory: 1.7-3.1
+    ``S x A`` floats beyond the ``2 H S``, at 16x16 to 128x128; a test holds the footprint against that count),
+    so block plans made from it hold."""
     h, s, a = int(horizon), int(n_states), int(n_actions)
     policies = max(h - 1, 0) * s * a + 3 * s * a if h <= UNROLL_MAX_HORIZON else 4 * s * a
     return itemsize * (policies + 2 * h * s + 6 * s + 4 * int(n_params))
