@@ -33,7 +33,15 @@ import numpyro.distributions as dist
 
 from psirl import choices
 from psirl.mdp import Demos, TabularMDP
-from psirl.planning import UNROLL_MAX_HORIZON, expected_next, propagate, soft_backups, soft_policy, soft_value_iteration
+from psirl.planning import (
+    UNROLL_MAX_HORIZON,
+    expected_next,
+    propagate,
+    soft_backups,
+    soft_policy,
+    soft_value_iteration,
+    writes_out,
+)
 
 __all__ = [
     "GRADIENT_SCALES",
@@ -47,14 +55,15 @@ __all__ = [
     "maxent_log_likelihood",
     "causal_log_likelihood",
     "maxent_reward_gradient",
-    "KEEP_POLICIES_MAX_STATES",
     "trajectory_likelihood",
+    "KEEP_POLICIES_MAX_STATES",
 ]
 
 #: The unrolled maxent gradient (``H <=`` :data:`psirl.planning.UNROLL_MAX_HORIZON`) keeps the backward pass's
-#: policies for the forward pass on worlds of at most this many states; on larger worlds it keeps only the
-#: values (each backup written out, :func:`psirl.planning.soft_backup_values`) and the forward pass recomputes
-#: each policy, as the scanned path does. Measured on 2 CPU cores, in-process A/B of the first stage at length
+#: policies for the forward pass on worlds of at most this many states; on larger worlds, when its backups are
+#: written out (:func:`psirl.planning.writes_out`: a batch of samples, not MaxEnt's single reward), it keeps
+#: only the values (:func:`psirl.planning.soft_backup_values`) and the forward pass recomputes each policy, as
+#: the scanned path does. Measured on 2 CPU cores, in-process A/B of the first stage at length
 #: 5: 1.33x faster at 128x128 (2 x 32 samples), but 0.61-0.63x at 32x32 and 64x64, where the kept policies
 #: go with XLA's single-dot fusion option (:data:`psirl.irl.first_stage.UNROLLED_CPU_COMPILER_OPTIONS`, used
 #: on the same worlds).
@@ -154,7 +163,8 @@ def maxent_reward_gradient(
     # scanned, or unrolled on a large world: only the values are kept from the backward pass and the forward
     # pass recomputes each policy from them, A times less memory than keeping the policies (and faster where
     # memory traffic dominates)
-    keep = unrolled and mdp.n_states <= KEEP_POLICIES_MAX_STATES
+    n_states = reward.shape[0]
+    keep = unrolled and (n_states <= KEEP_POLICIES_MAX_STATES or not writes_out(n_states, reward.shape[1]))
     values, policies = soft_backups(mdp, reward, horizon, discount, keep_policies=keep)  # V_t, t = 0..H-1
     if unrolled:
         log_g = jnp.sum(empirical * reward, axis=0) - sum(

@@ -51,6 +51,7 @@ __all__ = [
     "UNROLL_MAX_HORIZON",
     "UNROLL_MAX_FANIN",
     "WRITTEN_OUT_MIN_ELEMENTS",
+    "writes_out",
     "propagate",
     "value_iteration",
     "optimal_q",
@@ -127,7 +128,7 @@ def propagate(mdp: TabularMDP, mass: jax.Array) -> jax.Array:
     beyond the cache both sums are written out term by term (:data:`UNROLL_MAX_FANIN`).
     """
     n_states, n_actions, n_union = mdp.union_probs.shape
-    written_out = _written_out(n_states, mass.shape[-1])
+    written_out = writes_out(n_states, mass.shape[-1])
     if written_out and n_actions <= UNROLL_MAX_FANIN:
         per_pair = mdp.union_probs[:, 0, :, None] * mass[:, 0, None, :]
         for a in range(1, n_actions):
@@ -137,8 +138,9 @@ def propagate(mdp: TabularMDP, mass: jax.Array) -> jax.Array:
     return _gather_predecessors(mdp, per_pair.reshape(n_states * n_union, -1), written_out=written_out)
 
 
-def _written_out(n_states: int, n_batch: int) -> bool:
-    """Whether sums over ``[S, ..., B]`` arrays are written out term by term (:data:`WRITTEN_OUT_MIN_ELEMENTS`)."""
+def writes_out(n_states: int, n_batch: int) -> bool:
+    """Whether sums and backups over ``[S, ..., B]`` arrays are written out term by term (at least
+    :data:`WRITTEN_OUT_MIN_ELEMENTS` state-batch entries)."""
     return n_states * n_batch >= WRITTEN_OUT_MIN_ELEMENTS
 
 
@@ -146,7 +148,7 @@ def _gather_predecessors(mdp: TabularMDP, per_pair: jax.Array, *, written_out: b
     """``sum`` of ``per_pair[(s, j), b]`` over the pairs leading to each state: ``[S, B]``."""
     pred = mdp.predecessors
     if written_out is None:
-        written_out = _written_out(pred.shape[0], per_pair.shape[1])
+        written_out = writes_out(pred.shape[0], per_pair.shape[1])
     if not written_out or pred.shape[1] > UNROLL_MAX_FANIN:
         # the pad index S * J is out of range: "fill" reads it as 0 (no copy of per_pair with a zero row)
         return per_pair.at[pred].get(mode="fill", fill_value=0).sum(axis=1)
@@ -389,18 +391,21 @@ def soft_backups(mdp: TabularMDP, reward: jax.Array, horizon: int, discount=1.0,
 
 
 def soft_backup_values(mdp: TabularMDP, reward: jax.Array, v_next: jax.Array, discount=1.0) -> jax.Array:
-    """One soft backup's values only: ``V_t[s, b] = logsumexp_a (r[s, b] + discount * E[V_{t+1} | s, a])``.
+    """One soft backup's values only: ``V_t[s, b] = logsumexp_a (r[s, b] + discount * E[V_{t+1} | s, a])`` for
+    ``reward[S, B]`` and ``v_next[S, B]``; returns ``[S, B]``.
 
     For arrays beyond the cache (:data:`WRITTEN_OUT_MIN_ELEMENTS`, at most :data:`UNROLL_MAX_FANIN` actions and
     successors) the backup is written out over ``[S, B]`` rows: ``J`` whole-row gathers of ``V_{t+1}``, the
     ``A x J`` products, the max, the exponentials and the log are one loop fusion that writes only ``V_t``,
     where the einsum form materialises the gathered ``[S, J, B]`` and works through ``[S, A, B]`` arrays.
-    Measured on 2 CPU cores (in-process A/B of the maxent first stage at 128x128, length 64, 2 x 32 samples):
-    1.4-1.55x faster, results equal up to float summation order. Smaller arrays, or wider tables, take the
-    einsum and :func:`_soft_backup`.
+    Measured on 2 CPU cores (in-process A/B of the maxent first stage, 2 worker threads): 1.33x faster at
+    32x32 (length 16, 2 x 256 samples), 1.37x at 64x64 (32, 2 x 128), 1.38x at 128x128 (64, 2 x 32), results
+    equal up to float summation order. Smaller arrays, or wider tables, take the einsum and :func:`_soft_backup`.
     """
+    if reward.ndim != 2 or v_next.shape != reward.shape:
+        raise ValueError(f"reward and v_next must both have shape [S, B], got {reward.shape} and {v_next.shape}")
     n_states, n_actions, n_union = mdp.union_probs.shape
-    if not _written_out(n_states, v_next.shape[-1]) or max(n_actions, n_union) > UNROLL_MAX_FANIN:
+    if not writes_out(n_states, v_next.shape[-1]) or max(n_actions, n_union) > UNROLL_MAX_FANIN:
         return _soft_backup(reward[:, None, :] + discount * expected_next(mdp, v_next))[0]
     # union rows are padded with the state itself (probability 0), so every index is in bounds
     rows = [v_next.at[mdp.union_successors[:, j]].get(mode="promise_in_bounds") for j in range(n_union)]

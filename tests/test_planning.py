@@ -744,15 +744,22 @@ def test_soft_backup_values_matches_dense(n_states, n_actions, written_out, monk
     with jax.enable_x64(True):
         mdp = from_dense(t, 0.9, dtype=jnp.float64)
         assert mdp.union_probs.shape[2] == 3  # a sparse table; states with 2 successors have a padded slot
-        got = np.asarray(planning.soft_backup_values(mdp, jnp.asarray(reward), jnp.asarray(v_next), 0.7))
+        args = mdp, jnp.asarray(reward), jnp.asarray(v_next), 0.7
+        got = np.asarray(planning.soft_backup_values(*args))
+        # the written-out form has no dot: it is the path under test when chosen (a new lambda per trace:
+        # make_jaxpr caches traces by function and shapes, and the choice reads a patched module constant)
+        uses_dot = "dot_general" in str(jax.make_jaxpr(lambda *a: planning.soft_backup_values(*a))(*args))
+        assert uses_dot == (not written_out or n_actions > planning.UNROLL_MAX_FANIN)
+        with pytest.raises(ValueError, match=r"must both have shape \[S, B\]"):
+            planning.soft_backup_values(mdp, jnp.asarray(reward[:, 0]), jnp.asarray(v_next[:, 0]))
     q = reward[:, None, :] + 0.7 * np.einsum("sap,pb->sab", t, v_next)
     np.testing.assert_allclose(got, logsumexp(q, axis=1), rtol=1e-12, atol=1e-12)
 
 
 @pytest.mark.parametrize("horizon", [5, 12])  # unrolled and scanned gradient
 def test_written_out_first_stage_matches_einsum(horizon, monkeypatch):
-    """The maxent gradient through the written-out sums and backups, with the unrolled path's policies kept or
-    recomputed (KEEP_POLICIES_MAX_STATES), equals the einsum path's (float64, an objectworld)."""
+    """The maxent gradient through the written-out sums and backups equals the einsum path's (float64, an
+    objectworld); at length 5 (unrolled) also with the policies recomputed (KEEP_POLICIES_MAX_STATES 0)."""
     from psirl import likelihood, planning
     from psirl.envs import objectworld
     from psirl.likelihood import maxent_reward_gradient
@@ -771,3 +778,27 @@ def test_written_out_first_stage_matches_einsum(horizon, monkeypatch):
     for other in results[1:]:
         for a, b in zip(results[0], other, strict=True):
             np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+
+
+def test_unwritten_unrolled_gradient_keeps_its_policies(monkeypatch):
+    """Above KEEP_POLICIES_MAX_STATES the unrolled gradient recomputes its policies only when its backups are
+    written out: a single reward (MaxEnt) keeps them, so its program computes no exponentials twice."""
+    from psirl import likelihood, planning
+    from psirl.envs import objectworld
+
+    world = objectworld(jax.random.key(0), grid_size=6, n_objects=6)
+    horizon = 5
+    starts = jnp.zeros((horizon, 36, 1)).at[0, 3].set(1.0)
+
+    def n_exps(keep_max_states):
+        monkeypatch.setattr(likelihood, "KEEP_POLICIES_MAX_STATES", keep_max_states)
+        args = world.mdp, jnp.ones((36, 1)), jnp.ones((36, 1)), starts
+        jaxpr = jax.make_jaxpr(lambda *a: likelihood.maxent_reward_gradient(*a))(*args)  # uncached: a new lambda
+        return str(jaxpr).count("= exp ")
+
+    kept = n_exps(10**9)
+    assert kept == horizon - 1  # one [S, A, B] exponential per backup, reused by the forward pass
+    assert n_exps(0) == kept  # not written out (36 x 1 entries): still kept
+    monkeypatch.setattr(planning, "WRITTEN_OUT_MIN_ELEMENTS", 0)
+    # written out: A exponentials per values-only backup, then one per recomputed policy
+    assert n_exps(0) == (horizon - 1) * (world.mdp.n_actions + 1)

@@ -12,8 +12,9 @@ Builders:
 :class:`Ascent` runs ``m`` steps ``W <- W + lr * grad`` for all samples at once, in blocks so one compiled
 function serves every Monte Carlo sample size ``N_t``. The block size comes from a memory budget and the
 stage's per-sample footprint (:mod:`psirl.memory`, :func:`maxent_footprint`): for the maxent stage about
-``H x S x A`` floats per sample for short demos (the policies the backward pass hands to the forward pass)
-and ``2 H x S`` for long ones (values and start masses; the policies are recomputed). An :class:`Ascent` owns its
+``H x S x A`` floats per sample for short demos (the policies the backward pass hands to the forward pass,
+or on large worlds the temporaries of recomputing them) and ``2 H x S`` for long ones (values and start
+masses; the policies are recomputed). An :class:`Ascent` owns its
 compiled function and its thread pool; close it (or use it as a context manager) to release the threads.
 :meth:`Ascent.bind` gives an Ascent over another stage of the same kind (equal :attr:`FirstStage.signature`,
 e.g. the same reward model on another world) that shares the compiled function, so a loop over worlds or
@@ -201,13 +202,14 @@ def maxent_footprint(n_states: int, n_actions: int, horizon: int, n_params: int,
 
     Both paths keep the values and start masses ``[H, S]``. The unrolled one (``H <=``
     :data:`psirl.planning.UNROLL_MAX_HORIZON`) also keeps the policies ``pi_t[S, A]`` for t < H - 1 from the
-    backward to the forward pass, plus a few ``[S, A]`` temporaries of one backup; on worlds of more than
-    :data:`psirl.likelihood.KEEP_POLICIES_MAX_STATES` states it recomputes them instead, but XLA's schedule of
-    the unrolled steps keeps about as much (4.3-6.7 ``S x A`` floats beyond the ``2 H S`` at lengths 5-8, 65x65
-    and 128x128), so the count stays. The scanned one recomputes each policy in the forward pass and needs only
-    about three ``[S, A]`` temporaries (XLA's own count of the compiled ascent's temporary memory: 1.7-3.1
-    ``S x A`` floats beyond the ``2 H S``, at 16x16 to 128x128; a test holds the footprint against that count),
-    so block plans made from it hold."""
+    backward to the forward pass, plus a few ``[S, A]`` temporaries of one backup: ``(H + 2) S x A`` floats. On
+    worlds of more than :data:`psirl.likelihood.KEEP_POLICIES_MAX_STATES` states it recomputes the policies
+    instead, but XLA's schedule of the unrolled steps still keeps 4.3-6.7 ``S x A`` floats beyond the ``2 H S``
+    (lengths 5-8, 65x65 and 128x128), so the same count stands, 1.5x high at most (blocks a little smaller
+    than they could be, never too large). The scanned one recomputes each policy in the forward pass and needs
+    at most about three ``[S, A]`` temporaries (XLA's own count of the compiled ascent's temporary memory:
+    1.7-3.1 ``S x A`` floats beyond the ``2 H S``, at 16x16 to 128x128). A test holds the footprint against
+    XLA's count on both paths, so block plans made from it hold."""
     h, s, a = int(horizon), int(n_states), int(n_actions)
     policies = max(h - 1, 0) * s * a + 3 * s * a if h <= UNROLL_MAX_HORIZON else 4 * s * a
     return itemsize * (policies + 2 * h * s + 6 * s + 4 * int(n_params))
