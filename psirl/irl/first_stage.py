@@ -74,18 +74,15 @@ DEFAULT_CHUNK = memory.MAX_BLOCK
 #: the same compile time and bit-identical results (in-process A/B, medians of 21 and 3 calls).
 CPU_COMPILER_OPTIONS = {"xla_cpu_prefer_vector_width": 512}
 
-#: Added for stages whose gradient is unrolled over time (maxent, ``H <=`` UNROLL_MAX_HORIZON) on worlds of at
-#: most :data:`UNROLLED_OPTIONS_MAX_STATES` states: XLA's YNNPACK fusions take single dots only, not the
-#: reductions and elementwise tails around them. Same machine, in-process A/B at length 5: 1.34x faster at
+#: Added for stages whose gradient is unrolled over time (maxent, ``H <=`` UNROLL_MAX_HORIZON) and keeps its
+#: policies (worlds of at most :data:`psirl.likelihood.KEEP_POLICIES_MAX_STATES` states, the program the
+#: option suits): XLA's YNNPACK fusions take single dots only, not the reductions and elementwise tails around
+#: them. Same machine, in-process A/B at length 5: 1.34x faster at
 #: 10x10, 1.14x at 32x32 and 1.19x at 64x64, bit-identical, about 0.08 s longer to compile; at 128x128 it
 #: ran 0.68x as fast, and the scanned gradient (longer demos) 0.84-0.93x (32x32, 128x128), so neither uses it.
 #: The option is experimental in XLA: where a jaxlib does not know an option, the ascent compiles without
 #: the options (with a warning) instead of failing.
 UNROLLED_CPU_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"}
-
-#: The largest world that gets :data:`UNROLLED_CPU_COMPILER_OPTIONS`: the worlds on which the unrolled gradient
-#: keeps its policies (:data:`psirl.likelihood.KEEP_POLICIES_MAX_STATES`), the program the option suits.
-UNROLLED_OPTIONS_MAX_STATES = KEEP_POLICIES_MAX_STATES
 
 
 class FirstStage(NamedTuple):
@@ -190,7 +187,7 @@ def maxent_first_stage(
     data = (mdp, features, counts)
     signature = ("maxent", model, float(discount))
     max_block = memory.cache_block(mdp.n_states)
-    unrolled_small = demos.horizon <= UNROLL_MAX_HORIZON and mdp.n_states <= UNROLLED_OPTIONS_MAX_STATES
+    unrolled_small = demos.horizon <= UNROLL_MAX_HORIZON and mdp.n_states <= KEEP_POLICIES_MAX_STATES
     options = UNROLLED_CPU_COMPILER_OPTIONS if unrolled_small else None
     return FirstStage(
         gradient, n_params, demos.n_demos, data, prepare, reward_fn, footprint, signature, max_block, options
