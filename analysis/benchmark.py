@@ -204,10 +204,10 @@ def bench_birl(repeats: int) -> None:
     del repeats
     world, demos = _paper_world_and_demos()
     runs = (
-        ("NUTS", dict(sampler="nuts", num_warmup=500)),
-        ("PolicyWalk", dict(sampler="policywalk", num_warmup=1000)),
+        ("NUTS", dict(inference="nuts", num_warmup=500)),
+        ("PolicyWalk", dict(inference="policywalk", num_warmup=1000)),
         # NumPyro's num_samples counts steps before thinning: 10,000 steps keep 1000 draws
-        ("PolicyWalk thin 10", dict(sampler="policywalk", num_warmup=1000, num_samples=10_000, thinning=10)),
+        ("PolicyWalk thin 10", dict(inference="policywalk", num_warmup=1000, num_samples=10_000, thinning=10)),
     )
     print("\n## BIRL on the paper's world (beta 1, Normal(0, 1) prior, K = 132 backups), 4 chains x 1000 draws")
     print("NUTS: 500 warm-up; PolicyWalk: step 0.1, 1000 burn-in steps; chain method: mapped (lax.map)")

@@ -312,11 +312,14 @@ def _mcem(name: str, key, world, demos, budget: Budget, evd_of, progress: bool =
 
 def _birl(key, world, demos, budget: Budget, progress: bool = False, samplers: BIRLSamplers | None = None):
     from psirl.irl.birl import fit_birl
-    from psirl.irl.birl_io import birl_datatree, mcmc_diagnostics
+    from psirl.irl.birl_io import birl_datatree, is_svi, mcmc_diagnostics, svi_diagnostics
     from psirl.models.birl import model as birl_model
 
     config = budget.birl
-    sampler = None if samplers is None else samplers.get(birl_model, config, world.mdp, world.features, demos)
+    mcmc = config.inference != "svi"  # SVI runs without a compiled sampler
+    sampler = None
+    if samplers is not None and mcmc:
+        sampler = samplers.get(birl_model, config, world.mdp, world.features, demos)
     result = fit_birl(
         key, world.mdp, world.features, demos, model=birl_model, config=config, progress=progress, sampler=sampler
     )
@@ -325,7 +328,7 @@ def _birl(key, world, demos, budget: Budget, progress: bool = False, samplers: B
     mean_w = w.mean(axis=0)
     var = w.var(axis=0, ddof=1) if len(w) > 1 else np.zeros_like(mean_w)
     row = {
-        **mcmc_diagnostics(tree),
+        **(svi_diagnostics(tree) if is_svi(tree) else mcmc_diagnostics(tree)),
         "converged": bool(tree.attrs.get("converged", 0)),
         "cov_diag_max": float(var.max()),
         "cov_diag_mean": float(var.mean()),
@@ -475,10 +478,16 @@ def fairness_text(budget: Budget, methods=ALL_METHODS) -> list[str]:
             f"{budget.sirl.max_iterations} iterations (N_t capped at {budget.sirl.n_max}, eps {budget.sirl.eps} "
             "unless swept); their headline EVD is that of the mixture mean, as in the paper."
         )
-    if "birl" in methods:
+    if "birl" in methods and budget.birl.inference == "svi":
+        parts.append(
+            f"BIRL fits a variational approximation by SVI ({budget.birl.guide} guide, "
+            f"{budget.birl.svi_restarts} restarts, {budget.birl.svi_steps} steps, {budget.birl.svi_draws} draws); "
+            "its headline is the approximate posterior-mean reward."
+        )
+    elif "birl" in methods:
         parts.append(
             f"BIRL draws {budget.birl.num_chains} chains x {budget.birl.num_samples} by "
-            f"{budget.birl.sampler.upper()} after {budget.birl.num_warmup} warm-up steps; its headline is the "
+            f"{budget.birl.inference.upper()} after {budget.birl.num_warmup} warm-up steps; its headline is the "
             "posterior-mean reward."
         )
     if any(m in methods for m in ("deepmaxent", "deepmaxent_long")):

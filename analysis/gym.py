@@ -98,7 +98,7 @@ QUICK = GymConfig(
     methods=("maxent", "sirl", "birl"),
     budget=Budget(
         sirl=SIRLConfig(max_iterations=4, n_max=160),
-        birl=BIRLConfig(sampler="policywalk", num_chains=2, num_warmup=2000, num_samples=2000),
+        birl=BIRLConfig(inference="policywalk", num_chains=2, num_warmup=2000, num_samples=2000),
         evd_draws=500,
     ),
     n_trials=1,

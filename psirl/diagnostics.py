@@ -28,6 +28,10 @@ and a comparison of two reward distributions on the same world.
                                   (``mcem/n_falling > 0``): the step is too large
   ``degenerate_component``        EM refused a covariance update (not positive definite in        SIRL/DSIRL
                                   float32; ``mcem/em_degenerate > 0`` after the first iteration)
+  ``elbo_not_converged``          the ELBO's relative change over its last window is above         BIRL (SVI)
+                                  :data:`psirl.irl.birl_svi.ELBO_REL_TOL`
+  ``svi_single_restart_mode``     no other restart came within                                      BIRL (SVI)
+                                  :data:`psirl.irl.birl_svi.RESTART_AGREEMENT_NATS` of the best
   ``optimizer_not_converged``     ``optimization`` attrs ``converged=0``                           MaxEnt
   ``optimizer_diverging``         the log-likelihood trace ends below where it started             MaxEnt
   ``nonfinite_values``            NaN/inf in posterior, mixture or optimization arrays             all
@@ -35,7 +39,8 @@ and a comparison of two reward distributions on the same world.
 
   A result is treated as MCMC when its posterior has more than one draw and either its ``sample_stats``
   has ``diverging`` or its ``method`` attribute is ``"birl"``. SIRL's posterior draws are i.i.d. draws
-  from the fitted mixture, so R-hat/ESS say nothing about them and are not checked.
+  from the fitted mixture, so R-hat/ESS say nothing about them and are not checked; neither are a BIRL SVI
+  fit's (root attr ``inference="svi"``), draws from its variational guide, labelled as an approximation.
 - :func:`diagnose`: ``{"method", "summary", "warnings"}`` as plain JSON (NaN becomes ``None``).
 - :func:`energy_distance` and :func:`compare_distributions`: distances between two reward distributions.
 
@@ -205,11 +210,13 @@ def mean_reward(tree: xr.DataTree) -> np.ndarray:
 
 def is_mcmc(tree: xr.DataTree) -> bool:
     """Whether the posterior holds MCMC chains: several draws and ``sample_stats/diverging``, or method
-    ``"birl"``."""
+    ``"birl"`` (not an SVI fit, root attr ``inference="svi"``, whose draws come from its guide)."""
     post = _posterior(tree)
     n_draws = int(post.sizes.get("chain", 1)) * int(post.sizes.get("draw", 1))
     stats = _group(tree, "sample_stats")
     has_diverging = stats is not None and "diverging" in stats.data_vars
+    if tree.attrs.get("inference") == "svi":  # draws from a variational guide, not chains
+        return False
     return n_draws > 1 and (has_diverging or _method(tree) == "birl")
 
 
@@ -523,6 +530,40 @@ def check(tree: xr.DataTree) -> list[Finding]:
     out += _check_mcem(tree, config)
     out += _check_mixture(tree, config)
     out += _check_optimization(tree, config)
+    out += _check_svi(tree)
+    return out
+
+
+def _check_svi(tree: xr.DataTree) -> list[Finding]:
+    """``elbo_not_converged`` and ``svi_single_restart_mode`` of a BIRL fit by SVI."""
+    elbo = _group(tree, "elbo")
+    if tree.attrs.get("inference") != "svi" or elbo is None:
+        return []
+    # the thresholds the fit used are stored with it (psirl.irl.birl_svi.ELBO_REL_TOL, RESTART_AGREEMENT_NATS)
+    rel_tol, agreement = elbo.attrs.get("rel_tol"), elbo.attrs.get("agreement_nats")
+    out = []
+    change = elbo.attrs.get("rel_change")
+    if not elbo.attrs.get("converged", 0):
+        out.append(
+            Finding(
+                "elbo_not_converged",
+                f"the ELBO's relative change over the last window is {_fmt(change)} (threshold {rel_tol}, its "
+                f"noise {_fmt(elbo.attrs.get('rel_noise'))}): "
+                "raise svi_steps or lower svi_learning_rate",
+                rel_tol,
+            )
+        )
+    n_restarts = int(elbo.sizes.get("restart", 1))
+    agreeing = int(tree.attrs.get("restarts_agreeing", n_restarts))
+    if n_restarts > 1 and agreeing < 2:
+        out.append(
+            Finding(
+                "svi_single_restart_mode",
+                f"only the kept restart of {n_restarts} reached the best ELBO (none within "
+                f"{agreement} nats): the log density has several modes; more restarts may find a better one",
+                agreement,
+            )
+        )
     return out
 
 
@@ -555,8 +596,11 @@ def diagnose(tree: xr.DataTree) -> dict:
         if lb and ub:
             entry["ci_lb"], entry["ci_ub"] = _json_number(row[lb]), _json_number(row[ub])
         rows[str(label)] = entry
+    out = {"method": _method(tree)}
+    if tree.attrs.get("approximation"):
+        out["approximation"] = str(tree.attrs["approximation"])
     return {
-        "method": _method(tree),
+        **out,
         "summary": rows,
         "warnings": [w.as_dict() for w in check(tree)],
     }

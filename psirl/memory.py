@@ -62,6 +62,7 @@ def cache_block(n_states: int) -> int:
     fit = max(1, CACHE_BLOCK_STATES // max(1, int(n_states)))
     return min(MAX_BLOCK, max(MIN_PARALLEL_BLOCK, 1 << (fit.bit_length() - 1)))
 
+
 _FALLBACK_AVAILABLE = 4 * 2**30
 _UNITS = {"": 1, "b": 1, "k": 2**10, "kb": 10**3, "kib": 2**10, "m": 2**20, "mb": 10**6, "mib": 2**20}
 _UNITS.update({"g": 2**30, "gb": 10**9, "gib": 2**30, "t": 2**40, "tb": 10**12, "tib": 2**40})

@@ -317,7 +317,7 @@ def test_policywalk_arguments():
 # ---------------------------------------------------------------------- fits on a tiny gridworld
 
 TINY_NUTS = dict(num_warmup=300, num_samples=1000)
-TINY_POLICYWALK = dict(sampler="policywalk", step_size=0.8, num_warmup=1000, num_samples=4000, thinning=5)
+TINY_POLICYWALK = dict(inference="policywalk", step_size=0.8, num_warmup=1000, num_samples=4000, thinning=5)
 
 
 @pytest.fixture(scope="module")
@@ -398,7 +398,7 @@ def test_log_likelihood_group_masks_padding_and_adds_up_to_lp(random_problem):
         mdp,
         p["F"],
         demos,
-        sampler="policywalk",
+        inference="policywalk",
         num_chains=2,
         num_warmup=5,
         num_samples=20,
@@ -435,7 +435,7 @@ def test_same_seed_same_draws(tiny, tiny_nuts, tiny_policywalk):
 def test_fit_birl_validation(tiny):
     world, demos = tiny
     for bad in (
-        dict(sampler="gibbs"),
+        dict(inference="gibbs"),
         dict(num_chains=0),
         dict(beta=0.0),
         dict(prior="cauchy"),
@@ -476,8 +476,8 @@ def test_cli_options_are_the_config_fields():
     defaults = birl.BIRLConfig()
     parser = cli.build_parser()
     args = parser.parse_args(["fit", "birl", "w.nc", "d.nc", "--out", "o.nc"])
-    assert (args.sampler, args.num_chains, args.draws, args.num_warmup, args.thinning) == (
-        defaults.sampler,
+    assert (args.inference, args.num_chains, args.draws, args.num_warmup, args.thinning) == (
+        defaults.inference,
         defaults.num_chains,
         defaults.num_samples,
         defaults.num_warmup,
@@ -492,10 +492,10 @@ def test_cli_options_are_the_config_fields():
         defaults.bound,
     )
     assert args.target_accept_prob == defaults.target_accept_prob
-    flags = ["--sampler", "policywalk", "--chains", "2", "--warmup", "7", "--thin", "3", "--prior", "laplace"]
+    flags = ["--inference", "policywalk", "--chains", "2", "--warmup", "7", "--thin", "3", "--prior", "laplace"]
     flags += ["--target-accept", "0.9", "--bound", "2.5", "--draws", "11"]
     args = parser.parse_args(["fit", "birl", "w.nc", "d.nc", "--out", "o.nc", *flags])
-    assert (args.sampler, args.num_chains, args.num_warmup, args.thinning, args.prior) == (
+    assert (args.inference, args.num_chains, args.num_warmup, args.thinning, args.prior) == (
         "policywalk",
         2,
         7,
@@ -522,7 +522,7 @@ def cli_files(tmp_path_factory):
 @pytest.mark.parametrize("sampler", ["nuts", "policywalk"])
 def test_cli_fit_birl_then_evaluate(cli_files, capsys, sampler):
     out = cli_files["dir"] / f"birl_{sampler}.nc"
-    argv = ["fit", "birl", cli_files["world"], cli_files["demos"], "--sampler", sampler, "--chains", "2"]
+    argv = ["fit", "birl", cli_files["world"], cli_files["demos"], "--inference", sampler, "--chains", "2"]
     argv += ["--draws", "100", "--warmup", "100", "--seed", "3", "--out", out]
     assert main([str(a) for a in argv]) == 0
     tree = load_result(out)
@@ -550,7 +550,7 @@ def test_cli_fit_birl_then_evaluate(cli_files, capsys, sampler):
 def test_cli_same_seed_same_result(cli_files):
     paths = [cli_files["dir"] / f"same_{i}.nc" for i in range(2)]
     for path in paths:
-        argv = ["fit", "birl", cli_files["world"], cli_files["demos"], "--sampler", "policywalk", "--chains", "2"]
+        argv = ["fit", "birl", cli_files["world"], cli_files["demos"], "--inference", "policywalk", "--chains", "2"]
         assert main([str(a) for a in argv + ["--draws", "50", "--warmup", "10", "--seed", "9", "--out", path]]) == 0
     a, b = (load_result(p)["posterior"]["W"].values for p in paths)
     np.testing.assert_array_equal(a, b)
@@ -560,7 +560,7 @@ def test_cli_rejects_bad_birl_settings(cli_files, capsys):
     argv = ["fit", "birl", cli_files["world"], cli_files["demos"], "--beta", "-1", "--out", cli_files["dir"] / "x.nc"]
     assert main([str(a) for a in argv]) == 1
     assert "beta must be > 0" in capsys.readouterr().err
-    argv = ["fit", "birl", cli_files["world"], cli_files["demos"], "--sampler", "gibbs", "--out", "x.nc"]
+    argv = ["fit", "birl", cli_files["world"], cli_files["demos"], "--inference", "gibbs", "--out", "x.nc"]
     assert main([str(a) for a in argv]) == 2
 
 

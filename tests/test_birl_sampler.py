@@ -57,9 +57,9 @@ def worlds():
 
 
 CASES = {
-    "nuts-mapped": dict(sampler="nuts", chain_method="mapped"),
-    "policywalk-sequential": dict(sampler="policywalk", chain_method="sequential", step_size=0.8),
-    "policywalk-vectorized": dict(sampler="policywalk", chain_method="vectorized", step_size=0.8),
+    "nuts-mapped": dict(inference="nuts", chain_method="mapped"),
+    "policywalk-sequential": dict(inference="policywalk", chain_method="sequential", step_size=0.8),
+    "policywalk-vectorized": dict(inference="policywalk", chain_method="vectorized", step_size=0.8),
 }
 
 
@@ -147,7 +147,7 @@ def test_sampler_arguments():
 
 
 def test_progress_lines_say_whether_the_program_compiles(worlds, capsys):
-    config = birl.BIRLConfig(num_chains=2, num_warmup=5, num_samples=5, sampler="policywalk", step_size=0.8)
+    config = birl.BIRLConfig(num_chains=2, num_warmup=5, num_samples=5, inference="policywalk", step_size=0.8)
     sampler = birl.BIRLSampler(model_birl.model, config)
     quiet = []
     for progress in (True, True, False):

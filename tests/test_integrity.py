@@ -542,7 +542,7 @@ def test_birl_reports_progress_per_chain_and_its_draws_do_not_depend_on_it(capsy
     world = gridworld(3, goal=(2, 2), features="coords", discount=0.5)
     demos = sample_demos(jax.random.key(1), world.mdp, optimal_policy(world.mdp, world.true_reward), n=5, length=4)
     config = birl.BIRLConfig(
-        sampler="policywalk", num_chains=2, num_warmup=20, num_samples=40, chain_method=chain_method
+        inference="policywalk", num_chains=2, num_warmup=20, num_samples=40, chain_method=chain_method
     )
 
     def fit(progress):

@@ -325,6 +325,8 @@ def _cmd_diagnose(args: argparse.Namespace) -> int:
         table = diagnostics.summary(tree)
         shown = [c for c in table.columns if not c.startswith("mcse_")]
         print(f"method: {tree.attrs.get('method', 'unknown')}")
+        if tree.attrs.get("approximation"):
+            print(f"approximation: {tree.attrs['approximation']}")
         print(table[shown].to_string(float_format=lambda v: f"{v:.4g}"))
         found = diagnostics.check(tree)
         print(f"warnings: {len(found)}" if found else "warnings: none")

@@ -58,7 +58,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 import sys
 import time
 from collections.abc import Callable
@@ -69,12 +68,24 @@ import jax.numpy as jnp
 import numpy as np
 from numpyro.infer import MCMC, NUTS
 
-from psirl.config import option
+from psirl.irl.birl_config import (
+    CHAIN_METHOD,
+    CHAIN_METHODS,
+    GUIDES,
+    INFERENCES,
+    PLANNING_TOL,
+    PRIORS,
+    SAMPLERS,
+    BIRLConfig,
+    planning_iterations,
+)
 from psirl.irl.policywalk import PolicyWalk, PolicyWalkState, metropolis_acceptance
 from psirl.mdp import Demos, TabularMDP, check_demos, check_features
 
 __all__ = [
     "SAMPLERS",
+    "INFERENCES",
+    "GUIDES",
     "PRIORS",
     "PLANNING_TOL",
     "planning_iterations",
@@ -89,15 +100,6 @@ __all__ = [
     "program_signature",
     "fit_birl",
 ]
-
-SAMPLERS = ("nuts", "policywalk")
-CHAIN_METHODS = ("mapped", "sequential", "vectorized", "parallel")
-
-#: Prior families over each reward weight (:func:`psirl.models.birl.weight_prior`).
-PRIORS = ("normal", "laplace")
-
-#: Default chain method (measured on 2 CPU cores, 4 chains, the paper's world: see the module docstring).
-CHAIN_METHOD = "mapped"
 
 
 def _mapped(run_one_chain):
@@ -119,80 +121,6 @@ def _mapped_reporting(n_chains: int, done: Callable[[int], None]):
         return lambda per_chain_inputs: jax.lax.map(body, (jnp.arange(n_chains), per_chain_inputs))
 
     return chain_method
-
-
-#: Default ``gamma^K`` bound that fixes the number of value-iteration backups ``K`` per potential evaluation.
-PLANNING_TOL = 1e-6
-
-
-def planning_iterations(discount: float, tol: float = PLANNING_TOL) -> int:
-    """``K = ceil(log(tol) / log(gamma))``: backups after which ``gamma^K <= tol`` (1 when ``gamma = 0``)."""
-    gamma = float(discount)
-    if not 0.0 <= gamma < 1.0:
-        raise ValueError(f"discount must be in [0, 1), got {gamma}")
-    if not 0.0 < tol < 1.0:
-        raise ValueError(f"tol must be in (0, 1), got {tol}")
-    if gamma == 0.0:
-        return 1
-    return max(1, math.ceil(math.log(tol) / math.log(gamma) - 1e-9))
-
-
-# ----------------------------------------------------------------------------------------------- fitting
-
-
-@dataclasses.dataclass(frozen=True)
-class BIRLConfig:
-    """Settings of a BIRL fit (recorded in the result's attrs).
-
-    ``beta``, ``prior``, ``prior_scale`` define the posterior (:func:`psirl.models.birl.model`); ``planning_tol``
-    fixes the number of value-iteration backups ``K = ceil(log(tol) / log(gamma))``. NUTS: ``target_accept_prob``,
-    ``max_tree_depth``, ``dense_mass``. PolicyWalk: ``step_size`` (the grid step delta) and ``bound`` (R).
-    ``num_warmup`` is NUTS's adaptation phase, PolicyWalk's burn-in (no adaptation: choose ``step_size``
-    near the posterior's per-weight standard deviation; an acceptance rate of 0.2-0.6 is a good range, and
-    ``thinning`` saves memory on long walks). The default 0.1 suits the paper's world (posterior standard
-    deviations 0.1-0.2 at beta = 1, acceptance about 0.6).
-    """
-
-    sampler: str = option("nuts", "MCMC sampler", choices=SAMPLERS)
-    num_chains: int = option(4, "number of chains", flag="--chains", minimum=1)
-    num_warmup: int = option(500, "warm-up (NUTS) / burn-in steps per chain", flag="--warmup", minimum=0)
-    num_samples: int = option(1000, "steps per chain after warm-up, before thinning", cli=False)
-    thinning: int = option(1, "keep every THIN-th step: DRAWS * THIN steps per chain", flag="--thin", minimum=1)
-    chain_method: str = option(
-        CHAIN_METHOD,
-        "how chains run (mapped: one after the other in one compiled program; no progress bar)",
-        choices=CHAIN_METHODS,
-    )
-    beta: float = option(1.0, "Boltzmann inverse temperature of the expert")
-    prior: str = option("normal", "prior over each weight", choices=PRIORS)
-    prior_scale: float = option(1.0, "prior standard deviation / Laplace scale")
-    planning_tol: float = option(PLANNING_TOL, "gamma^K bound fixing the value-iteration backups K")
-    target_accept_prob: float = option(0.8, "NUTS target acceptance probability", flag="--target-accept")
-    max_tree_depth: int = option(10, "NUTS maximum tree depth", minimum=1)
-    dense_mass: bool = option(False, "NUTS dense mass matrix")
-    step_size: float = option(0.1, "PolicyWalk grid step delta")
-    bound: float | None = option(None, "PolicyWalk box |W_d| <= BOUND", type=float, default_text="unbounded")
-
-    def __post_init__(self):
-        checks = [
-            (self.sampler in SAMPLERS, f"sampler must be one of {', '.join(SAMPLERS)}"),
-            (self.num_chains >= 1, "num_chains must be >= 1"),
-            (self.num_warmup >= 0, "num_warmup must be >= 0"),
-            (self.num_samples >= 1, "num_samples must be >= 1"),
-            (self.thinning >= 1, "thinning must be >= 1"),
-            (self.chain_method in CHAIN_METHODS, f"chain_method must be one of {', '.join(CHAIN_METHODS)}"),
-            (self.beta > 0, "beta must be > 0"),
-            (self.prior in PRIORS, f"prior must be one of {', '.join(PRIORS)}"),
-            (self.prior_scale > 0, "prior_scale must be > 0"),
-            (0 < self.planning_tol < 1, "planning_tol must be in (0, 1)"),
-            (0 < self.target_accept_prob < 1, "target_accept_prob must be in (0, 1)"),
-            (self.max_tree_depth >= 1, "max_tree_depth must be >= 1"),
-            (self.step_size > 0, "step_size must be > 0"),
-            (self.bound is None or self.bound >= self.step_size, "bound must be >= step_size"),
-        ]
-        for ok, message in checks:
-            if not ok:
-                raise ValueError(f"BIRLConfig: {message}")
 
 
 class BIRLResult(NamedTuple):
@@ -255,6 +183,11 @@ class BIRLSampler:
             raise TypeError(f"model must be callable, got {type(model).__name__}")
         if not isinstance(config, BIRLConfig):
             raise TypeError(f"config must be a BIRLConfig, got {type(config).__name__}")
+        if config.inference not in SAMPLERS:
+            raise ValueError(
+                f"a BIRLSampler runs MCMC ({', '.join(SAMPLERS)}), not inference={config.inference!r}: "
+                "fit_birl runs SVI without one"
+            )
         self.model = model
         self.config = config
         self._signature: tuple | None = None
@@ -288,7 +221,7 @@ class BIRLSampler:
 
     def _kernel(self):
         config = self.config
-        if config.sampler == "nuts":
+        if config.inference == "nuts":
             return NUTS(
                 self._bound_model,
                 target_accept_prob=config.target_accept_prob,
@@ -314,7 +247,7 @@ class BIRLSampler:
         )
 
     def _extra_fields(self) -> tuple[str, ...]:
-        if self.config.sampler == "nuts":
+        if self.config.inference == "nuts":
             return ("potential_energy", "accept_prob", "num_steps", "diverging")
         return ("potential_energy", "accept_prob", "accepted", "diverging")
 
@@ -361,7 +294,7 @@ class BIRLSampler:
         if self._progress:
             what = "compiling, then sampling" if compiling else "sampling (compiled program reused)"
             print(
-                f"[birl] {config.sampler}: {config.num_chains} chain(s) x ({config.num_warmup} warm-up + "
+                f"[birl] {config.inference}: {config.num_chains} chain(s) x ({config.num_warmup} warm-up + "
                 f"{config.num_samples}) steps, chain method {config.chain_method}; {what} ...",
                 file=sys.stderr,
                 flush=True,
@@ -414,8 +347,12 @@ def fit_birl(
     config: BIRLConfig | None = None,
     progress: bool | None = None,
     sampler: BIRLSampler | None = None,
-) -> BIRLResult:
-    """Sample the BIRL posterior over linear reward weights by NUTS or PolicyWalk.
+):
+    """Infer the BIRL posterior over linear reward weights by NUTS, PolicyWalk or SVI (``config.inference``).
+
+    MCMC returns a :class:`BIRLResult`; ``inference="svi"`` returns a
+    :class:`psirl.irl.birl_svi.SVIResult` (an approximation: see :mod:`psirl.irl.birl_svi`), built without a
+    sampler (``sampler`` is MCMC's).
 
     Parameters
     ----------
@@ -449,6 +386,12 @@ def fit_birl(
         config = BIRLConfig() if config is None else config
         if not isinstance(config, BIRLConfig):
             raise TypeError(f"config must be a BIRLConfig, got {type(config).__name__}")
+        if config.inference == "svi":
+            from psirl.irl.birl_svi import fit_birl_svi
+
+            features, demos = _validated(mdp, features, demos)
+            progress = sys.stderr.isatty() if progress is None else bool(progress)
+            return fit_birl_svi(key, mdp, features, demos, model=model, config=config, progress=progress)
         sampler = BIRLSampler(model, config)
     elif not isinstance(sampler, BIRLSampler):
         raise TypeError(f"sampler must be a BIRLSampler, got {type(sampler).__name__}")

@@ -12,12 +12,21 @@ import json
 import numpy as np
 import xarray as xr
 
-from psirl.irl.birl import BIRLConfig, BIRLResult
+from psirl.irl.birl import BIRLConfig
 from psirl.jsonsafe import jsonsafe
 from psirl.mdp import Demos, TabularMDP
 from psirl.metrics import draws_summary
 
-__all__ = ["birl_datatree", "draws_evd", "mcmc_diagnostics", "evaluate_tree", "config_from_tree"]
+__all__ = [
+    "birl_datatree",
+    "svi_datatree",
+    "is_svi",
+    "svi_diagnostics",
+    "draws_evd",
+    "mcmc_diagnostics",
+    "evaluate_tree",
+    "config_from_tree",
+]
 
 
 def _bind_numpyro_initialization() -> None:
@@ -32,9 +41,10 @@ def _bind_numpyro_initialization() -> None:
 
 
 def birl_datatree(
-    result: BIRLResult, demos: Demos, features, *, seed=None, log_likelihood: bool = True, extra_attrs=None
+    result, demos: Demos, features, *, seed=None, log_likelihood: bool = True, extra_attrs=None
 ) -> xr.DataTree:
-    """A :class:`BIRLResult` as a DataTree (psirl.io layout), built by :func:`arviz.from_numpyro`.
+    """A BIRL fit as a DataTree (psirl.io layout): an MCMC :class:`BIRLResult` is built by
+    :func:`arviz.from_numpyro`; an SVI fit (:class:`psirl.irl.birl_svi.SVIResult`) by :func:`svi_datatree`.
 
     ``posterior``: ``W[chain, draw, weight]``; ``rewards``: ``reward[chain, draw, state] = features @ W``;
     ``sample_stats``: NumPyro's per-draw statistics in ArviZ names (``lp``, ``acceptance_rate``,
@@ -50,7 +60,10 @@ def birl_datatree(
     import arviz as az
 
     from psirl.io import _root_attrs, demos_dataset
+    from psirl.irl.birl_svi import SVIResult
 
+    if isinstance(result, SVIResult):
+        return svi_datatree(result, demos, features, seed=seed, log_likelihood=log_likelihood, extra_attrs=extra_attrs)
     _bind_numpyro_initialization()
     tree = az.from_numpyro(
         result.mcmc, log_likelihood=log_likelihood, dims={"W": ["weight"], "actions": ["demo", "step"]}
@@ -66,7 +79,8 @@ def birl_datatree(
     sample_stats = tree["sample_stats"].to_dataset()
     n_divergent = int(sample_stats["diverging"].values.sum()) if "diverging" in sample_stats else 0
     extra = {
-        "sampler": result.config["sampler"],
+        "inference": result.config["inference"],
+        "sampler": result.config["inference"],
         "chain_method": result.config["chain_method"],
         "n_iter": int(result.n_iter),
         "wall_time": float(result.wall_time),
@@ -97,6 +111,88 @@ def birl_datatree(
         ess_bulk_min=np.nan if ess is None else ess,
         converged=int(rhat is not None and ess is not None and rhat < 1.01 and ess >= 400),
     )
+    return out
+
+
+def svi_datatree(
+    result, demos: Demos, features, *, seed=None, log_likelihood: bool = True, extra_attrs=None
+) -> xr.DataTree:
+    """An SVI fit (:class:`psirl.irl.birl_svi.SVIResult`) as a DataTree laid out as NUTS's.
+
+    ``posterior``: ``W[chain=1, draw, weight]``, draws from the guide; ``rewards``: ``reward[chain, draw,
+    state]``; ``sample_stats``: ``lp`` (the model's log density at each draw); ``log_likelihood``: ``demos[chain,
+    draw, demo]`` as for NUTS (so ``az.loo`` applies, with the caveat that the draws are the guide's);
+    ``elbo``: ``elbo[step]`` (the kept restart), ``restart_elbo[restart]`` and ``elbo_screen[restart,
+    screen_step]``, attrs ``kept``, ``rel_change`` and ``converged``; ``observed_data``: the demos. Root attrs:
+    method ``"birl"``, inference ``"svi"``, the guide, ``approximation`` (what the posterior is),
+    ``restarts_agreeing``, ``elbo_converged`` and ``converged`` (1 when the ELBO converged,
+    :data:`psirl.irl.birl_svi.ELBO_REL_TOL`); R-hat and ESS do not apply (NaN).
+    """
+    from psirl.io import _root_attrs, demos_dataset
+    from psirl.irl.birl_svi import ELBO_REL_TOL, RESTART_AGREEMENT_NATS, elbo_change, elbo_converged
+
+    w = np.asarray(result.W)
+    n_chain, n_draw = w.shape[:2]
+    coords = {"chain": np.arange(n_chain), "draw": np.arange(n_draw)}
+    features = np.asarray(features)
+    posterior = xr.Dataset({"W": (("chain", "draw", "weight"), w)}, coords={**coords, "weight": np.arange(w.shape[2])})
+    rewards = xr.Dataset(
+        {"reward": (("chain", "draw", "state"), np.einsum("cdw,sw->cds", w, features).astype(w.dtype))},
+        coords=coords,
+    )
+    sample_stats = xr.Dataset({"lp": (("chain", "draw"), np.asarray(result.lp))}, coords=coords)
+    change, noise = elbo_change(result.elbo)
+    converged = int(elbo_converged(result.elbo))
+    restart_elbo = np.asarray(result.restart_elbo)
+    agreeing = int(np.sum(restart_elbo >= np.nanmax(restart_elbo) - RESTART_AGREEMENT_NATS))
+    elbo = xr.Dataset(
+        {
+            "elbo": (("step",), np.asarray(result.elbo)),
+            "restart_elbo": (("restart",), restart_elbo),
+            "elbo_screen": (("restart", "screen_step"), np.asarray(result.elbo_screen)),
+        },
+        attrs={
+            "kept": int(result.kept),
+            "rel_change": np.nan if change is None else change,
+            "rel_noise": np.nan if noise is None else noise,
+            "rel_tol": ELBO_REL_TOL,
+            "agreement_nats": RESTART_AGREEMENT_NATS,
+            "converged": converged,
+        },
+    )
+    guide = result.config["guide"]
+    extra = {
+        "inference": "svi",
+        "guide": guide,
+        "approximation": f"variational (SVI, {guide} guide): draws from the fitted guide, not MCMC",
+        "n_iter": int(result.n_iter),
+        "wall_time": float(result.wall_time),
+        "n_divergent": 0,
+        "reward_model": "linear",
+        "restarts_agreeing": agreeing,
+        "elbo_converged": converged,
+        **(extra_attrs or {}),
+    }
+    groups = {
+        "/": xr.Dataset(attrs=_root_attrs("birl", result.config, seed, extra)),
+        "posterior": posterior,
+        "rewards": rewards,
+        "sample_stats": sample_stats,
+        "elbo": elbo,
+        "observed_data": demos_dataset(demos),
+    }
+    if log_likelihood:
+        per_demo = xr.DataArray(
+            np.asarray(result.log_likelihood),
+            dims=("chain", "draw", "demo"),
+            coords={**coords, "demo": np.arange(result.log_likelihood.shape[-1])},
+        )
+        groups["log_likelihood"] = xr.Dataset(
+            {"demos": per_demo},
+            attrs={"likelihood": "boltzmann", "beta": float(result.config["beta"]), "n_iter": int(result.n_iter)},
+        )
+    out = xr.DataTree.from_dict(groups)
+    out.attrs.update(rhat_max=np.nan, ess_bulk_min=np.nan, converged=converged)
     return out
 
 
@@ -140,9 +236,40 @@ def evaluate_tree(mdp: TabularMDP, true_reward, tree: xr.DataTree) -> dict:
 
     rewards = reward_draws(tree).values
     evd = draws_evd(mdp, true_reward, rewards.reshape(-1, rewards.shape[-1]))
+    if is_svi(tree):
+        return {"evd_draws": draws_summary(evd), "svi": svi_diagnostics(tree)}
     return {"evd_draws": draws_summary(evd), "mcmc": mcmc_diagnostics(tree)}
 
 
+def is_svi(tree: xr.DataTree) -> bool:
+    """Whether ``tree`` is a BIRL fit by SVI (root attr ``inference == "svi"``)."""
+    return tree.attrs.get("inference") == "svi"
+
+
+def svi_diagnostics(tree: xr.DataTree) -> dict:
+    """The ELBO of an SVI fit: its final window mean, relative change over the last window (and the threshold),
+    whether it converged, and how many restarts agreed with the kept one."""
+    elbo = tree["elbo"]
+    attrs = elbo.attrs
+    from psirl.irl.birl_svi import ELBO_WINDOW
+
+    trace = np.asarray(elbo["elbo"].values)
+    return {
+        "approximation": tree.attrs.get("approximation"),
+        "elbo_final": _finite_or_none(trace[-ELBO_WINDOW:].mean()),
+        "elbo_rel_change": _finite_or_none(attrs.get("rel_change", np.nan)),
+        "elbo_rel_noise": _finite_or_none(attrs.get("rel_noise", np.nan)),
+        "elbo_rel_tol": float(attrs.get("rel_tol", np.nan)),
+        "elbo_converged": bool(attrs.get("converged", 0)),
+        "restarts": int(elbo.sizes["restart"]),
+        "restarts_agreeing": int(tree.attrs.get("restarts_agreeing", 0)),
+    }
+
+
 def config_from_tree(tree: xr.DataTree) -> BIRLConfig:
-    """The :class:`BIRLConfig` recorded in a BIRL result's attrs."""
-    return BIRLConfig(**json.loads(tree.attrs["config"]))
+    """The :class:`BIRLConfig` recorded in a BIRL result's attrs (a result written before ``inference``
+    replaced ``sampler`` reads as that sampler)."""
+    config = json.loads(tree.attrs["config"])
+    if "sampler" in config:
+        config.setdefault("inference", config.pop("sampler"))
+    return BIRLConfig(**config)

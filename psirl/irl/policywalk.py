@@ -19,7 +19,7 @@ The original algorithm re-uses the previous policy to speed up policy iteration;
 evaluates the model's potential (``-log p``) once with the planning core (the current state's potential is
 carried in the state), which is the same chain.
 
-Used by :func:`psirl.irl.birl.fit_birl` (``sampler="policywalk"``); it is a plain
+Used by :func:`psirl.irl.birl.fit_birl` (``inference="policywalk"``); it is a plain
 :class:`numpyro.infer.mcmc.MCMCKernel`, so any NumPyro model or potential function can use it.
 """
 

@@ -275,9 +275,7 @@ def _own_ascent(stage: FirstStage, config: SIRLConfig, memory_budget, ascent: As
     return ascent.bind(stage)  # a new thread pool, closed with the fit; the compiled function stays shared
 
 
-def _fit(
-    key, stage, *, config, evd_fn, progress, state, callback, checkpoint, identity, notify, memory_budget, ascent
-):
+def _fit(key, stage, *, config, evd_fn, progress, state, callback, checkpoint, identity, notify, memory_budget, ascent):
     k_init, k_draws = jax.random.split(key)
     config_dict = dataclasses.asdict(config)
     rows: list[dict] = []
