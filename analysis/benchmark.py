@@ -327,6 +327,7 @@ def _scale_case(n: int, length: int, repeats: int) -> dict:
         t = statistics.median(times)
         out.update(block=ascent.block, workers=ascent.workers, footprint_mib=stage.footprint / 2**20)
     out.update(fs_steps_s=n_samples * m / t, fs_updates_s=n_samples * m * s * length / t, fs_compile_s=c)
+    out.update(_first_stage_roofline(mdp, length, ascent.block, ascent.workers, n_samples * m * s * length, t, repeats))
     out["fs_ref_updates_s"] = statistics.median(ref_rates) if ref_rates else out["fs_updates_s"]
     out["peak_first_stage_mib"] = _peak_mib()
     # one MCEM iteration of the SIRL driver at N_t = 512 (m = 2): the fit's memory is that of its blocks
@@ -363,6 +364,7 @@ def _scale_case(n: int, length: int, repeats: int) -> dict:
     t, c = _timed(value_and_grad, jnp.full(features.shape[1], 0.1), repeats=repeats)
     out.update(birl_grad_s=t, birl_grad_compile_s=c)
     out["peak_birl_mib"] = _peak_mib()
+    out.update(_birl_rows(n, world, demos))
     # EVD over 1000 posterior-like draws (rewards of random weights), V* included
     rewards = np.asarray(jax.random.normal(jax.random.key(4), (1000, features.shape[1])) @ features.T)
     t0 = time.perf_counter()
@@ -384,6 +386,73 @@ def _scale_case(n: int, length: int, repeats: int) -> dict:
     evaluate_reward(mdp, world.true_reward, jnp.asarray(rewards[1]))
     out["evaluate_reward_s"] = time.perf_counter() - t0
     out["peak_mib"] = _peak_mib()
+    return out
+
+
+def _first_stage_roofline(
+    mdp, length: int, block: int, workers: int, updates: float, seconds: float, repeats: int
+) -> dict:
+    """The first stage's roofline (:mod:`psirl.analysis.roofline`): the machine's peaks measured now, the
+    counts of the path the row takes, XLA's count of its pieces, and soft VI and occupancy timed alone."""
+    from psirl.analysis import roofline
+    from psirl.likelihood import KEEP_POLICIES_MAX_STATES
+    from psirl.planning import UNROLL_MAX_HORIZON, writes_out
+
+    peak = roofline.machine_peak()
+    s = mdp.n_states
+    a, j, i = roofline.table_sizes(mdp)
+    keep = length <= UNROLL_MAX_HORIZON and (s <= KEEP_POLICIES_MAX_STATES or not writes_out(s, block))
+    cost = roofline.first_stage_cost(a, j, i, block, keep_policies=keep)
+    live = cost.bytes * length * s * block * workers  # the stacks of the concurrent blocks
+
+    line = roofline.roofline(cost, updates, seconds, peak, live_bytes=live)
+    out = {
+        "peak_flops_s": peak.flops_s,
+        "peak_bytes_s": peak.bytes_s,
+        "peak_exp_s": peak.exp_s,
+        "fs_path": "kept policies" if keep else "recomputed policies",
+        "fs_flops": cost.flops,
+        "fs_trans": cost.transcendentals,
+        "fs_bytes": cost.bytes,
+        "fs_streamed": cost.streamed,
+        **{f"fs_{k}": v for k, v in line.items()},
+    }
+    planning = roofline.planning_rooflines(mdp, length, block, peak, repeats=min(repeats, 3))
+    for name, row in planning.items():
+        out.update({f"{name}_{k}": v for k, v in row.items()})
+    return out
+
+
+#: BIRL on the ladder: NUTS on the small rows only (its cost per draw is dozens of gradients), SVI on every row.
+LADDER_NUTS_MAX_N = 32
+LADDER_NUTS = dict(num_chains=2, num_warmup=200, num_samples=200)
+
+
+def _birl_rows(n: int, world, demos) -> dict:
+    """BIRL fits of the row: SVI with the library's defaults on every row, a short NUTS run on N <= 32."""
+    import psirl.models.birl as birl_model
+    from psirl.irl.birl import BIRLConfig, fit_birl
+
+    out: dict = {}
+    config = BIRLConfig(inference="svi")
+    t0 = time.perf_counter()
+    fit = fit_birl(jax.random.key(7), world.mdp, world.features, demos, model=birl_model.model, config=config)
+    out["svi_s"] = time.perf_counter() - t0
+    steps = (config.svi_restarts - 1) * min(config.svi_screen_steps, config.svi_steps) + config.svi_steps
+    out.update(svi_steps=steps, svi_steps_s=steps / out["svi_s"], svi_elbo=float(np.mean(fit.elbo[-100:])))
+    out["peak_svi_mib"] = _peak_mib()
+    if n <= LADDER_NUTS_MAX_N:
+        t0 = time.perf_counter()
+        nuts = fit_birl(
+            jax.random.key(8),
+            world.mdp,
+            world.features,
+            demos,
+            model=birl_model.model,
+            config=BIRLConfig(**LADDER_NUTS),
+        )
+        out["nuts_s"] = time.perf_counter() - t0
+        out["nuts_draws"] = int(np.asarray(nuts.W).shape[0] * np.asarray(nuts.W).shape[1])
     return out
 
 
@@ -428,6 +497,79 @@ def bench_scale(repeats: int, sizes=(10, 32, 64, 128)) -> None:
         print(
             f"N={r['N']} H={r['H']}: first-stage updates/s relative to 10x10, length 5 timed alternately in the "
             f"same process: {r['fs_updates_s'] / r['fs_ref_updates_s']:.2f} ({r['fs_ref_updates_s']:.3g} there)"
+        )
+    _print_rooflines(rows)
+    _print_birl(rows)
+
+
+def _print_rooflines(rows) -> None:
+    print("\n## Roofline per row (psirl.analysis.roofline): counts per update, the machine's peaks measured in the")
+    print("row's process, and the fraction of the binding bound achieved (bound time / measured time)")
+    print(
+        "| N | H | peak GFLOP/s | peak GB/s | peak Gexp/s | part | path | FLOP/update (exp) | compulsory B "
+        "| streamed B | XLA FLOP, B | updates/s | achieved GFLOP/s | binding | fraction of bound |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        peaks = f"{r['peak_flops_s'] / 1e9:.0f} | {r['peak_bytes_s'] / 1e9:.1f} | {r['peak_exp_s'] / 1e9:.2f}"
+        parts = [
+            (
+                "first stage",
+                r["fs_path"],
+                r["fs_flops"],
+                r["fs_trans"],
+                r["fs_bytes"],
+                r["fs_streamed"],
+                None,
+                None,
+                r["fs_updates_s"],
+                r["fs_achieved_flops_s"],
+                r["fs_binding"],
+                r["fs_fraction"],
+            ),
+        ]
+        for name in ("soft_vi", "occupancy"):
+            parts.append(
+                (
+                    name.replace("_", " "),
+                    "values only" if name == "soft_vi" else "pi[H,S,A,B]",
+                    r[f"{name}_flops"],
+                    np.nan,
+                    r[f"{name}_bytes"],
+                    r[f"{name}_streamed"],
+                    r[f"{name}_xla_flops"],
+                    r[f"{name}_xla_bytes"],
+                    r[f"{name}_updates_s"],
+                    r[f"{name}_achieved_flops_s"],
+                    r[f"{name}_binding"],
+                    r[f"{name}_fraction"],
+                )
+            )
+        for part, path, flops, trans, bts, streamed, xf, xb, ups, ach, binding, frac in parts:
+            exp = "" if not np.isfinite(trans) else f" ({trans:.0f})"
+            xla = "" if xf is None else f"{xf:.0f}, {xb:.0f}"
+            print(
+                f"| {r['N']} | {r['H']} | {peaks} | {part} | {path} | {flops:.0f}{exp} | {bts:.0f} | {streamed:.0f} "
+                f"| {xla} | {ups:.3g} | {ach / 1e9:.1f} | {binding} | {frac:.2f} |"
+            )
+
+
+def _print_birl(rows) -> None:
+    print("\n## BIRL per row: SVI with the defaults (AutoNormal, 8 restarts screened for 200 steps, 1000 steps, 1000")
+    print(
+        f"draws), and NUTS ({LADDER_NUTS['num_chains']} chains x ({LADDER_NUTS['num_warmup']} warm-up + "
+        f"{LADDER_NUTS['num_samples']})) on N <= {LADDER_NUTS_MAX_N}; wall times include compilation"
+    )
+    print(
+        "| N | S | H | SVI fit s | SVI gradient steps | SVI steps/s | final ELBO | peak RSS after SVI MiB "
+        "| NUTS fit s |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        nuts = f"{r['nuts_s']:.1f} ({r['nuts_draws']} draws)" if "nuts_s" in r else "-"
+        print(
+            f"| {r['N']} | {r['S']} | {r['H']} | {r['svi_s']:.1f} | {r['svi_steps']} | {r['svi_steps_s']:.1f} | "
+            f"{r['svi_elbo']:.1f} | {r['peak_svi_mib']:,.0f} | {nuts} |"
         )
 
 

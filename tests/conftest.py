@@ -4,6 +4,7 @@
   folder, never into the user's home: the command-line tests call ``main``, which enables the cache.
 - ``x64``: float64 for one test (JAX's float32 default elsewhere).
 - ``random_dense``: a factory of random stochastic dense transition tensors ``T[s, a, s']``.
+- Tests marked ``gpu`` are skipped where JAX's default backend is not a GPU.
 """
 
 from __future__ import annotations
@@ -23,6 +24,16 @@ os.environ["PSIRL_CACHE_DIR"] = _CACHE
 
 def pytest_unconfigure(config):
     shutil.rmtree(_CACHE, ignore_errors=True)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Tests marked ``gpu`` are skipped unless JAX's default backend is a GPU."""
+    if jax.default_backend() == "gpu":
+        return
+    skip = pytest.mark.skip(reason="needs a GPU (JAX's default backend is not gpu)")
+    for item in items:
+        if "gpu" in item.keywords:
+            item.add_marker(skip)
 
 
 @pytest.fixture
