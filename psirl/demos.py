@@ -10,6 +10,7 @@ environment (:func:`rollout`); :func:`split_demos` makes a train / held-out spli
 from __future__ import annotations
 
 import json
+import zipfile
 from pathlib import Path
 
 import jax
@@ -129,8 +130,9 @@ def from_episodes(episodes, *, n_states: int | None = None, n_actions: int | Non
     ``episodes`` is a sequence of ``(states, actions)`` pairs (or of mappings with keys ``"states"`` and
     ``"actions"``), as recorded from ``env.reset`` / ``env.step``: ``states[t]`` is the observation in which
     ``actions[t]`` was taken. A ``states`` list one longer than ``actions`` (the final observation recorded
-    too) is accepted; its last entry, in which no action was taken, is dropped. Indices are checked against
-    ``world`` (or ``n_states`` / ``n_actions``).
+    too) is accepted; its last entry, in which no action was taken, is checked like every other (its range, and
+    with ``world`` that the last step can reach it) and then dropped. Indices are checked against ``world`` (or
+    ``n_states`` / ``n_actions``).
 
     Raises
     ------
@@ -158,8 +160,9 @@ def from_episodes(episodes, *, n_states: int | None = None, n_actions: int | Non
                 raise ValueError(f"episode {i} must be a (states, actions) pair") from None
         states = _as_int_sequence(states, f"episode {i} states")
         actions = _as_int_sequence(actions, f"episode {i} actions")
+        final = None
         if len(states) == len(actions) + 1:
-            states = states[:-1]
+            states, final = states[:-1], int(states[-1])
         if len(actions) == 0:
             raise ValueError(f"episode {i} is empty (no action taken)")
         if len(states) != len(actions):
@@ -172,6 +175,8 @@ def from_episodes(episodes, *, n_states: int | None = None, n_actions: int | Non
                 t = int(bad[0])
                 limit = f"[0, {bound})" if bound is not None else ">= 0"
                 raise ValueError(f"episode {i} step {t}: {what} {int(values[t])} is out of range (must be {limit})")
+        if final is not None:
+            _check_final(i, states[-1], actions[-1], final, n_states, None if world is None else world.mdp)
         rows.append((states, actions))
     horizon = max(len(a) for _, a in rows)
     st = np.zeros((len(rows), horizon), dtype=np.int64)
@@ -182,6 +187,24 @@ def from_episodes(episodes, *, n_states: int | None = None, n_actions: int | Non
         ac[i, : len(actions)] = actions
         mask[i, : len(actions)] = True
     return make_demos(st, ac, mask, n_states=n_states, n_actions=n_actions)
+
+
+def _check_final(i: int, state: int, action: int, final: int, n_states: int | None, mdp) -> None:
+    """The final observation of episode ``i`` (recorded after its last action) is checked like every other:
+    its range, and, given the world's dynamics, that the last step can reach it."""
+    t = None if n_states is None else int(n_states)
+    if final < 0 or (t is not None and final >= t):
+        limit = f"[0, {t})" if t is not None else ">= 0"
+        raise ValueError(f"episode {i}: final observation {final} is out of range (must be {limit})")
+    if mdp is None:
+        return
+    succ = np.asarray(mdp.successors)[state, action]
+    prob = float(np.sum(np.where(succ == final, np.asarray(mdp.probs)[state, action], 0.0)))
+    if not prob > 0:
+        raise ValueError(
+            f"episode {i}: state {state} with action {action} cannot lead to the final observation {final} under "
+            "the world's dynamics"
+        )
 
 
 def _episodes_from_npz(data, path) -> list:
@@ -223,6 +246,8 @@ def load_episodes(path, *, world=None) -> Demos:
     ``actions_0``, ``states_1``, ...
     """
     path = Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(f"episodes file {path} is a directory")
     if not path.is_file():
         raise FileNotFoundError(f"episodes file not found: {path}")
     if path.suffix.lower() == ".npz":
@@ -233,7 +258,7 @@ def load_episodes(path, *, world=None) -> Demos:
             if str(err).startswith(str(path)):
                 raise
             raise ValueError(f"cannot read episodes file {path}: {err}") from None
-        except OSError as err:
+        except (OSError, EOFError, zipfile.BadZipFile) as err:  # a truncated archive is a BadZipFile
             raise ValueError(f"cannot read episodes file {path}: not a valid .npz file ({err})") from None
     else:
         try:

@@ -115,3 +115,43 @@ def test_split_fraction_outside_unit_interval(fraction):
     demos = make_demos(np.zeros((4, 2), dtype=int), np.zeros((4, 2), dtype=int))
     with pytest.raises(ValueError, match=r"test fraction must be in \(0, 1\)"):
         split_demos(jax.random.key(0), demos, fraction)
+
+
+@pytest.fixture(scope="module")
+def frozen_lake():
+    pytest.importorskip("gymnasium")
+    from psirl.envs.gymnasium import make_world
+
+    return make_world("FrozenLake-v1")
+
+
+@pytest.mark.parametrize(
+    "episode, message",
+    [
+        ([[0, 99], [1]], "final observation 99 is out of range"),
+        ([[0, 15], [1]], "cannot lead to the final observation 15"),
+        ([[0, 4, 15], [1, 1]], "cannot lead to the final observation 15"),
+        ({"states": [0, 4, -5], "actions": [1, 1]}, "final observation -5 is out of range"),
+    ],
+)
+def test_the_final_observation_is_checked_like_every_other(frozen_lake, tmp_path, episode, message):
+    # FrozenLake 4x4 (slippery): from 0, action 1 (down) reaches 0, 1 or 4; from 4 it reaches 0, 4, 5 or 8
+    with pytest.raises(ValueError, match=message):
+        from_episodes([episode], world=frozen_lake)
+    path = tmp_path / "episodes.json"
+    path.write_text(json.dumps([episode]))
+    with pytest.raises(ValueError, match=message):
+        load_episodes(path, world=frozen_lake)
+    # a possible final observation passes, and is dropped
+    demos = from_episodes([[[0, 4], [1]]], world=frozen_lake)
+    np.testing.assert_array_equal(np.asarray(demos.states), [[0]])
+
+
+def test_truncated_npz_and_a_directory_are_one_line_errors(tmp_path):
+    path = tmp_path / "episodes.npz"
+    np.savez(path, states=np.zeros((2, 3), int), actions=np.zeros((2, 3), int))
+    path.write_bytes(path.read_bytes()[:40])
+    with pytest.raises(ValueError, match=r"cannot read episodes file .*episodes\.npz: not a valid \.npz file"):
+        load_episodes(path)
+    with pytest.raises(IsADirectoryError, match="is a directory"):
+        load_episodes(tmp_path)
