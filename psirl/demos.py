@@ -223,6 +223,13 @@ def _episodes_from_npz(data, path) -> list:
             mask = data["mask"].astype(bool) if "mask" in keys else np.ones(actions.shape, dtype=bool)
             if mask.shape != actions.shape or states.shape != actions.shape:
                 raise ValueError(f"{path}: padded 'states', 'actions' and 'mask' must have one shape")
+            lengths = mask.sum(axis=1)
+            not_prefix = np.flatnonzero(np.any(mask != (np.arange(mask.shape[1]) < lengths[:, None]), axis=1))
+            if not_prefix.size:
+                raise ValueError(
+                    f"{path}: 'mask' row {int(not_prefix[0])} is not a prefix (valid steps first, then padding): "
+                    f"{mask[not_prefix[0]].astype(int).tolist()}"
+                )
             return [(s[m], a[m]) for s, a, m in zip(states, actions, mask, strict=True)]
         raise ValueError(f"{path}: 'states' and 'actions' must be padded [n, T] arrays or flat with 'lengths'")
     numbered = sorted(int(k.split("_", 1)[1]) for k in keys if k.startswith("states_") and k[7:].isdigit())

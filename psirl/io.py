@@ -365,6 +365,8 @@ def load_result(path) -> xr.DataTree:
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"result file not found: {path}")
+    if path.is_dir():
+        raise IsADirectoryError(f"result file {path} is a directory, not a netCDF file")
     try:
         with xr.open_datatree(path, engine=ENGINE) as tree:
             tree = tree.load()

@@ -155,3 +155,26 @@ def test_truncated_npz_and_a_directory_are_one_line_errors(tmp_path):
         load_episodes(path)
     with pytest.raises(IsADirectoryError, match="is a directory"):
         load_episodes(tmp_path)
+
+
+def test_npz_mask_that_is_not_a_prefix_is_named(tmp_path):
+    path = tmp_path / "episodes.npz"
+    mask = np.array([[1, 0, 1], [1, 1, 1]], bool)
+    np.savez(path, states=np.zeros((2, 3), int), actions=np.zeros((2, 3), int), mask=mask)
+    with pytest.raises(ValueError, match=r"'mask' row 0 is not a prefix .*\[1, 0, 1\]"):
+        load_episodes(path)
+
+
+def test_bad_gym_kwargs_value_and_a_directory_as_result_are_named(tmp_path, capsys):
+    pytest.importorskip("gymnasium")
+    from psirl.cli import main
+
+    out = tmp_path / "w.nc"
+    assert main(["world", "--gym", "FrozenLake-v1", "--gym-kwargs", '{"map_name": "9x9"}', "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert "'9x9' is not a value it accepts" in err and "map_name" in err and len(err.strip().splitlines()) == 1
+    assert main(["world", "--gym", "FrozenLake-v1", "--out", str(out)]) == 0
+    capsys.readouterr()
+    assert main(["evaluate", str(out), str(tmp_path)]) == 1
+    err = capsys.readouterr().err
+    assert "is a directory" in err and "errno" not in err.lower() and len(err.strip().splitlines()) == 1

@@ -240,7 +240,10 @@ def make_world(env_id: str, *, env_kwargs: dict | None = None, features=None, di
     try:
         env = gymnasium.make(env_id, **(env_kwargs or {}))
     except Exception as err:  # gymnasium raises its own error types for unknown ids and bad kwargs
-        raise ValueError(f"cannot make gymnasium environment {env_id!r}: {' '.join(str(err).split())}") from err
+        text = " ".join(str(err).split())
+        if isinstance(err, KeyError) and env_kwargs:  # a bad value looked up in a table, e.g. map_name "9x9"
+            text = f"{text} is not a value it accepts (keyword arguments {json.dumps(env_kwargs)})"
+        raise ValueError(f"cannot make gymnasium environment {env_id!r}: {text}") from err
     try:
         return from_env(env, features, discount=discount, reward=reward)
     finally:
