@@ -2,6 +2,6 @@
 
 import sys
 
-from psirl.cli import main
+from psirl.cli import run
 
-sys.exit(main())
+sys.exit(run())

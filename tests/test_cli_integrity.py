@@ -267,3 +267,25 @@ def test_kill_9_then_resume_is_bit_identical(files, tmp_path):
         np.testing.assert_array_equal(resumed["mixture"][name].values, fresh["mixture"][name].values)
     np.testing.assert_array_equal(resumed["posterior"]["W"].values, fresh["posterior"]["W"].values)
     np.testing.assert_array_equal(resumed["mcem"]["relative_change"].values, fresh["mcem"]["relative_change"].values)
+
+
+def test_ctrl_c_during_shutdown_exits_130_quietly(tmp_path):
+    # the console script's run(): once the command has finished, a SIGINT (here sent by an atexit hook, as a
+    # Ctrl-C landing while JAX's atexit hooks run) exits 130 without a traceback, and the output is complete
+    import subprocess
+    import sys
+
+    out = tmp_path / "w.nc"
+    code = (
+        "import atexit, os, signal, sys\n"
+        "from psirl.cli import run\n"
+        "status = run(['world', '--grid-size', '4', '--n-objects', '2', '--out', sys.argv[1]])\n"
+        "atexit.register(lambda: os.kill(os.getpid(), signal.SIGINT))\n"
+        "sys.exit(status)\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code, str(out)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 130, proc.stderr
+    assert "Traceback" not in proc.stderr
+    from psirl.io import load_world
+
+    assert load_world(out).mdp.n_states == 16

@@ -45,7 +45,9 @@ stays fast.
 from __future__ import annotations
 
 import os
+import signal
 import sys
+import threading
 from pathlib import Path
 
 from psirl.cli.commands import FOUNDATION_METRICS, evaluate_result
@@ -54,6 +56,7 @@ from psirl.cli.options import UsageError, _one_line
 from psirl.cli.parser import COMMAND_GROUP, build_parser
 
 __all__ = [
+    "run",
     "COMMAND_GROUP",
     "FIT_METHODS",
     "FOUNDATION_METRICS",
@@ -137,3 +140,27 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("psirl: interrupted", file=sys.stderr)
         return 130
+
+
+def _exit_quietly_on_interrupt() -> None:
+    """From now on a Ctrl-C exits 130 at once, without a traceback: the command has finished and everything it
+    wrote is complete (files are written atomically, results folders swapped in whole), so only the
+    interpreter's shutdown (JAX's atexit hooks) is left to interrupt."""
+
+    def handler(signum, frame):
+        try:
+            sys.stdout.flush()
+            sys.stderr.flush()
+        finally:
+            os._exit(130)
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, handler)
+
+
+def run(argv: list[str] | None = None) -> int:
+    """The ``psirl`` console script: :func:`main`, then a Ctrl-C during shutdown exits 130 quietly (a signal
+    handler for the rest of the process, which is why tests call :func:`main` instead)."""
+    status = main(argv)
+    _exit_quietly_on_interrupt()
+    return status
