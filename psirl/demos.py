@@ -3,21 +3,27 @@
 Experts are stationary policies ``pi[s, a]`` over the world's true reward: the optimal deterministic policy
 (the paper's experts), a Boltzmann policy ``pi(a|s) ∝ exp(Q*(s, a) / temperature)``, and an epsilon-noisy
 optimal policy. Demonstrations are sampled through the MDP's own dynamics (:func:`sample_demos`), built from
-recorded episodes (:func:`from_episodes`, :func:`load_episodes`), or recorded by stepping a real gymnasium
-environment (:func:`rollout`); :func:`split_demos` makes a train / held-out split.
+recorded episodes (:func:`from_episodes`, :func:`load_episodes`, imitation's trajectories
+:func:`from_trajectories`, a Minari dataset :func:`from_minari`: :mod:`psirl.episodes`), or recorded by
+stepping a real gymnasium environment (:func:`rollout`, or :func:`to_minari` into a Minari dataset);
+:func:`split_demos` makes a train / held-out split.
 """
 
 from __future__ import annotations
-
-import json
-import zipfile
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from psirl.choices import EXPERTS
+from psirl.episodes import (
+    final_observations,
+    from_episodes,
+    from_minari,
+    from_trajectories,
+    load_episodes,
+    to_trajectories,
+)
 from psirl.mdp import ROW_SUM_TOL, Demos, TabularMDP, make_demos
 from psirl.planning import greedy_policy, policy_matrix, value_iteration
 
@@ -29,6 +35,11 @@ __all__ = [
     "sample_demos",
     "from_episodes",
     "load_episodes",
+    "from_trajectories",
+    "to_trajectories",
+    "final_observations",
+    "from_minari",
+    "to_minari",
     "rollout",
     "split_demos",
     "EXPERTS",
@@ -113,175 +124,6 @@ def _sample(key, mdp, policy, start, n, length):
 # ----------------------------------------------------------------------------- episodes from outside
 
 
-def _as_int_sequence(values, what: str) -> np.ndarray:
-    arr = np.asarray(values)
-    if arr.ndim != 1:
-        raise ValueError(f"{what} must be a flat sequence of integers, got shape {arr.shape}")
-    if arr.size and not np.issubdtype(arr.dtype, np.integer):
-        if not (np.issubdtype(arr.dtype, np.floating) and np.all(np.isfinite(arr)) and np.all(arr == np.round(arr))):
-            raise ValueError(f"{what} must be integers, got {arr.dtype} values")
-        arr = arr.astype(np.int64)
-    return arr.astype(np.int64)
-
-
-def from_episodes(episodes, *, n_states: int | None = None, n_actions: int | None = None, world=None) -> Demos:
-    """Padded, masked :class:`~psirl.mdp.Demos` from recorded episodes of unequal length.
-
-    ``episodes`` is a sequence of ``(states, actions)`` pairs (or of mappings with keys ``"states"`` and
-    ``"actions"``), as recorded from ``env.reset`` / ``env.step``: ``states[t]`` is the observation in which
-    ``actions[t]`` was taken. A ``states`` list one longer than ``actions`` (the final observation recorded
-    too) is accepted; its last entry, in which no action was taken, is checked like every other (its range, and
-    with ``world`` that the last step can reach it) and then dropped. Indices are checked against ``world`` (or
-    ``n_states`` / ``n_actions``).
-
-    Raises
-    ------
-    ValueError
-        No episodes, an empty episode, lengths that do not match, non-integer or out-of-range indices; the
-        message names the episode (and step).
-    """
-    if world is not None:
-        n_states, n_actions = world.mdp.n_states, world.mdp.n_actions
-    if isinstance(episodes, dict):
-        raise ValueError("episodes must be a list of (states, actions) pairs, got a mapping")
-    episodes = list(episodes)
-    if not episodes:
-        raise ValueError("no episodes given (need at least one (states, actions) episode)")
-    rows = []
-    for i, episode in enumerate(episodes):
-        if isinstance(episode, dict):
-            if "states" not in episode or "actions" not in episode:
-                raise ValueError(f"episode {i} must have keys 'states' and 'actions', got {sorted(episode)}")
-            states, actions = episode["states"], episode["actions"]
-        else:
-            try:
-                states, actions = episode
-            except (TypeError, ValueError):
-                raise ValueError(f"episode {i} must be a (states, actions) pair") from None
-        states = _as_int_sequence(states, f"episode {i} states")
-        actions = _as_int_sequence(actions, f"episode {i} actions")
-        final = None
-        if len(states) == len(actions) + 1:
-            states, final = states[:-1], int(states[-1])
-        if len(actions) == 0:
-            raise ValueError(f"episode {i} is empty (no action taken)")
-        if len(states) != len(actions):
-            raise ValueError(
-                f"episode {i} has {len(states)} states and {len(actions)} actions (need equal, or one more state)"
-            )
-        for values, bound, what in ((states, n_states, "state"), (actions, n_actions, "action")):
-            bad = np.flatnonzero((values < 0) | (values >= (bound if bound is not None else np.inf)))
-            if bad.size:
-                t = int(bad[0])
-                limit = f"[0, {bound})" if bound is not None else ">= 0"
-                raise ValueError(f"episode {i} step {t}: {what} {int(values[t])} is out of range (must be {limit})")
-        if final is not None:
-            _check_final(i, states[-1], actions[-1], final, n_states, None if world is None else world.mdp)
-        rows.append((states, actions))
-    horizon = max(len(a) for _, a in rows)
-    st = np.zeros((len(rows), horizon), dtype=np.int64)
-    ac = np.zeros_like(st)
-    mask = np.zeros(st.shape, dtype=bool)
-    for i, (states, actions) in enumerate(rows):
-        st[i, : len(states)] = states
-        ac[i, : len(actions)] = actions
-        mask[i, : len(actions)] = True
-    return make_demos(st, ac, mask, n_states=n_states, n_actions=n_actions)
-
-
-def _check_final(i: int, state: int, action: int, final: int, n_states: int | None, mdp) -> None:
-    """The final observation of episode ``i`` (recorded after its last action) is checked like every other:
-    its range, and, given the world's dynamics, that the last step can reach it."""
-    t = None if n_states is None else int(n_states)
-    if final < 0 or (t is not None and final >= t):
-        limit = f"[0, {t})" if t is not None else ">= 0"
-        raise ValueError(f"episode {i}: final observation {final} is out of range (must be {limit})")
-    if mdp is None:
-        return
-    succ = np.asarray(mdp.successors)[state, action]
-    prob = float(np.sum(np.where(succ == final, np.asarray(mdp.probs)[state, action], 0.0)))
-    if not prob > 0:
-        raise ValueError(
-            f"episode {i}: state {state} with action {action} cannot lead to the final observation {final} under "
-            "the world's dynamics"
-        )
-
-
-def _episodes_from_npz(data, path) -> list:
-    keys = set(data.files)
-    if {"states", "actions"} <= keys:
-        states, actions = data["states"], data["actions"]
-        if "lengths" in keys:  # flat concatenation
-            lengths = _as_int_sequence(data["lengths"], f"{path}: lengths")
-            if states.ndim != 1 or actions.ndim != 1 or len(states) != len(actions) or lengths.sum() != len(actions):
-                raise ValueError(f"{path}: with 'lengths', 'states' and 'actions' must be flat and sum(lengths) long")
-            if np.any(lengths < 0):
-                raise ValueError(f"{path}: lengths must be >= 0")
-            cuts = np.cumsum(lengths)[:-1]
-            return list(zip(np.split(states, cuts), np.split(actions, cuts), strict=True))
-        if states.ndim == 2 and actions.ndim == 2:  # padded
-            mask = data["mask"].astype(bool) if "mask" in keys else np.ones(actions.shape, dtype=bool)
-            if mask.shape != actions.shape or states.shape != actions.shape:
-                raise ValueError(f"{path}: padded 'states', 'actions' and 'mask' must have one shape")
-            lengths = mask.sum(axis=1)
-            not_prefix = np.flatnonzero(np.any(mask != (np.arange(mask.shape[1]) < lengths[:, None]), axis=1))
-            if not_prefix.size:
-                raise ValueError(
-                    f"{path}: 'mask' row {int(not_prefix[0])} is not a prefix (valid steps first, then padding): "
-                    f"{mask[not_prefix[0]].astype(int).tolist()}"
-                )
-            return [(s[m], a[m]) for s, a, m in zip(states, actions, mask, strict=True)]
-        raise ValueError(f"{path}: 'states' and 'actions' must be padded [n, T] arrays or flat with 'lengths'")
-    numbered = sorted(int(k.split("_", 1)[1]) for k in keys if k.startswith("states_") and k[7:].isdigit())
-    if numbered:
-        missing = [i for i in numbered if f"actions_{i}" not in keys]
-        if missing:
-            raise ValueError(f"{path}: states_{missing[0]} has no actions_{missing[0]}")
-        return [(data[f"states_{i}"], data[f"actions_{i}"]) for i in numbered]
-    raise ValueError(
-        f"{path}: expected arrays 'states' and 'actions' (padded with 'mask', or flat with 'lengths'), or "
-        f"states_0, actions_0, ...; found {sorted(keys) or 'no arrays'}"
-    )
-
-
-def load_episodes(path, *, world=None) -> Demos:
-    """Demos from a recorded-episodes file, validated by :func:`from_episodes`.
-
-    JSON: a list of ``[states, actions]`` pairs or of ``{"states": [...], "actions": [...]}`` objects (or an
-    object with such a list under ``"episodes"``). NPZ (read without pickle): ``states`` and ``actions``
-    padded ``[n, T]`` with an optional boolean ``mask``, or flat with ``lengths``; or ``states_0``,
-    ``actions_0``, ``states_1``, ...
-    """
-    path = Path(path)
-    if path.is_dir():
-        raise IsADirectoryError(f"episodes file {path} is a directory")
-    if not path.is_file():
-        raise FileNotFoundError(f"episodes file not found: {path}")
-    if path.suffix.lower() == ".npz":
-        try:
-            with np.load(path, allow_pickle=False) as data:
-                episodes = _episodes_from_npz(data, path)
-        except ValueError as err:
-            if str(err).startswith(str(path)):
-                raise
-            raise ValueError(f"cannot read episodes file {path}: {err}") from None
-        except (OSError, EOFError, zipfile.BadZipFile) as err:  # a truncated archive is a BadZipFile
-            raise ValueError(f"cannot read episodes file {path}: not a valid .npz file ({err})") from None
-    else:
-        try:
-            episodes = json.loads(path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as err:
-            raise ValueError(f"episodes file {path} is not valid JSON (or .npz) ({err})") from None
-        if isinstance(episodes, dict) and "episodes" in episodes:
-            episodes = episodes["episodes"]
-        if not isinstance(episodes, list):
-            raise ValueError(f"episodes file {path} must hold a JSON list of episodes, got {type(episodes).__name__}")
-    try:
-        return from_episodes(episodes, world=world)
-    except ValueError as err:
-        raise ValueError(f"episodes file {path}: {err}") from None
-
-
 def rollout(key: jax.Array, env, policy, n: int, max_steps: int) -> Demos:
     """``n`` demonstrations recorded by stepping the **real** gymnasium environment ``env`` with ``policy``.
 
@@ -289,8 +131,37 @@ def rollout(key: jax.Array, env, policy, n: int, max_steps: int) -> Demos:
     ``env.reset(seed=...)`` and ends when the environment terminates or truncates, or after ``max_steps``
     steps; the seeds of the environment and of the action draws come from ``key``, so the same key gives the
     same demos. The recorded steps are ``(observation, action)`` pairs (the final observation, in which no
-    action is taken, is not a step). Requires gymnasium (``pip install "psirl[gym]"``).
+    action is taken, is checked and is not a step). Requires gymnasium (``pip install "psirl[gym]"``).
     """
+    n_states, n_actions, episodes = _record(key, env, policy, n, max_steps)
+    return from_episodes(episodes, n_states=n_states, n_actions=n_actions)
+
+
+def to_minari(key: jax.Array, env, policy, n: int, max_steps: int, *, dataset_id: str, **metadata):
+    """Record ``n`` episodes of ``policy`` in the real environment ``env`` into a local Minari dataset
+    ``dataset_id`` with minari's own ``DataCollector`` (in ``MINARI_DATASETS_PATH``); the same episodes, seeds
+    and steps as :func:`rollout`, which returns them as demos. Episodes longer than ``max_steps`` are
+    truncated by a ``TimeLimit``, so every recorded episode ends in a termination or a truncation.
+    ``metadata`` goes to ``DataCollector.create_dataset`` (e.g. ``author``, ``description``). Returns the
+    ``MinariDataset``. Requires minari (``pip install "psirl[minari]"``).
+    """
+    from psirl.episodes import require_minari
+
+    minari = require_minari()
+    import gymnasium
+
+    collector = minari.DataCollector(gymnasium.wrappers.TimeLimit(env, max_episode_steps=int(max_steps)))
+    try:
+        _record(key, collector, policy, n, max_steps)
+        metadata.setdefault("algorithm_name", "psirl.demos.to_minari")
+        return collector.create_dataset(dataset_id=dataset_id, **metadata)
+    finally:
+        collector.close()
+
+
+def _record(key, env, policy, n, max_steps):
+    """``(n_states, n_actions, episodes)``: ``n`` episodes ``(observations, actions)`` of ``policy`` in
+    ``env``, each with its final observation (one more observation than actions)."""
     from psirl.envs.gymnasium import _require_gymnasium
 
     _require_gymnasium()
@@ -310,16 +181,16 @@ def rollout(key: jax.Array, env, policy, n: int, max_steps: int) -> Demos:
     for env_seed, action_seed in seeds:
         rng = np.random.default_rng(int(action_seed))
         obs, _ = env.reset(seed=int(env_seed))
-        states, actions = [], []
+        states, actions = [int(obs)], []
         for _ in range(int(max_steps)):
             a = int(rng.choice(int(n_actions), p=pi[int(obs)]))
-            states.append(int(obs))
             actions.append(a)
             obs, _, terminated, truncated, _ = env.step(a)
+            states.append(int(obs))
             if terminated or truncated:
                 break
         episodes.append((states, actions))
-    return from_episodes(episodes, n_states=int(n_states), n_actions=int(n_actions))
+    return int(n_states), int(n_actions), episodes
 
 
 def split_demos(key: jax.Array, demos: Demos, test_fraction: float) -> tuple[Demos, Demos, np.ndarray, np.ndarray]:

@@ -97,7 +97,16 @@ def _cmd_demos(args: argparse.Namespace) -> int:
     from psirl.demos import expert_policy, sample_demos
     from psirl.io import load_world, save_demos
 
+    if args.from_episodes is not None and args.from_minari is not None:
+        raise UsageError("--from-episodes and --from-minari are alternatives: give one")
     world = load_world(args.world)
+    if args.from_minari is not None:
+        from psirl.demos import from_minari
+
+        demos = from_minari(args.from_minari, world=world)
+        save_demos(demos, args.out, attrs={"source": f"minari:{args.from_minari}", "world_file": str(args.world)})
+        _log(args, f"wrote {args.out}: {demos.n_demos} Minari episodes, up to {demos.horizon} steps")
+        return 0
     if args.from_episodes is not None:
         demos = demos_from_episodes(args, world)
         save_demos(demos, args.out, attrs={"source": str(args.from_episodes), "world_file": str(args.world)})

@@ -123,6 +123,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="recorded episodes instead of sampling: JSON list of [states, actions] (or {states, actions}) "
         "episodes of any lengths, or NPZ (psirl.demos.load_episodes); --n/--length/--expert are not used",
     )
+    demos.add_argument(
+        "--from-minari",
+        default=None,
+        metavar="DATASET_ID",
+        help="a local Minari dataset (Discrete spaces; MINARI_DATASETS_PATH; never downloaded) instead of "
+        "sampling (psirl.demos.from_minari; needs psirl[minari])",
+    )
     _add_seed(demos)
     _add_out(demos, "demos")
     demos.set_defaults(command=_cmd_demos)
