@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
+import socket
 from typing import NamedTuple
 
 import numpy as np
@@ -106,7 +108,16 @@ def run_trial(task: Task) -> dict:
         policy, value = policy_and_value(world.mdp, fit.reward)
         maps.append({"label": METHOD_LABELS[name], "reward": fit.reward, "value": value, "policy": policy})
         say(f"trial {task.trial} {name:<16} EVD mean {row['evd_mean']:.4f}  ({row['wall_time']:.1f}s)")
-    return {"trial": task.trial, "rows": rows, "trees": trees, "maps": maps, "world": world, "demos": demos}
+    worker = {"trial": task.trial, "pid": os.getpid(), "host": socket.gethostname()}
+    return {
+        "trial": task.trial,
+        "rows": rows,
+        "trees": trees,
+        "maps": maps,
+        "world": world,
+        "demos": demos,
+        "worker": worker,
+    }
 
 
 @writes_output
@@ -150,6 +161,8 @@ def run(config: RecoveryConfig, out, *, executor: Executor | None = None, progre
         "summary": summary,
         "distributional": distributional,
         "paired": paired,
+        # where each trial ran (the executor's worker processes); not a result: it differs between runs
+        "execution": {"executor": executor.name, "driver_pid": os.getpid(), "trials": [r["worker"] for r in results]},
     }
     write_json(out / "summary.json", payload)
     save_manifest(out, "Recovery (paper Fig. 1)", _blocks(config, summary, distributional, rows, paired))

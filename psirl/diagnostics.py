@@ -7,9 +7,9 @@ and a comparison of two reward distributions on the same world.
 - :func:`check`: a list of :class:`Finding` s ``(code, message, threshold)``. Which checks run depends on
   what the tree holds, not on its method name alone:
 
-  ==============================  ==============================================================  ==========
-  code                            fires when                                                      applies to
-  ==============================  ==============================================================  ==========
+  ==============================  ===============================================================  ==========
+  code                            fires when                                                       applies to
+  ==============================  ===============================================================  ==========
   ``rhat``                        rank-normalised split R-hat > :data:`RHAT_MAX` (or undefined)    MCMC
   ``ess_bulk`` / ``ess_tail``     ESS < :data:`ESS_MIN_PER_CHAIN` x chains (or undefined)          MCMC
   ``divergences``                 more than :data:`MAX_DIVERGENCES` divergent transitions          MCMC
@@ -26,16 +26,16 @@ and a comparison of two reward distributions on the same world.
   ``nonfinite_samples``           first-stage samples were non-finite (``mcem/n_nonfinite``)       SIRL/DSIRL
   ``first_stage_diverging``       log g fell during some samples' m-step ascent                    SIRL/DSIRL
                                   (``mcem/n_falling > 0``): the step is too large
-  ``degenerate_component``        EM refused a covariance update (not positive definite in        SIRL/DSIRL
+  ``degenerate_component``        EM refused a covariance update (not positive definite in         SIRL/DSIRL
                                   float32; ``mcem/em_degenerate > 0`` after the first iteration)
   ``elbo_not_converged``          the ELBO's relative change over its last window is above         BIRL (SVI)
                                   :data:`psirl.irl.birl_svi.ELBO_REL_TOL`
-  ``svi_single_restart_mode``     no other restart came within                                      BIRL (SVI)
+  ``svi_single_restart_mode``     no other restart came within                                     BIRL (SVI)
                                   :data:`psirl.irl.birl_svi.RESTART_AGREEMENT_NATS` of the best
   ``optimizer_not_converged``     ``optimization`` attrs ``converged=0``                           MaxEnt
   ``optimizer_diverging``         the log-likelihood trace ends below where it started             MaxEnt
   ``nonfinite_values``            NaN/inf in posterior, mixture or optimization arrays             all
-  ==============================  ==============================================================  ==========
+  ==============================  ===============================================================  ==========
 
   A result is treated as MCMC when its posterior has more than one draw and either its ``sample_stats``
   has ``diverging`` or its ``method`` attribute is ``"birl"``. SIRL's posterior draws are i.i.d. draws

@@ -1,7 +1,7 @@
 """Grid dynamics shared by all grid environments, and a plain gridworld (design.md section 4).
 
-Conventions
------------
+Grid conventions
+----------------
 - An N x N grid; state ``s = x + N * y`` with ``x, y`` in ``[0, N)``.
 - Five actions, in this order: 0 right ``(+1, 0)``, 1 up ``(0, +1)``, 2 left ``(-1, 0)``, 3 down ``(0, -1)``,
   4 stay ``(0, 0)``. A move that would leave the grid keeps the agent in place.

@@ -165,7 +165,7 @@ class MCEMInfo(NamedTuple):
     em_log_likelihood: float = math.nan
 
 
-#: A sample's ascent counts as falling when its log g dropped by more than this fraction of |log g| plus
+#: A sample's ascent counts as falling when its log g dropped by more than this fraction of ``|log g|`` plus
 #: 1e-3 (an absolute floor for log g near 0): float32 round-off of a converged ascent stays far below it.
 FALLING_TOLERANCE = 1e-4
 
@@ -243,9 +243,12 @@ def first_stage_ascent(
         Only the first ``n_valid`` samples are wanted (:meth:`Ascent.__call__`): MCEM passes arrays of a fixed
         capacity, so every iteration reuses one compilation.
 
-    Returns an :class:`~psirl.irl.first_stage.AscentResult` ``(W^m[N, P], log_g[N], n_nonfinite,
-    log_g_start[N])``; ``log_g`` is the log-likelihood at the start of the last step, ``log_g_start`` at
-    ``W^0``, both on the gradient scale.
+    Returns
+    -------
+    AscentResult
+        ``(W^m[N, P], log_g[N], n_nonfinite, log_g_start[N])`` (:class:`~psirl.irl.first_stage.AscentResult`);
+        ``log_g`` is the log-likelihood at the start of the last step, ``log_g_start`` at ``W^0``, both on the
+        gradient scale.
     """
     if ascent is None:
         options = dict(m_steps=m_steps, learning_rate=learning_rate, gradient_scale=gradient_scale)
