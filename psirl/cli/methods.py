@@ -269,7 +269,7 @@ FIT_METHODS: dict[str, FitMethod] = {
         _evaluate_distribution,
     ),
     "birl": FitMethod(
-        "Bayesian IRL by MCMC (linear reward; NUTS or PolicyWalk)",
+        "Bayesian IRL (linear reward; NUTS or PolicyWalk MCMC, or SVI)",
         _add_birl_arguments,
         _run_birl,
         _evaluate_birl,
