@@ -2,7 +2,8 @@
 
 The posterior is the same NumPyro model NUTS samples (default :func:`psirl.models.birl.model`); SVI fits a
 guide ``q(W)`` by maximising the ELBO ``E_q[log p(W, O) - log q(W)]`` (``Trace_ELBO``, one particle) with
-optax's Adam, its rate decayed (cosine) from ``svi_learning_rate`` to :data:`LEARNING_RATE_FLOOR` of it. Guides (:data:`psirl.irl.birl.GUIDES`): ``AutoNormal`` (mean-field Gaussian, default),
+optax's Adam, its rate decayed (cosine) from ``svi_learning_rate`` to :data:`LEARNING_RATE_FLOOR` of it.
+Guides (:data:`psirl.irl.birl.GUIDES`): ``AutoNormal`` (mean-field Gaussian, default),
 ``AutoLowRankMultivariateNormal`` and ``AutoDelta`` (a point mass: SVI then finds the MAP).
 
 The result is an **approximation** of the posterior: a mean-field guide underestimates spread and ignores
