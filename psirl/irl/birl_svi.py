@@ -244,7 +244,7 @@ def fit_birl_svi(
     params = svi.get_params(state)
     n_draws = 1 if config.guide == "delta" else config.svi_draws
     w = guide.sample_posterior(key_draws, params, sample_shape=(n_draws,))["W"]
-    log_lik, lp = _pointwise(bound, args, w)
+    log_lik, lp = jax.block_until_ready(_pointwise(bound, args, w))  # the wall time includes them
     wall = time.perf_counter() - t0
     say(f"kept restart {kept + 1}: ELBO {_window_mean(elbo):.2f}; {n_draws} draws")
     return SVIResult(
