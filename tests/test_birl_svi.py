@@ -6,7 +6,7 @@ Thresholds
 - SVI against NUTS on 5x5 and 10x10 objectworlds (20 optimal demos of length 5): reward correlation of the
   two posterior-mean rewards above :data:`MIN_CORRELATION` and energy distance of the weight draws below
   :data:`MAX_ENERGY_DISTANCE`. Measured over 10 such worlds (seeds 0-4 of each size, defaults): correlation
-  >= 0.998, energy distance 0.17-0.51; the mean-field guide's standard deviations are 0.36-1.14 of
+  >= 0.999, energy distance 0.13-0.49; the mean-field guide's standard deviations are 0.38-1.09 of
   NUTS's, which is most of the energy distance. The bounds leave room above the worst world measured.
 - The delta guide against direct maximisation of the log density (SciPy L-BFGS-B on the model's own
   ``log_density`` and its gradient, float64, from several prior draws): the same log density within 0.05 nats.
