@@ -254,7 +254,7 @@ def bench_birl(repeats: int) -> None:
         )
 
 
-def _ladder_problem(n: int, length: int, world=None):
+def ladder_problem(n: int, length: int, world=None):
     """``(world, demos, stage)`` of a ladder row: objectworld N x N with N^2/4 objects (``world`` if given, else
     built), 20 optimal demos, SIRL's first stage."""
     import psirl.models.sirl as linear_sirl
@@ -290,14 +290,14 @@ def _scale_case(n: int, length: int, repeats: int) -> dict:
     world = objectworld(jax.random.key(0), grid_size=n, n_objects=n * n // 4)
     out["world_s"] = time.perf_counter() - t0
     out["peak_world_mib"] = _peak_mib()
-    world, demos, stage = _ladder_problem(n, length, world)  # the world just timed, not a third build
+    world, demos, stage = ladder_problem(n, length, world)  # the world just timed, not a third build
     mdp, s = world.mdp, n * n
     # first stage: the paper's m = 20 steps on one round of concurrent blocks (the same m on every row, so the
     # per-update figures compare). The 10x10, length-5 reference is timed in this process too, alternating with
     # this row's calls, so the ratio of the two is measured in one run (a shared machine's speed drifts by tens
     # of percent between the rows' processes).
     m = 20
-    reference = _ladder_problem(10, 5) if (n, length) != (10, 5) else None
+    reference = ladder_problem(10, 5) if (n, length) != (10, 5) else None
 
     def ascent_case(stage_, demos_):
         ascent_ = Ascent(stage_, m_steps=m, learning_rate=0.01)

@@ -180,11 +180,11 @@ def check_birl_svi(n: int, *, quick: bool) -> dict:
 def check_first_stage(n: int, length: int, *, m: int = 20) -> dict:
     """The scale ladder's first-stage row: updates per second of one round of concurrent blocks."""
     from psirl import mixture as gmm
-    from psirl.analysis.benchmark import _ladder_problem
+    from psirl.analysis.benchmark import ladder_problem
     from psirl.irl.first_stage import Ascent
     from psirl.irl.sirl import draw_subsets
 
-    world, demos, stage = _ladder_problem(n, length)
+    world, demos, stage = ladder_problem(n, length)
     with Ascent(stage, m_steps=m, learning_rate=0.01) as ascent:
         n_samples = ascent.block * ascent.workers
         mix = gmm.init_mixture(jax.random.key(0), n_components=3, n_features=stage.n_params)

@@ -154,30 +154,20 @@ class Peak(NamedTuple):
     exp_s: float
 
 
-def _median_time(fn, arg, repeats: int) -> float:
-    jax.block_until_ready(fn(arg))
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(arg))
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
-
-
 def machine_peak(*, n: int = 2048, copy_mib: int = 256, repeats: int = 5) -> Peak:
     """Measure the peaks: ``x @ x`` of ``[n, n]`` float32 (``2 n^3`` operations), ``x * 1.5`` over ``copy_mib``
     MiB (read once, written once) and 16 independent ``exp`` of each of 2^20 floats, medians of ``repeats``
     calls after a warm-up."""
     x = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
-    t_mm = _median_time(jax.jit(lambda a: a @ a), x, repeats)
+    t_mm = _median_call(jax.jit(lambda a: a @ a), x, repeats=repeats, min_time=0.0)
     y = jnp.ones((copy_mib * 2**20 // _F32,), jnp.float32)
-    t_copy = _median_time(jax.jit(lambda a: a * 1.5), y, repeats)
+    t_copy = _median_call(jax.jit(lambda a: a * 1.5), y, repeats=repeats, min_time=0.0)
     z = jax.random.uniform(jax.random.key(1), (2**20,), jnp.float32, -1.0, 0.0)
 
     def exps(v):  # 16 independent exponentials per entry (a chain of dependent ones runs 3.5x slower)
         return sum(jnp.exp(v * (1.0 + 0.01 * k)) for k in range(16))
 
-    t_exp = _median_time(jax.jit(exps), z, repeats)
+    t_exp = _median_call(jax.jit(exps), z, repeats=repeats, min_time=0.0)
     return Peak(2.0 * n**3 / t_mm, 2.0 * y.nbytes / t_copy, 16.0 * z.size / t_exp)
 
 
