@@ -20,13 +20,19 @@ EXPERIMENTS = {
 }
 
 
+def _add_experiment_options(parser, command) -> None:
+    """Give ``parser`` the options of an experiment's :class:`psirl.analysis.driver.ExperimentCommand` and
+    make it run that experiment (the CLI already has ``--quiet``)."""
+    command.add_arguments(parser, quiet=False)
+    parser.set_defaults(command=command.main_from_args)
+
+
 def register_compare(commands, parents) -> None:
     def populate(parser) -> None:
         from psirl.analysis import compare
 
-        parser.description = compare.__doc__.splitlines()[0]
-        compare.add_arguments(parser, quiet=False)
-        parser.set_defaults(command=compare.main_from_args)
+        parser.description = compare.COMMAND.summary
+        _add_experiment_options(parser, compare.COMMAND)
 
     # the options (and the experiment modules, which import JAX) load only when the command is chosen
     commands.add_parser(
@@ -41,10 +47,8 @@ def register_experiment(commands, parents) -> None:
     def populate(parser) -> None:
         names = parser.add_subparsers(dest="experiment", metavar="NAME", required=True)
         for name, module_name in EXPERIMENTS.items():
-            module = importlib.import_module(module_name)
-            sub = names.add_parser(name, parents=parents, help=module.__doc__.splitlines()[0])
-            module.add_arguments(sub, quiet=False)
-            sub.set_defaults(command=module.main_from_args)
+            command = importlib.import_module(module_name).COMMAND
+            _add_experiment_options(names.add_parser(name, parents=parents, help=command.summary), command)
 
     commands.add_parser(
         "experiment",

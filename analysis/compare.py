@@ -9,27 +9,18 @@ the paper's setting; BIRL with a reduced MCMC budget) and writes ``results/compa
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 from pathlib import Path
 
-from psirl.analysis import driver, recovery
+from psirl.analysis import recovery
 
 #: Where the main job writes by default.
 DEFAULT_OUT = Path("results/compare")
 
-
-def add_arguments(parser: argparse.ArgumentParser, *, quiet: bool = True) -> None:
-    recovery.add_arguments(parser, quiet=quiet)
-    parser.set_defaults(out=DEFAULT_OUT)
-
-
-def main_from_args(args) -> int:
-    return recovery.main_from_args(args)
-
-
-def main(argv=None) -> int:
-    return driver.main(__doc__, add_arguments, main_from_args, argv)
+#: The command line: ``psirl compare`` and ``python -m psirl.analysis.compare`` (the recovery experiment's
+#: options, writing to :data:`DEFAULT_OUT`).
+COMMAND = dataclasses.replace(recovery.COMMAND, doc=__doc__, out=str(DEFAULT_OUT))
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(COMMAND.main())

@@ -1,9 +1,8 @@
 """The GPU check: one command that runs psirl on an accelerator and writes every figure to a JSON file.
 
 Run: ``python -m psirl.analysis.device_check --out device.json``. It refuses to run without a GPU unless
-``--allow-cpu`` is given; ``--quick`` runs the small parts only (10x10 worlds, short budgets: about a minute
-on 2 CPU cores), which is what the test suite runs. Without ``--quick`` it is sized to finish in under 8
-minutes on one GPU.
+``--allow-cpu`` is given; ``--quick`` runs the small parts only (10x10 worlds, short budgets), which is what
+the test suite runs. Without ``--quick`` it is sized to finish in under 8 minutes on one GPU.
 
 What it records:
 
@@ -24,6 +23,7 @@ exits 1).
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 import time
@@ -35,7 +35,7 @@ import numpy as np
 
 __all__ = ["main", "run_check", "device_info"]
 
-#: The ladder rows the full check times (grid side, demo length), as in ``analysis/benchmark.py --scale``.
+#: The ladder rows the full check times (grid side, demo length), as in ``python -m psirl.analysis.benchmark --scale``.
 LADDER_ROWS = ((10, 5), (32, 16), (64, 32), (128, 64))
 
 #: Largest relative error of float32 planning on the device against float64 on the CPU accepted as agreement
@@ -180,18 +180,20 @@ def check_birl_svi(n: int, *, quick: bool) -> dict:
 def check_first_stage(n: int, length: int, *, m: int = 20) -> dict:
     """The scale ladder's first-stage row: updates per second of one round of concurrent blocks."""
     from psirl import mixture as gmm
-    from psirl.analysis.benchmark import ladder_problem
-    from psirl.irl.first_stage import Ascent
+    from psirl.analysis.benchmark.ladder import ladder_problem
+    from psirl.irl.ascent import Ascent, block_map
     from psirl.irl.sirl import draw_subsets
 
     world, demos, stage = ladder_problem(n, length)
-    with Ascent(stage, m_steps=m, learning_rate=0.01) as ascent:
-        n_samples = ascent.block * ascent.workers
-        mix = gmm.init_mixture(jax.random.key(0), n_components=3, n_features=stage.n_params)
-        w = gmm.sample(jax.random.key(1), mix, n_samples)
-        weights = draw_subsets(jax.random.key(2), demos.n_demos, n_samples, 19)
-        _, first = _timed(ascent, w, weights)
-        times = [_timed(ascent, w, weights)[1] for _ in range(3)]
+    ascent = Ascent(stage, m_steps=m, learning_rate=0.01)
+    n_samples = ascent.block * ascent.workers
+    mix = gmm.init_mixture(jax.random.key(0), n_components=3, n_features=stage.n_params)
+    w = gmm.sample(jax.random.key(1), mix, n_samples)
+    weights = draw_subsets(jax.random.key(2), demos.n_demos, n_samples, 19)
+    with block_map(ascent) as pool_map:
+        run = functools.partial(ascent, map_blocks=pool_map)
+        _, first = _timed(run, w, weights)
+        times = [_timed(run, w, weights)[1] for _ in range(3)]
     warm = float(np.median(times))
     updates = n_samples * m * world.mdp.n_states * length
     return {
@@ -260,7 +262,7 @@ def main(argv=None) -> int:
         )
         return 2
     report, ok = run_check(quick=args.quick, progress=not args.quiet)
-    from psirl.io import atomic_write
+    from psirl.files import atomic_write
 
     text = json.dumps(report, indent=1, allow_nan=False, default=float)
 

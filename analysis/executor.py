@@ -9,7 +9,7 @@
 
 ``fn`` must be a module-level function and each task and result picklable (they cross process boundaries;
 nothing is written to disk this way). Tasks carry their own seeds, derived from the config
-(:func:`psirl.analysis.common.trial_key`), so every executor gives the same numbers.
+(:func:`psirl.analysis.methods.trial_key`), so every executor gives the same numbers.
 """
 
 from __future__ import annotations

@@ -22,7 +22,6 @@ Outputs under ``out``: ``worlds/{env}.nc``, ``demos/{env}_trial{t}_{train,test}.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import math
 from typing import NamedTuple
@@ -30,24 +29,12 @@ from typing import NamedTuple
 import numpy as np
 
 from psirl.analysis import driver
-from psirl.analysis.common import (
-    ALL_METHODS,
-    METHOD_LABELS,
-    BIRLSamplers,
-    Budget,
-    config_block,
-    diagnostics_tables,
-    fairness_text,
-    fit_method,
-    mean_se,
-    prepare_output,
-    progress_printer,
-    save_figure,
-    trial_key,
-    write_json,
-    writes_output,
-)
 from psirl.analysis.executor import Executor, InProcess
+from psirl.analysis.methods import ALL_METHODS, METHOD_LABELS, BIRLSamplers, Budget, fit_method, trial_key
+from psirl.analysis.staging import prepare_output, save_figure, with_staged_output, write_json
+from psirl.analysis.stats import mean_se
+from psirl.analysis.tables import config_block, diagnostics_tables, fairness_text
+from psirl.analysis.tasks import TaskStore, run_task
 from psirl.irl.birl import BIRLConfig
 from psirl.irl.mcem import SIRLConfig
 
@@ -90,9 +77,9 @@ class GymConfig:
 
 FULL = GymConfig(envs=(dataclasses.replace(FROZENLAKE, n_demos=200), dataclasses.replace(TAXI, n_demos=200)))
 #: A first look in a few minutes: three methods, small budgets. BIRL runs PolicyWalk here: NUTS on these
-#: posteriors (64 one-hot weights on FrozenLake, a hard-max Q) took more than 7 minutes for 2 x 300 steps on
-#: the shared 2-core machine (its trees run to the maximum depth); PolicyWalk's 2 x 4000 steps mix slowly
-#: in 21-64 dimensions, so its quick numbers are a lower bound on what BIRL can do (run --full).
+#: posteriors (64 one-hot weights on FrozenLake, a hard-max Q) is slow even for 2 x 300 steps (its trees run
+#: to the maximum depth); PolicyWalk's 2 x 4000 steps mix slowly in 21-64 dimensions, so its quick numbers
+#: are a lower bound on what BIRL can do (run --full).
 QUICK = GymConfig(
     envs=(dataclasses.replace(FROZENLAKE, n_demos=40), dataclasses.replace(TAXI, n_demos=40)),
     methods=("maxent", "sirl", "birl"),
@@ -142,6 +129,8 @@ class Task(NamedTuple):
     progress: bool
     #: the run's BIRL samplers (one compiled program per config and shapes, shared by the tasks)
     samplers: BIRLSamplers | None = None
+    #: where finished (environment, trial, method) tasks are kept (:mod:`psirl.analysis.tasks`)
+    store: TaskStore | None = None
 
 
 def kendall(a, b) -> float:
@@ -160,7 +149,7 @@ def run_trial(task: Task) -> dict:
     from psirl.metrics import evaluate_reward
 
     config, spec = task.config, task.env
-    say = progress_printer(task.progress, f"gym {spec.name}")
+    say = driver.progress_printer(task.progress, f"gym {spec.name}")
     env = make_env(spec)
     try:
         world = make_env_world(spec, env)
@@ -174,15 +163,20 @@ def run_trial(task: Task) -> dict:
     rows, trees = [], {}
     base = {"env": spec.name, "trial": task.trial, "n_train": train.n_demos, "n_test": test.n_demos}
     for name in config.methods:
-        key = trial_key(config.seed, spec.name, task.trial, name)
-        fit = fit_method(name, key, world, train, config.budget, samplers=task.samplers)
-        trees[name] = fit.tree
-        held = evaluate_heldout(world.mdp, fit.tree, test)
-        rows.append({**base, "fit": f"{spec.name} trial {task.trial}", **fit.row, **held})
-        say(
-            f"trial {task.trial} {name:<12} EVD {fit.row['evd_mean']:.4f}  held-out lpd/step "
-            f"{held['lpd_per_step']:.4f}  agreement {held['action_agreement']:.3f}"
-        )
+
+        def compute(name=name):
+            key = trial_key(config.seed, spec.name, task.trial, name)
+            fit = fit_method(name, key, world, train, config.budget, samplers=task.samplers)
+            held = evaluate_heldout(world.mdp, fit.tree, test)
+            say(
+                f"trial {task.trial} {name:<12} EVD {fit.row['evd_mean']:.4f}  held-out lpd/step "
+                f"{held['lpd_per_step']:.4f}  agreement {held['action_agreement']:.3f}"
+            )
+            return {"row": {**base, "fit": f"{spec.name} trial {task.trial}", **fit.row, **held}}, {"fit": fit.tree}
+
+        done = run_task(task.store, f"{spec.name}-trial{task.trial}-{name}", compute)
+        trees[name] = done["trees"]["fit"]
+        rows.append(done["row"])
     zero = np.zeros((1, world.mdp.n_states))
     metrics = evaluate_reward(world.mdp, world.true_reward, zero[0])
     metrics.pop("reward_correlation")  # undefined for a constant reward
@@ -199,23 +193,26 @@ def run_trial(task: Task) -> dict:
     return {**base, "rows": rows, "trees": trees, "world": world, "train": train, "test": test, "ranking": ranking}
 
 
-@writes_output
+@with_staged_output
 def run(config: GymConfig, out, *, executor: Executor | None = None, progress: bool = False) -> dict:
-    from psirl.io import save_demos, save_result, save_world
+    from psirl.io import save_demos, save_world
     from psirl.report import save_manifest, write_report
+    from psirl.results import save_result
 
     if config.n_trials < 1 or not config.envs:
         raise ValueError("need n_trials >= 1 and at least one environment")
     out = prepare_output(out)
     executor = executor or InProcess()
-    say = progress_printer(progress, "gym")
+    say = driver.progress_printer(progress, "gym")
     samplers = BIRLSamplers()
+    store = TaskStore.open(out, experiment="gym", config=config)
     tasks = [
-        Task(config, e, t, progress and executor.name == "inprocess", samplers)
+        Task(config, e, t, progress and executor.name == "inprocess", samplers, store)
         for e in config.envs
         for t in range(config.n_trials)
     ]
-    results = executor.map(run_trial, tasks, on_done=lambda i, r: say(f"task {i + 1}/{len(tasks)} done"))
+    meter = driver.task_meter(say, store, total=len(tasks) * len(config.methods))
+    results = executor.map(run_trial, tasks, on_done=meter)
     rows, rankings = [], []
     for res in results:
         name, t = res["env"], res["trial"]
@@ -237,7 +234,9 @@ def run(config: GymConfig, out, *, executor: Executor | None = None, progress: b
         "rankings": rankings,
     }
     write_json(out / "summary.json", payload)
-    save_manifest(out, "Outside environments: gymnasium FrozenLake and Taxi", _blocks(config, stats, rows, rankings))
+    save_manifest(
+        out, "Outside environments: gymnasium FrozenLake and Taxi", _report_blocks(config, stats, rows, rankings)
+    )
     write_report(out)
     return payload
 
@@ -288,11 +287,11 @@ def plot_gym(stats: dict, config: GymConfig):
     return fig
 
 
-def _num(x, digits: int = 4) -> str:
+def _format_number(x, digits: int = 4) -> str:
     return "–" if x is None or (isinstance(x, float) and not math.isfinite(x)) else f"{x:.{digits}f}"
 
 
-def _blocks(config: GymConfig, stats: dict, rows: list[dict], rankings: list[dict]) -> list[dict]:
+def _report_blocks(config: GymConfig, stats: dict, rows: list[dict], rankings: list[dict]) -> list[dict]:
     blocks: list[dict] = [
         {
             "type": "text",
@@ -316,11 +315,11 @@ def _blocks(config: GymConfig, stats: dict, rows: list[dict], rankings: list[dic
                 [
                     LABELS[r["method"]],
                     str(r["trial"]),
-                    _num(r["evd_mean"]),
-                    f"{_num(r['lpd_per_step'])} ± {_num(r['lpd_per_step_se'])}",
-                    f"{_num(r['action_agreement'], 3)} ± {_num(r['action_agreement_se'], 3)}",
-                    f"{_num(r['visitation_tv'], 3)} ± {_num(r['visitation_tv_se'], 3)}",
-                    _num(r.get("wall_time"), 1),
+                    _format_number(r["evd_mean"]),
+                    f"{_format_number(r['lpd_per_step'])} ± {_format_number(r['lpd_per_step_se'])}",
+                    f"{_format_number(r['action_agreement'], 3)} ± {_format_number(r['action_agreement_se'], 3)}",
+                    f"{_format_number(r['visitation_tv'], 3)} ± {_format_number(r['visitation_tv_se'], 3)}",
+                    _format_number(r.get("wall_time"), 1),
                 ]
             )
         blocks.append(
@@ -335,7 +334,13 @@ def _blocks(config: GymConfig, stats: dict, rows: list[dict], rankings: list[dic
     for rk in rankings:
         for key in HELDOUT:
             rank_rows.append(
-                [rk["env"], str(rk["trial"]), key, _num(rk[key]["kendall_tau"], 2), str(rk[key]["same_winner"])]
+                [
+                    rk["env"],
+                    str(rk["trial"]),
+                    key,
+                    _format_number(rk[key]["kendall_tau"], 2),
+                    str(rk[key]["same_winner"]),
+                ]
             )
     blocks += [
         {
@@ -359,25 +364,17 @@ def _blocks(config: GymConfig, stats: dict, rows: list[dict], rankings: list[dic
     return blocks
 
 
-def add_arguments(parser: argparse.ArgumentParser, *, quiet: bool = True) -> None:
-    """This experiment's options (``quiet=False``: the caller already has ``--quiet``)."""
-    driver.add_arguments(
-        parser,
-        out="results/gym",
-        full_help="200 demos per environment, every method, full budgets, 3 trials",
-        methods=ALL_METHODS,
-        quiet=quiet,
-    )
-
-
-def main_from_args(args) -> int:
-    config = driver.config_from_args(args, quick=QUICK, full=FULL)
-    return driver.main_from_args(args, run, config)
-
-
-def main(argv=None) -> int:
-    return driver.main(__doc__, add_arguments, main_from_args, argv)
+#: The command line: ``python -m psirl.analysis.gym`` and ``psirl experiment gym``.
+COMMAND = driver.ExperimentCommand(
+    __doc__,
+    run,
+    quick=QUICK,
+    full=FULL,
+    out="results/gym",
+    full_help="200 demos per environment, every method, full budgets, 3 trials",
+    methods=ALL_METHODS,
+)
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(COMMAND.main())

@@ -28,25 +28,12 @@ from typing import NamedTuple
 import numpy as np
 
 from psirl.analysis import driver
-from psirl.analysis.common import (
-    METHOD_LABELS,
-    Budget,
-    Setting,
-    config_block,
-    diagnostics_tables,
-    fairness_text,
-    fit_method,
-    fmt,
-    make_world,
-    prepare_output,
-    progress_printer,
-    save_figure,
-    summarise,
-    trial_key,
-    write_json,
-    writes_output,
-)
 from psirl.analysis.executor import Executor, InProcess
+from psirl.analysis.methods import METHOD_LABELS, Budget, Setting, fit_method, make_world, trial_key
+from psirl.analysis.staging import prepare_output, save_figure, with_staged_output, write_json
+from psirl.analysis.stats import summarise
+from psirl.analysis.tables import config_block, diagnostics_tables, fairness_text, format_mean_se
+from psirl.analysis.tasks import TaskStore, run_task
 from psirl.irl.mcem import SIRLConfig
 
 SWEEPS = ("n_demos", "demo_length", "eps")
@@ -86,6 +73,8 @@ class Task(NamedTuple):
     point: int
     trial: int
     progress: bool
+    #: where finished (grid point, trial, method) tasks are kept (:mod:`psirl.analysis.tasks`)
+    store: TaskStore | None = None
 
 
 def _point_setting(config: HyperparameterConfig, sweep: str, value) -> tuple[Setting, Budget]:
@@ -100,7 +89,7 @@ def run_point(task: Task) -> list[dict]:
     from psirl.demos import optimal_policy, sample_demos
 
     config = task.config
-    say = progress_printer(task.progress, "hyperparameter")
+    say = driver.progress_printer(task.progress, "hyperparameter")
     value = getattr(config, task.sweep)[task.point]
     setting, budget = _point_setting(config, task.sweep, value)
     world = make_world(trial_key(config.seed, task.trial), setting)
@@ -120,19 +109,23 @@ def run_point(task: Task) -> list[dict]:
         names += list(config.reference)
     rows = []
     for name in names:
-        key = trial_key(config.seed, task.trial, 10 + s, task.point, name)
-        fit = fit_method(name, key, world, demos, budget, progress=task.progress)
-        row = {"sweep": task.sweep, "point": task.point, "value": value, "trial": task.trial, **fit.row}
-        row["key"] = f"{task.sweep}={value}"
-        rows.append(row)
-        say(
-            f"{task.sweep}={value} trial {task.trial} {name:<11} EVD mean {row['evd_mean']:.4f} "
-            f"({row['wall_time']:.1f}s)"
-        )
+
+        def compute(name=name):
+            key = trial_key(config.seed, task.trial, 10 + s, task.point, name)
+            fit = fit_method(name, key, world, demos, budget, progress=task.progress)
+            row = {"sweep": task.sweep, "point": task.point, "value": value, "trial": task.trial, **fit.row}
+            row["key"] = f"{task.sweep}={value}"
+            say(
+                f"{task.sweep}={value} trial {task.trial} {name:<11} EVD mean {row['evd_mean']:.4f} "
+                f"({row['wall_time']:.1f}s)"
+            )
+            return {"row": row}, {}
+
+        rows.append(run_task(task.store, f"{task.sweep}-{task.point}-trial{task.trial}-{name}", compute)["row"])
     return rows
 
 
-@writes_output
+@with_staged_output
 def run(config: HyperparameterConfig, out, *, executor: Executor | None = None, progress: bool = False) -> dict:
     from psirl.report import save_manifest, write_report
 
@@ -145,14 +138,17 @@ def run(config: HyperparameterConfig, out, *, executor: Executor | None = None, 
             raise ValueError(f"sweep {sweep} has no grid points")
     out = prepare_output(out)
     executor = executor or InProcess()
-    say = progress_printer(progress, "hyperparameter")
+    say = driver.progress_printer(progress, "hyperparameter")
+    store = TaskStore.open(out, experiment="hyperparameter", config=config)
     tasks = [
-        Task(config, sweep, p, t, progress and executor.name == "inprocess")
+        Task(config, sweep, p, t, progress and executor.name == "inprocess", store)
         for sweep in config.sweeps
         for p in range(len(getattr(config, sweep)))
         for t in range(config.n_trials)
     ]
-    results = executor.map(run_point, tasks, on_done=lambda i, r: say(f"task {i + 1}/{len(tasks)} done"))
+    per_point = len(config.methods)
+    total = sum(per_point + (len(config.reference) if task.sweep != "eps" or task.point == 0 else 0) for task in tasks)
+    results = executor.map(run_point, tasks, on_done=driver.task_meter(say, store, total=total))
     rows = [r for res in results for r in res]
     stats = {}
     for sweep in config.sweeps:
@@ -173,7 +169,7 @@ def run(config: HyperparameterConfig, out, *, executor: Executor | None = None, 
         figures.append((sweep, rel))
     payload = {"experiment": "hyperparameter", "config": dataclasses.asdict(config), "rows": rows, "stats": stats}
     write_json(out / "summary.json", payload)
-    save_manifest(out, "Hyperparameters (paper Figs. 3-5)", _blocks(config, stats, rows, figures))
+    save_manifest(out, "Hyperparameters (paper Figs. 3-5)", _report_blocks(config, stats, rows, figures))
     write_report(out)
     return payload
 
@@ -208,7 +204,7 @@ def plot_sweep(stats: dict, sweep: str, config: HyperparameterConfig):
     return fig
 
 
-def _blocks(config, stats, rows, figures) -> list[dict]:
+def _report_blocks(config, stats, rows, figures) -> list[dict]:
     blocks = [
         {
             "type": "text",
@@ -229,7 +225,7 @@ def _blocks(config, stats, rows, figures) -> list[dict]:
             for m in methods:
                 pts = stats[sweep][m]
                 point = pts[0] if pts[0]["value"] is None else next((q for q in pts if q["value"] == value), None)
-                cells.append(fmt(point["evd_mean"], 4) if point else "–")
+                cells.append(format_mean_se(point["evd_mean"], 4) if point else "–")
             table_rows.append(cells)
         blocks += [
             {"type": "heading", "text": f"EVD vs {AXIS_LABELS[sweep]}", "level": 2},
@@ -248,7 +244,10 @@ def _blocks(config, stats, rows, figures) -> list[dict]:
             "type": "table",
             "caption": "Wall time per fit over all grid points, seconds (mean ± s.e.)",
             "columns": ["method", "wall s", "fits"],
-            "rows": [[METHOD_LABELS[m], fmt(s["wall_time"], 2), str(s["wall_time"]["n"])] for m, s in runtime.items()],
+            "rows": [
+                [METHOD_LABELS[m], format_mean_se(s["wall_time"], 2), str(s["wall_time"]["n"])]
+                for m, s in runtime.items()
+            ],
         },
         *diagnostics_tables(rows, key="key", per_fit=False),
         {"type": "heading", "text": "Configuration", "level": 2},
@@ -257,24 +256,26 @@ def _blocks(config, stats, rows, figures) -> list[dict]:
     return blocks
 
 
-def add_arguments(parser: argparse.ArgumentParser, *, quiet: bool = True) -> None:
-    """This experiment's options (``quiet=False``: the caller already has ``--quiet``)."""
-    driver.add_arguments(
-        parser, out="results/hyperparameter", full_help="the paper's grids, 10 trials", methods=None, quiet=quiet
-    )
+def _add_sweeps_option(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sweeps", default=None, help=f"comma-separated subset of {','.join(SWEEPS)}")
 
 
-def main_from_args(args) -> int:
-    config = driver.config_from_args(args, quick=QUICK, full=FULL)
-    if args.sweeps:
-        config = dataclasses.replace(config, sweeps=driver.split_list(args.sweeps))
-    return driver.main_from_args(args, run, config)
+def _apply_sweeps_option(args, config: HyperparameterConfig) -> HyperparameterConfig:
+    return dataclasses.replace(config, sweeps=driver.split_commas(args.sweeps)) if args.sweeps else config
 
 
-def main(argv=None) -> int:
-    return driver.main(__doc__, add_arguments, main_from_args, argv)
+#: The command line: ``python -m psirl.analysis.hyperparameter`` and ``psirl experiment hyperparameter``.
+COMMAND = driver.ExperimentCommand(
+    __doc__,
+    run,
+    quick=QUICK,
+    full=FULL,
+    out="results/hyperparameter",
+    full_help="the paper's grids, 10 trials",
+    extra_arguments=_add_sweeps_option,
+    apply_extra_arguments=_apply_sweeps_option,
+)
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(COMMAND.main())

@@ -5,7 +5,7 @@ index), MaxEnt and Deep MaxEnt (paper budget and long run), SIRL, DSIRL and BIRL
 against the true reward. Outputs under ``out``:
 
 - ``worlds/trial{t}.nc``, ``worlds/demos{t}.nc``: the worlds and demos; ``fits/trial{t}_{method}.nc``: every
-  result DataTree (psirl.io layout);
+  result DataTree (psirl.results layout);
 - ``figures/recovery.png``: for the first trial, one row per method (true reward first): the reward, its
   optimal value and its optimal policy (arrows);
 - ``summary.json``: the config, one row of metrics per fit, mean ± s.e. and 95% t-intervals per method;
@@ -17,7 +17,6 @@ worlds); ``psirl compare`` is this experiment.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import os
 import socket
@@ -26,34 +25,31 @@ from typing import NamedTuple
 import numpy as np
 
 from psirl.analysis import driver
-from psirl.analysis.common import (
+from psirl.analysis.executor import Executor, InProcess
+from psirl.analysis.methods import (
     ALL_METHODS,
     DISTRIBUTIONAL,
     METHOD_LABELS,
-    PAIRED_BASELINE,
     BIRLSamplers,
     Budget,
     Setting,
+    fit_method,
+    make_trial,
+    policy_and_value,
+    trial_key,
+)
+from psirl.analysis.staging import prepare_output, save_figure, with_staged_output, write_json
+from psirl.analysis.stats import PAIRED_BASELINE, paired_differences, summarise
+from psirl.analysis.tables import (
     config_block,
     diagnostics_tables,
     evd_table,
     fairness_text,
-    fit_method,
-    fmt,
-    make_trial,
-    paired_differences,
+    format_mean_se,
     paired_table,
-    policy_and_value,
-    prepare_output,
-    progress_printer,
     runtime_table,
-    save_figure,
-    summarise,
-    trial_key,
-    write_json,
-    writes_output,
 )
-from psirl.analysis.executor import Executor, InProcess
+from psirl.analysis.tasks import TaskStore, run_task
 from psirl.irl.birl import BIRLConfig
 
 
@@ -80,34 +76,42 @@ class Task(NamedTuple):
     progress: bool
     #: the run's BIRL samplers (one compiled program per config and shapes, shared by the trials)
     samplers: BIRLSamplers | None = None
+    #: where finished (trial, method) tasks are kept (:mod:`psirl.analysis.tasks`)
+    store: TaskStore | None = None
 
 
 def run_trial(task: Task) -> dict:
     """Fit every method on trial ``task.trial``; returns rows, result trees and the Fig. 1 maps."""
     config = task.config
-    say = progress_printer(task.progress, "recovery")
+    say = driver.progress_printer(task.progress, "recovery")
     key = trial_key(config.seed, task.trial)
     world, demos = make_trial(key, config.setting)
     policy, value = policy_and_value(world.mdp, world.true_reward)
     maps = [{"label": "true", "reward": np.asarray(world.true_reward), "value": value, "policy": policy}]
     rows, trees = [], {}
     for name in config.methods:
-        say(f"trial {task.trial} {name:<16} fitting ...")
-        fit = fit_method(
-            name,
-            trial_key(config.seed, task.trial, name),
-            world,
-            demos,
-            config.budget,
-            progress=task.progress,
-            samplers=task.samplers,
-        )
-        row = {"trial": task.trial, **fit.row}
-        rows.append(row)
-        trees[name] = fit.tree
-        policy, value = policy_and_value(world.mdp, fit.reward)
-        maps.append({"label": METHOD_LABELS[name], "reward": fit.reward, "value": value, "policy": policy})
-        say(f"trial {task.trial} {name:<16} EVD mean {row['evd_mean']:.4f}  ({row['wall_time']:.1f}s)")
+
+        def compute(name=name):
+            say(f"trial {task.trial} {name:<16} fitting ...")
+            fit = fit_method(
+                name,
+                trial_key(config.seed, task.trial, name),
+                world,
+                demos,
+                config.budget,
+                progress=task.progress,
+                samplers=task.samplers,
+            )
+            row = {"trial": task.trial, **fit.row}
+            say(f"trial {task.trial} {name:<16} EVD mean {row['evd_mean']:.4f}  ({row['wall_time']:.1f}s)")
+            return {"row": row, "reward": fit.reward}, {"fit": fit.tree}
+
+        done = run_task(task.store, f"trial{task.trial}-{name}", compute)
+        rows.append(done["row"])
+        trees[name] = done["trees"]["fit"]
+        reward = np.asarray(done["reward"])
+        policy, value = policy_and_value(world.mdp, reward)
+        maps.append({"label": METHOD_LABELS[name], "reward": reward, "value": value, "policy": policy})
     worker = {"trial": task.trial, "pid": os.getpid(), "host": socket.gethostname()}
     return {
         "trial": task.trial,
@@ -120,12 +124,13 @@ def run_trial(task: Task) -> dict:
     }
 
 
-@writes_output
+@with_staged_output
 def run(config: RecoveryConfig, out, *, executor: Executor | None = None, progress: bool = False) -> dict:
     """Run the experiment, write every output under ``out`` and return the summary payload."""
-    from psirl.io import save_demos, save_result, save_world
+    from psirl.io import save_demos, save_world
     from psirl.plots import plot_recovery
     from psirl.report import save_manifest, write_report
+    from psirl.results import save_result
 
     if config.n_trials < 1:
         raise ValueError(f"n_trials must be >= 1, got {config.n_trials}")
@@ -134,10 +139,13 @@ def run(config: RecoveryConfig, out, *, executor: Executor | None = None, progre
             raise ValueError(f"unknown method {name!r}; choose from {', '.join(ALL_METHODS)}")
     out = prepare_output(out)
     executor = executor or InProcess()
-    say = progress_printer(progress, "recovery")
+    say = driver.progress_printer(progress, "recovery")
     samplers = BIRLSamplers()
-    tasks = [Task(config, t, progress and executor.name == "inprocess", samplers) for t in range(config.n_trials)]
-    results = executor.map(run_trial, tasks, on_done=lambda i, r: say(f"trial {i + 1}/{len(tasks)} done"))
+    store = TaskStore.open(out, experiment="recovery", config=config)
+    verbose = progress and executor.name == "inprocess"
+    tasks = [Task(config, t, verbose, samplers, store) for t in range(config.n_trials)]
+    meter = driver.task_meter(say, store, total=config.n_trials * len(config.methods))
+    results = executor.map(run_trial, tasks, on_done=meter)
 
     rows = []
     for res in results:
@@ -165,12 +173,12 @@ def run(config: RecoveryConfig, out, *, executor: Executor | None = None, progre
         "execution": {"executor": executor.name, "driver_pid": os.getpid(), "trials": [r["worker"] for r in results]},
     }
     write_json(out / "summary.json", payload)
-    save_manifest(out, "Recovery (paper Fig. 1)", _blocks(config, summary, distributional, rows, paired))
+    save_manifest(out, "Recovery (paper Fig. 1)", _report_blocks(config, summary, distributional, rows, paired))
     write_report(out)
     return payload
 
 
-def _paired_blocks(config: RecoveryConfig, paired: dict) -> list[dict]:
+def _paired_report_blocks(config: RecoveryConfig, paired: dict) -> list[dict]:
     heading = {"type": "heading", "text": "Paired comparisons", "level": 2}
     if PAIRED_BASELINE not in config.methods:
         return [
@@ -191,7 +199,7 @@ def _paired_blocks(config: RecoveryConfig, paired: dict) -> list[dict]:
     return [heading, {"type": "text", "text": text}, paired_table(paired, methods)]
 
 
-def _blocks(
+def _report_blocks(
     config: RecoveryConfig, summary: dict, distributional: dict, rows: list[dict], paired: dict | None = None
 ) -> list[dict]:
     s = config.setting
@@ -204,12 +212,12 @@ def _blocks(
         dist_rows.append(
             [
                 METHOD_LABELS[m],
-                fmt(summary[m]["evd_mean"], 4),
-                fmt(d["evd_mean_heaviest_component"], 4) if "evd_mean_heaviest_component" in d else "–",
-                fmt(d["evd_mean_draws"], 4),
-                fmt(d["evd_l2_draws"], 3),
-                fmt(d["cov_diag_max"], 3),
-                fmt(d["cov_diag_mean"], 3),
+                format_mean_se(summary[m]["evd_mean"], 4),
+                format_mean_se(d["evd_mean_heaviest_component"], 4) if "evd_mean_heaviest_component" in d else "–",
+                format_mean_se(d["evd_mean_draws"], 4),
+                format_mean_se(d["evd_l2_draws"], 3),
+                format_mean_se(d["cov_diag_max"], 3),
+                format_mean_se(d["cov_diag_mean"], 3),
             ]
         )
     return [
@@ -223,7 +231,7 @@ def _blocks(
         *[{"type": "text", "text": t} for t in fairness_text(config.budget, config.methods)],
         {"type": "heading", "text": "Expected value difference", "level": 2},
         evd_table(summary, methods, caption="EVD of the headline reward: mean ± s.e. over worlds, 95% t-interval"),
-        *_paired_blocks(config, paired if paired is not None else paired_differences(rows)),
+        *_paired_report_blocks(config, paired if paired is not None else paired_differences(rows)),
         {"type": "heading", "text": "Distributional methods", "level": 2},
         {
             "type": "text",
@@ -267,25 +275,17 @@ def _blocks(
     ]
 
 
-def add_arguments(parser: argparse.ArgumentParser, *, quiet: bool = True) -> None:
-    """This experiment's options (``quiet=False``: the caller already has ``--quiet``)."""
-    driver.add_arguments(
-        parser,
-        out="results/recovery",
-        full_help="the paper's scale (10 worlds, full BIRL budget)",
-        methods=ALL_METHODS,
-        quiet=quiet,
-    )
-
-
-def main_from_args(args) -> int:
-    config = driver.config_from_args(args, quick=QUICK, full=FULL)
-    return driver.main_from_args(args, run, config)
-
-
-def main(argv=None) -> int:
-    return driver.main(__doc__, add_arguments, main_from_args, argv)
+#: The command line: ``python -m psirl.analysis.recovery`` and ``psirl experiment recovery``.
+COMMAND = driver.ExperimentCommand(
+    __doc__,
+    run,
+    quick=QUICK,
+    full=FULL,
+    out="results/recovery",
+    full_help="the paper's scale (10 worlds, full BIRL budget)",
+    methods=ALL_METHODS,
+)
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(COMMAND.main())

@@ -14,30 +14,19 @@ reward, the mixture mean's reward, each member with its EVD), ``summary.json``, 
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
+import functools
 from typing import NamedTuple
 
 import jax
 import numpy as np
 
 from psirl.analysis import driver
-from psirl.analysis.common import (
-    METHOD_LABELS,
-    Budget,
-    Setting,
-    config_block,
-    fairness_text,
-    fit_method,
-    make_trial,
-    prepare_output,
-    progress_printer,
-    save_figure,
-    trial_key,
-    write_json,
-    writes_output,
-)
 from psirl.analysis.executor import Executor, InProcess
+from psirl.analysis.methods import METHOD_LABELS, Budget, Setting, fit_method, make_trial, trial_key
+from psirl.analysis.staging import prepare_output, save_figure, with_staged_output, write_json
+from psirl.analysis.tables import config_block, fairness_text
+from psirl.analysis.tasks import TaskStore, run_task
 
 
 @dataclasses.dataclass(frozen=True)
@@ -69,70 +58,81 @@ class Task(NamedTuple):
     config: RobustnessConfig
     trial: int
     progress: bool
+    #: where finished (trial, method) tasks are kept (:mod:`psirl.analysis.tasks`)
+    store: TaskStore | None = None
 
 
 def run_trial(task: Task) -> dict:
-    from psirl.irl.generative import solution_set
-    from psirl.metrics import evd_function, evd_of_rewards
-    from psirl.mixture import sample
+    from psirl.metrics import evd_function
 
     config = task.config
-    say = progress_printer(task.progress, "robustness")
     world, demos = make_trial(trial_key(config.seed, task.trial), config.setting)
     evd_of = evd_function(world.mdp, world.true_reward)
     rows, trees, panels = [], {}, {}
     for name in config.methods:
-        fit = fit_method(
-            name, trial_key(config.seed, task.trial, name), world, demos, config.budget, progress=task.progress
-        )
-
-        def evd_fn(w, fit=fit):
-            return evd_of(fit.rewards_of(w, world.features).T).mean
-
-        k_probe, k_set = jax.random.split(trial_key(config.seed, task.trial, name, "solutions"))
-        probe = np.asarray(sample(k_probe, fit.mixture, PROBE_DRAWS))
-        probe_evd = evd_of_rewards(evd_of, fit.rewards_of(probe, world.features)).mean
-        eps = config.evd_below if config.evd_below is not None else float(np.quantile(probe_evd, config.evd_quantile))
-        eps = max(eps, 1e-9)
-        delta = (
-            config.min_distance
-            if config.min_distance is not None
-            else config.distance_scale * float(np.median(np.linalg.norm(probe - fit.params, axis=1)))
-        )
-        found = solution_set(
-            k_set, fit.mixture, evd_fn, size=config.size, evd_below=eps, min_distance=delta, max_draws=config.max_draws
-        )
-        member_rewards = fit.rewards_of(found.members, world.features) if len(found.members) else np.zeros((0, 1))
-        gaps = [float(np.linalg.norm(a - b)) for j, a in enumerate(found.members) for b in found.members[j + 1 :]]
-        row = {
-            "trial": task.trial,
-            "method": name,
-            "evd_below": eps,
-            "min_distance": delta,
-            "n_members": int(len(found.members)),
-            "n_drawn": int(found.n_drawn),
-            "n_below_threshold": int(found.n_below_threshold),
-            "n_rejected_separation": int(found.n_rejected_separation),
-            "complete": bool(found.complete),
-            "member_evds": [float(e) for e in found.evds],
-            "min_member_gap": min(gaps) if gaps else None,
-            "evd_mixture_mean": fit.row["evd_mean"],
-        }
-        rows.append(row)
-        trees[name] = fit.tree
-        trees[f"{name}_solutions"] = _solutions_tree(found, member_rewards, row)
-        panels[name] = [
-            (np.asarray(world.true_reward), "true reward"),
-            (fit.reward, f"mixture mean, EVD {row['evd_mixture_mean']:.3f}"),
-        ]
-        panels[name] += [
-            (r, f"member {j}, EVD {e:.3f}") for j, (r, e) in enumerate(zip(member_rewards, found.evds, strict=True))
-        ]
-        say(
-            f"trial {task.trial} {name}: {row['n_members']}/{config.size} members from {row['n_drawn']} draws "
-            f"(eps {eps:.4f}, delta {delta:.3f})"
-        )
+        compute = functools.partial(_solutions, task, name, world, demos, evd_of)
+        done = run_task(task.store, f"trial{task.trial}-{name}", compute)
+        rows.append(done["row"])
+        trees[name], trees[f"{name}_solutions"] = done["trees"]["fit"], done["trees"]["solutions"]
+        panels[name] = [(np.asarray(reward), label) for reward, label in done["panels"]]
     return {"trial": task.trial, "rows": rows, "trees": trees, "panels": panels}
+
+
+def _solutions(task: Task, name: str, world, demos, evd_of):
+    """One (trial, method) task: the fit, its solution set, the row and the panels of its figure."""
+    from psirl.irl.generative import solution_set
+    from psirl.metrics import evd_of_rewards
+    from psirl.mixture import sample
+
+    config = task.config
+    say = driver.progress_printer(task.progress, "robustness")
+    fit = fit_method(
+        name, trial_key(config.seed, task.trial, name), world, demos, config.budget, progress=task.progress
+    )
+
+    def evd_fn(w, fit=fit):
+        return evd_of(fit.rewards_of(w, world.features).T).mean
+
+    k_probe, k_set = jax.random.split(trial_key(config.seed, task.trial, name, "solutions"))
+    probe = np.asarray(sample(k_probe, fit.mixture, PROBE_DRAWS))
+    probe_evd = evd_of_rewards(evd_of, fit.rewards_of(probe, world.features)).mean
+    eps = config.evd_below if config.evd_below is not None else float(np.quantile(probe_evd, config.evd_quantile))
+    eps = max(eps, 1e-9)
+    delta = (
+        config.min_distance
+        if config.min_distance is not None
+        else config.distance_scale * float(np.median(np.linalg.norm(probe - fit.params, axis=1)))
+    )
+    found = solution_set(
+        k_set, fit.mixture, evd_fn, size=config.size, evd_below=eps, min_distance=delta, max_draws=config.max_draws
+    )
+    member_rewards = fit.rewards_of(found.members, world.features) if len(found.members) else np.zeros((0, 1))
+    gaps = [float(np.linalg.norm(a - b)) for j, a in enumerate(found.members) for b in found.members[j + 1 :]]
+    row = {
+        "trial": task.trial,
+        "method": name,
+        "evd_below": eps,
+        "min_distance": delta,
+        "n_members": int(len(found.members)),
+        "n_drawn": int(found.n_drawn),
+        "n_below_threshold": int(found.n_below_threshold),
+        "n_rejected_separation": int(found.n_rejected_separation),
+        "complete": bool(found.complete),
+        "member_evds": [float(e) for e in found.evds],
+        "min_member_gap": min(gaps) if gaps else None,
+        "evd_mixture_mean": fit.row["evd_mean"],
+    }
+    panels = [
+        (np.asarray(world.true_reward), "true reward"),
+        (fit.reward, f"mixture mean, EVD {row['evd_mixture_mean']:.3f}"),
+    ]
+    panels += [(r, f"member {j}, EVD {e:.3f}") for j, (r, e) in enumerate(zip(member_rewards, found.evds, strict=True))]
+    say(
+        f"trial {task.trial} {name}: {row['n_members']}/{config.size} members from {row['n_drawn']} draws "
+        f"(eps {eps:.4f}, delta {delta:.3f})"
+    )
+    trees = {"fit": fit.tree, "solutions": _solutions_tree(found, member_rewards, row)}
+    return {"row": row, "panels": panels}, trees
 
 
 def _solutions_tree(found, member_rewards, row):
@@ -150,11 +150,11 @@ def _solutions_tree(found, member_rewards, row):
     return xr.DataTree.from_dict({"/": xr.Dataset(attrs={"method": "solution_set"}), "solutions": ds})
 
 
-@writes_output
+@with_staged_output
 def run(config: RobustnessConfig, out, *, executor: Executor | None = None, progress: bool = False) -> dict:
-    from psirl.io import save_result
     from psirl.plots import plot_reward_panels
     from psirl.report import save_manifest, write_report
+    from psirl.results import save_result
 
     if config.n_trials < 1 or config.size < 1:
         raise ValueError("n_trials and size must be >= 1")
@@ -163,9 +163,11 @@ def run(config: RobustnessConfig, out, *, executor: Executor | None = None, prog
             raise ValueError(f"robustness needs a mixture: method {name!r} is not sirl or dsirl")
     out = prepare_output(out)
     executor = executor or InProcess()
-    say = progress_printer(progress, "robustness")
-    tasks = [Task(config, t, progress and executor.name == "inprocess") for t in range(config.n_trials)]
-    results = executor.map(run_trial, tasks, on_done=lambda i, r: say(f"trial {i + 1}/{len(tasks)} done"))
+    say = driver.progress_printer(progress, "robustness")
+    store = TaskStore.open(out, experiment="robustness", config=config)
+    tasks = [Task(config, t, progress and executor.name == "inprocess", store) for t in range(config.n_trials)]
+    meter = driver.task_meter(say, store, total=len(tasks) * len(config.methods))
+    results = executor.map(run_trial, tasks, on_done=meter)
     rows, figures = [], []
     for res in results:
         t = res["trial"]
@@ -178,12 +180,12 @@ def run(config: RobustnessConfig, out, *, executor: Executor | None = None, prog
         rows += res["rows"]
     payload = {"experiment": "robustness", "config": dataclasses.asdict(config), "rows": rows}
     write_json(out / "summary.json", payload)
-    save_manifest(out, "Robustness: the robust solution set (paper Fig. 2)", _blocks(config, rows, figures))
+    save_manifest(out, "Robustness: the robust solution set (paper Fig. 2)", _report_blocks(config, rows, figures))
     write_report(out)
     return payload
 
 
-def _blocks(config, rows, figures) -> list[dict]:
+def _report_blocks(config, rows, figures) -> list[dict]:
     table = [
         [
             str(r["trial"]),
@@ -255,25 +257,16 @@ def _blocks(config, rows, figures) -> list[dict]:
     ]
 
 
-def add_arguments(parser: argparse.ArgumentParser, *, quiet: bool = True) -> None:
-    """This experiment's options (``quiet=False``: the caller already has ``--quiet``)."""
-    driver.add_arguments(
-        parser,
-        out="results/robustness",
-        full_help="the full configuration (3 worlds, 6 members)",
-        methods=None,
-        quiet=quiet,
-    )
-
-
-def main_from_args(args) -> int:
-    config = driver.config_from_args(args, quick=QUICK, full=FULL)
-    return driver.main_from_args(args, run, config)
-
-
-def main(argv=None) -> int:
-    return driver.main(__doc__, add_arguments, main_from_args, argv)
+#: The command line: ``python -m psirl.analysis.robustness`` and ``psirl experiment robustness``.
+COMMAND = driver.ExperimentCommand(
+    __doc__,
+    run,
+    quick=QUICK,
+    full=FULL,
+    out="results/robustness",
+    full_help="the full configuration (3 worlds, 6 members)",
+)
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(COMMAND.main())

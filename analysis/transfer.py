@@ -16,36 +16,29 @@ test world 0: the true reward and each method's transferred reward), ``summary.j
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
+import functools
 from typing import NamedTuple
 
 import numpy as np
 
 from psirl.analysis import driver
-from psirl.analysis.common import (
+from psirl.analysis.executor import Executor, InProcess
+from psirl.analysis.methods import (
     ALL_METHODS,
     METHOD_LABELS,
     BIRLSamplers,
     Budget,
     Setting,
-    config_block,
-    diagnostics_tables,
-    fairness_text,
     fit_method,
-    fmt,
-    fmt_ci,
     make_trial,
     make_world,
-    mean_se,
-    prepare_output,
-    progress_printer,
-    save_figure,
     trial_key,
-    write_json,
-    writes_output,
 )
-from psirl.analysis.executor import Executor, InProcess
+from psirl.analysis.staging import prepare_output, save_figure, with_staged_output, write_json
+from psirl.analysis.stats import mean_se
+from psirl.analysis.tables import config_block, diagnostics_tables, fairness_text, format_interval, format_mean_se
+from psirl.analysis.tasks import TaskStore, run_task
 from psirl.irl.birl import BIRLConfig
 
 #: The no-information reference (a constant reward).
@@ -75,13 +68,14 @@ class Task(NamedTuple):
     progress: bool
     #: the run's BIRL samplers (one compiled program per config and shapes, shared by the trials)
     samplers: BIRLSamplers | None = None
+    #: where finished (trial, method) tasks are kept (:mod:`psirl.analysis.tasks`)
+    store: TaskStore | None = None
 
 
 def run_trial(task: Task) -> dict:
-    from psirl.metrics import evaluate_reward, evd_function, evd_of_rewards
+    from psirl.metrics import evaluate_reward, evd_function
 
     config = task.config
-    say = progress_printer(task.progress, "transfer")
     world, demos = make_trial(trial_key(config.seed, task.trial), config.setting)
     tests = [make_world(trial_key(config.seed, task.trial, 1000 + j), config.setting) for j in range(config.n_test)]
     evd_ofs = [evd_function(test.mdp, test.true_reward) for test in tests]  # V* of each new world, once
@@ -89,31 +83,52 @@ def run_trial(task: Task) -> dict:
     if tests:
         maps.append((np.asarray(tests[0].true_reward), "test world 0: true reward"))
     for name in config.methods:
-        fit = fit_method(
-            name,
-            trial_key(config.seed, task.trial, name),
-            world,
-            demos,
-            config.budget,
-            progress=task.progress,
-            samplers=task.samplers,
-        )
-        trees[name] = fit.tree
-        for j, test in enumerate(tests):
-            reward = fit.reward_on(test.features)
-            row = {
-                "trial": task.trial,
-                "test": j,
-                "method": name,
-                "train_evd_mean": fit.row["evd_mean"],
-                **evaluate_reward(test.mdp, test.true_reward, reward),
-            }
-            if fit.draws is not None:
-                over_draws = evd_of_rewards(evd_ofs[j], fit.draws_on(test.features))
-                row["evd_mean_draws"] = float(np.mean(over_draws.mean))
-            rows.append(row)
-            if j == 0:
-                maps.append((reward, f"{LABELS[name]}, EVD {row['evd_mean']:.3f}"))
+        compute = functools.partial(_transfer, task, name, world, demos, tests, evd_ofs)
+        done = run_task(task.store, f"trial{task.trial}-{name}", compute)
+        trees[name] = done["trees"]["fit"]
+        rows += done["rows"]
+        if done["map"] is not None:
+            maps.append((np.asarray(done["map"][0]), done["map"][1]))
+    for j, test in enumerate(tests):
+        constant = np.zeros(test.mdp.n_states)
+        metrics = evaluate_reward(test.mdp, test.true_reward, constant)
+        metrics.pop("reward_correlation")  # undefined for a constant reward
+        rows.append({"trial": task.trial, "test": j, "method": CONSTANT, **metrics})
+    return {"trial": task.trial, "rows": rows, "trees": trees, "maps": maps, "world": world, "tests": tests}
+
+
+def _transfer(task: Task, name: str, world, demos, tests, evd_ofs):
+    """One (trial, method) task: the fit and its rewards on every new world (rows, and test world 0's map)."""
+    from psirl.metrics import evaluate_reward, evd_of_rewards
+
+    config = task.config
+    say = driver.progress_printer(task.progress, "transfer")
+    fit = fit_method(
+        name,
+        trial_key(config.seed, task.trial, name),
+        world,
+        demos,
+        config.budget,
+        progress=task.progress,
+        samplers=task.samplers,
+    )
+    rows, first_map = [], None
+    for j, test in enumerate(tests):
+        reward = fit.reward_on(test.features)
+        row = {
+            "trial": task.trial,
+            "test": j,
+            "method": name,
+            "train_evd_mean": fit.row["evd_mean"],
+            **evaluate_reward(test.mdp, test.true_reward, reward),
+        }
+        if fit.draws is not None:
+            over_draws = evd_of_rewards(evd_ofs[j], fit.draws_on(test.features))
+            row["evd_mean_draws"] = float(np.mean(over_draws.mean))
+        rows.append(row)
+        if j == 0:
+            first_map = (reward, f"{LABELS[name]}, EVD {row['evd_mean']:.3f}")
+    if rows:
         rows[-1]["warnings"] = fit.row["warnings"]  # the fit's diagnostics, once per (trial, method)
         for key in (
             "iterations",
@@ -128,14 +143,9 @@ def run_trial(task: Task) -> dict:
         ):
             if key in fit.row:
                 rows[-1][key] = fit.row[key]
-        mean_transfer = np.mean([r["evd_mean"] for r in rows if r["method"] == name])
+        mean_transfer = np.mean([r["evd_mean"] for r in rows])
         say(f"trial {task.trial} {name:<16} EVD here {fit.row['evd_mean']:.4f}, on new worlds {mean_transfer:.4f}")
-    for j, test in enumerate(tests):
-        constant = np.zeros(test.mdp.n_states)
-        metrics = evaluate_reward(test.mdp, test.true_reward, constant)
-        metrics.pop("reward_correlation")  # undefined for a constant reward
-        rows.append({"trial": task.trial, "test": j, "method": CONSTANT, **metrics})
-    return {"trial": task.trial, "rows": rows, "trees": trees, "maps": maps, "world": world, "tests": tests}
+    return {"rows": rows, "map": first_map}, {"fit": fit.tree}
 
 
 def per_trial_means(rows: list[dict], key: str) -> dict:
@@ -149,20 +159,24 @@ def per_trial_means(rows: list[dict], key: str) -> dict:
     return {m: v for m, v in out.items() if v}
 
 
-@writes_output
+@with_staged_output
 def run(config: TransferConfig, out, *, executor: Executor | None = None, progress: bool = False) -> dict:
-    from psirl.io import save_result, save_world
+    from psirl.io import save_world
     from psirl.plots import plot_reward_panels
     from psirl.report import save_manifest, write_report
+    from psirl.results import save_result
 
     if config.n_trials < 1 or config.n_test < 1:
         raise ValueError("n_trials and n_test must be >= 1")
     out = prepare_output(out)
     executor = executor or InProcess()
-    say = progress_printer(progress, "transfer")
+    say = driver.progress_printer(progress, "transfer")
     samplers = BIRLSamplers()
-    tasks = [Task(config, t, progress and executor.name == "inprocess", samplers) for t in range(config.n_trials)]
-    results = executor.map(run_trial, tasks, on_done=lambda i, r: say(f"trial {i + 1}/{len(tasks)} done"))
+    store = TaskStore.open(out, experiment="transfer", config=config)
+    verbose = progress and executor.name == "inprocess"
+    tasks = [Task(config, t, verbose, samplers, store) for t in range(config.n_trials)]
+    meter = driver.task_meter(say, store, total=len(tasks) * len(config.methods))
+    results = executor.map(run_trial, tasks, on_done=meter)
     rows = []
     for res in results:
         t = res["trial"]
@@ -183,7 +197,7 @@ def run(config: TransferConfig, out, *, executor: Executor | None = None, progre
     )
     payload = {"experiment": "transfer", "config": dataclasses.asdict(config), "rows": rows, "stats": stats}
     write_json(out / "summary.json", payload)
-    save_manifest(out, "Transfer to new layouts", _blocks(config, stats, rows))
+    save_manifest(out, "Transfer to new layouts", _report_blocks(config, stats, rows))
     write_report(out)
     return payload
 
@@ -207,7 +221,7 @@ def plot_transfer(stats: dict, config: TransferConfig):
     return fig
 
 
-def _blocks(config: TransferConfig, stats: dict, rows: list[dict]) -> list[dict]:
+def _report_blocks(config: TransferConfig, stats: dict, rows: list[dict]) -> list[dict]:
     methods = [m for m in (*config.methods, CONSTANT) if m in stats["evd_mean"]]
     table = []
     for m in methods:
@@ -216,12 +230,12 @@ def _blocks(config: TransferConfig, stats: dict, rows: list[dict]) -> list[dict]
         table.append(
             [
                 LABELS[m],
-                fmt(train, 4) if train else "–",
-                fmt(stats["evd_mean"][m], 4),
-                fmt_ci(stats["evd_mean"][m], 4),
-                fmt(stats["evd_l2"][m], 3),
-                fmt(draws, 4) if draws else "–",
-                fmt(stats["reward_correlation"][m]) if m in stats["reward_correlation"] else "–",
+                format_mean_se(train, 4) if train else "–",
+                format_mean_se(stats["evd_mean"][m], 4),
+                format_interval(stats["evd_mean"][m], 4),
+                format_mean_se(stats["evd_l2"][m], 3),
+                format_mean_se(draws, 4) if draws else "–",
+                format_mean_se(stats["reward_correlation"][m]) if m in stats["reward_correlation"] else "–",
             ]
         )
     fit_rows = [r for r in rows if "warnings" in r]
@@ -263,25 +277,17 @@ def _blocks(config: TransferConfig, stats: dict, rows: list[dict]) -> list[dict]
     ]
 
 
-def add_arguments(parser: argparse.ArgumentParser, *, quiet: bool = True) -> None:
-    """This experiment's options (``quiet=False``: the caller already has ``--quiet``)."""
-    driver.add_arguments(
-        parser,
-        out="results/transfer",
-        full_help="5 training worlds x 5 new layouts, full budgets",
-        methods=ALL_METHODS,
-        quiet=quiet,
-    )
-
-
-def main_from_args(args) -> int:
-    config = driver.config_from_args(args, quick=QUICK, full=FULL)
-    return driver.main_from_args(args, run, config)
-
-
-def main(argv=None) -> int:
-    return driver.main(__doc__, add_arguments, main_from_args, argv)
+#: The command line: ``python -m psirl.analysis.transfer`` and ``psirl experiment transfer``.
+COMMAND = driver.ExperimentCommand(
+    __doc__,
+    run,
+    quick=QUICK,
+    full=FULL,
+    out="results/transfer",
+    full_help="5 training worlds x 5 new layouts, full budgets",
+    methods=ALL_METHODS,
+)
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(COMMAND.main())

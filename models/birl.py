@@ -9,7 +9,7 @@ so ``P(a | s) = exp(beta Q_W(s, a)) / sum_a' exp(beta Q_W(s, a'))`` (Boltzmann r
 temperature ``beta``). Padded steps (``mask == False``) are masked out of the likelihood. ``Q_W`` is the
 optimal (hard-max) action value of ``r_W`` from the planning core, :func:`psirl.planning.optimal_q`: value
 iteration stopped on its relative tolerance (``PLANNING_TOL``, span-relative, see :mod:`psirl.planning`) and
-capped at ``n_iter = K`` backups, where ``K`` defaults to :func:`psirl.irl.birl.planning_iterations`, the
+capped at ``n_iter = K`` backups, where ``K`` defaults to :func:`psirl.planning.planning_iterations`, the
 smallest ``K`` with ``gamma^K <= tol`` (132 at ``gamma = 0.9``; from ``V_0 = 0`` the truncation error is then
 ``|Q_K - Q*| <= gamma^(K+1) ||r||_inf / (1 - gamma)``). NUTS needs the gradient: it comes from the implicit
 function theorem at the fixed point (one discounted-occupancy solve of the greedy policy, ``custom_vjp``),
@@ -29,11 +29,12 @@ import jax.numpy as jnp
 import numpyro
 import numpyro.distributions as dist
 
-from psirl.irl.birl import PLANNING_TOL, PRIORS, planning_iterations
+from psirl.irl.birl_config import PRIORS
+from psirl.likelihood import boltzmann_logits
 from psirl.mdp import Demos, TabularMDP
-from psirl.planning import optimal_q
+from psirl.planning import planning_iterations
 
-__all__ = ["PRIORS", "PLANNING_TOL", "planning_iterations", "weight_prior", "action_logits", "model"]
+__all__ = ["weight_prior", "model"]
 
 
 def weight_prior(n_features: int, *, prior: str = "normal", scale: float = 1.0) -> dist.Distribution:
@@ -44,15 +45,6 @@ def weight_prior(n_features: int, *, prior: str = "normal", scale: float = 1.0) 
         raise ValueError(f"prior scale must be > 0, got {scale}")
     family = dist.Normal if prior == "normal" else dist.Laplace
     return family(0.0, scale).expand([int(n_features)]).to_event(1)
-
-
-def action_logits(mdp: TabularMDP, reward, demos: Demos, *, beta: float, n_iter: int) -> jnp.ndarray:
-    """``beta * Q_W(s_t^i, .)`` for every demo step: ``[n_demos, horizon, n_actions]``.
-
-    ``Q_W`` by :func:`psirl.planning.optimal_q` (at most ``n_iter`` backups, implicit-function gradient).
-    """
-    q = optimal_q(mdp, reward, tol=PLANNING_TOL, max_iter=n_iter)
-    return beta * q[demos.states]
 
 
 def model(
@@ -84,7 +76,7 @@ def model(
     if n_iter is None:
         n_iter = planning_iterations(mdp.discount)
     w = numpyro.sample("W", weight_prior(features.shape[1], prior=prior, scale=prior_scale))
-    logits = action_logits(mdp, features @ w, demos, beta=beta, n_iter=int(n_iter))
+    logits = boltzmann_logits(mdp, features @ w, demos, beta=beta, n_iter=int(n_iter))
     n_demos, horizon = demos.states.shape
     with numpyro.plate("demo", n_demos, dim=-2), numpyro.plate("step", horizon, dim=-1):
         with numpyro.handlers.mask(mask=demos.mask):

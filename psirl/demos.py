@@ -162,9 +162,9 @@ def to_minari(key: jax.Array, env, policy, n: int, max_steps: int, *, dataset_id
 def _record(key, env, policy, n, max_steps):
     """``(n_states, n_actions, episodes)``: ``n`` episodes ``(observations, actions)`` of ``policy`` in
     ``env``, each with its final observation (one more observation than actions)."""
-    from psirl.envs.gymnasium import _require_gymnasium
+    from psirl.envs.gymnasium import require_gymnasium
 
-    _require_gymnasium()
+    require_gymnasium()
     if int(n) < 1 or int(max_steps) < 1:
         raise ValueError(f"need n >= 1 episodes of max_steps >= 1, got n={n}, max_steps={max_steps}")
     n_states = getattr(env.observation_space, "n", None)

@@ -9,8 +9,13 @@ Likelihoods (the one each method fitted)
 - ``"maxent"`` (MaxEnt, Deep MaxEnt, SIRL, DSIRL: :mod:`psirl.likelihood`): finite-horizon soft value
   iteration, ``H`` = the demos' padded length, undiscounted, ``V_H = 0``; demo ``i`` of length ``L_i`` scores
   ``log g_i = sum_t r(s_t^i) - V_{H - L_i}(s_0^i)``.
-- ``"boltzmann"`` (BIRL, :mod:`psirl.models.birl`): ``sum_t log softmax_a(beta Q_W(s_t^i, .))[a_t^i]``, ``Q_W``
-  from ``n_iter`` backups of discounted value iteration.
+- ``"boltzmann"`` (BIRL, :mod:`psirl.models.birl`): ``sum_t log softmax_a(beta Q_W(s_t^i, .))[a_t^i]``, the
+  model's own ``actions`` site (:func:`psirl.likelihood.boltzmann_log_likelihoods`: ``Q_W`` from the
+  tolerance-stopped :func:`psirl.planning.optimal_q`, at most ``n_iter`` backups).
+
+Both are computed by the functions that define them (:func:`psirl.likelihood.demo_log_likelihoods` and
+:func:`psirl.likelihood.boltzmann_log_likelihoods`, whose logits the BIRL model samples from); this module only
+batches them over draws.
 
 The ``log_likelihood`` group of a result (:func:`log_likelihood_dataset`) holds the method's own likelihood per
 demo and draw, ``demos[chain, draw, demo]``, so :func:`arviz.loo` runs on any result with draws.
@@ -50,8 +55,10 @@ import jax.numpy as jnp
 import numpy as np
 import xarray as xr
 
+from psirl.likelihood import boltzmann_log_likelihoods, demo_log_likelihoods
 from psirl.mdp import Demos, TabularMDP, check_demos
-from psirl.planning import expected_next, finite_horizon_backups, propagate, value_iteration
+from psirl.planning import planning_iterations, propagate, value_iteration
+from psirl.results import reward_draws
 
 __all__ = [
     "LIKELIHOODS",
@@ -72,61 +79,30 @@ __all__ = [
 #: The likelihoods psirl's methods fit (see the module docstring).
 LIKELIHOODS = ("maxent", "boltzmann")
 
-#: Draws per compiled chunk (bounds the ``[H, S, A, chunk]`` soft policy in memory).
-CHUNK = 64
+#: Draws per compiled block (bounds the ``[H, S, A, block]`` soft policy in memory).
+BLOCK = 64
 
 
 # ------------------------------------------------------------------------------- per-demo likelihoods
 
 
-def _demo_index_arrays(demos: Demos):
-    states = jnp.asarray(demos.states)
-    actions = jnp.asarray(demos.actions)
-    mask = jnp.asarray(demos.mask)
-    horizon = states.shape[1]
-    offsets = horizon - mask.sum(axis=1)
-    times = jnp.clip(offsets[:, None] + jnp.arange(horizon)[None, :], 0, horizon - 1)
-    return states, actions, mask, offsets, times
-
-
-@partial(jax.jit, static_argnames=("horizon",))
-def _maxent_chunk(mdp, rewards, states, mask, offsets, *, horizon):
-    r = rewards.T  # [S, B]
-    values, _ = finite_horizon_backups(mdp, r, horizon, 1.0)  # [H, S, B]
-    visits = jnp.where(mask[..., None], r[states], 0.0).sum(axis=1)  # [n, B]
-    v_start = values[offsets, states[:, 0]]  # [n, B]
-    return (visits - v_start).T  # [B, n]
-
-
-@partial(jax.jit, static_argnames=("horizon",))
-def _soft_chunk(mdp, rewards, states, actions, mask, times, *, horizon):
-    r = rewards.T  # [S, B]
-    n_states, n_batch = r.shape
-    values, _ = finite_horizon_backups(mdp, r, horizon, 1.0)  # V_t[S, B], t = 0..H-1
-    v_next = jnp.concatenate([values[1:], jnp.zeros_like(r)[None]])  # V_{t+1}, V_H = 0
-    flat = jnp.moveaxis(v_next, 0, 1).reshape(n_states, horizon * n_batch)
-    e_next = expected_next(mdp, flat).reshape(n_states, -1, horizon, n_batch)  # [S, A, H, B]
-    # log pi_t = Q_t - V_t with Q_t = r + E[V_{t+1}] (no log of an underflowed probability)
-    log_pi = r[:, None, None, :] + e_next - jnp.moveaxis(values, 0, 1)[:, None]
-    chosen = log_pi[states, actions, times]  # [n, T, B]
-    return jnp.where(mask[..., None], chosen, 0.0).sum(axis=1).T
+@partial(jax.jit, static_argnames=("form",))
+def _maxent_family_block(mdp, rewards, demos, *, form):
+    return demo_log_likelihoods(mdp, rewards.T, demos, form=form).T  # [B, n]
 
 
 @partial(jax.jit, static_argnames=("n_iter",))
-def _boltzmann_chunk(mdp, rewards, states, actions, mask, beta, *, n_iter):
-    _, q = value_iteration(mdp, rewards.T, n_iter=n_iter)  # [S, A, B]
-    log_pi = jax.nn.log_softmax(beta * q, axis=1)
-    chosen = log_pi[states, actions]  # [n, T, B]
-    return jnp.where(mask[..., None], chosen, 0.0).sum(axis=1).T
+def _boltzmann_block(mdp, rewards, demos, beta, *, n_iter):
+    return jax.vmap(lambda r: boltzmann_log_likelihoods(mdp, r, demos, beta=beta, n_iter=n_iter))(rewards)
 
 
-def _chunked(fn, rewards, chunk: int) -> np.ndarray:
-    """``fn(rewards[chunk, S]) -> [chunk, n]`` over all draws in fixed-size chunks (one compilation)."""
+def _blocked(fn, rewards, block: int) -> np.ndarray:
+    """``fn(rewards[block, S]) -> [block, n]`` over all draws in fixed-size blocks (one compilation)."""
     rewards = np.asarray(rewards)
     if rewards.ndim != 2 or rewards.shape[0] == 0:
         raise ValueError(f"rewards must have shape [n_draws >= 1, n_states], got {rewards.shape}")
     n = rewards.shape[0]
-    size = max(1, min(int(chunk), n))
+    size = max(1, min(int(block), n))
     padded = np.concatenate([rewards, np.repeat(rewards[-1:], (-n) % size, axis=0)])
     parts = [np.asarray(fn(jnp.asarray(padded[i : i + size]))) for i in range(0, len(padded), size)]
     return np.concatenate(parts)[:n].astype(np.float64)
@@ -144,15 +120,11 @@ def _prepare(mdp: TabularMDP, rewards, demos: Demos):
     return rewards, demos
 
 
-def maxent_log_likelihoods(mdp: TabularMDP, rewards, demos: Demos, *, chunk: int = CHUNK) -> np.ndarray:
-    """Maxent-form ``log g_i`` of each demo ``i`` under each reward ``rewards[d, S]``: ``[n_draws, n_demos]``.
-
-    Summed over demos it equals :func:`psirl.likelihood.maxent_log_likelihood` of the same reward.
-    """
+def maxent_log_likelihoods(mdp: TabularMDP, rewards, demos: Demos, *, block: int = BLOCK) -> np.ndarray:
+    """Maxent-form ``log g_i`` of each demo ``i`` under each reward ``rewards[d, S]``: ``[n_draws, n_demos]``
+    (:func:`psirl.likelihood.demo_log_likelihoods`, in blocks of draws)."""
     rewards, demos = _prepare(mdp, rewards, demos)
-    states, _, mask, offsets, _ = _demo_index_arrays(demos)
-    fn = partial(_maxent_chunk, mdp, states=states, mask=mask, offsets=offsets, horizon=demos.horizon)
-    return _chunked(lambda r: fn(r), rewards, chunk)
+    return _blocked(lambda r: _maxent_family_block(mdp, r, demos, form="maxent"), rewards, block)
 
 
 def action_log_likelihoods(
@@ -163,43 +135,27 @@ def action_log_likelihoods(
     likelihood: str = "maxent",
     beta: float = 1.0,
     n_iter: int | None = None,
-    chunk: int = CHUNK,
+    block: int = BLOCK,
 ) -> np.ndarray:
     """``log p(a^i | s^i, r_d) = sum_t log pi(a_t^i | s_t^i)`` of each demo and reward: ``[n_draws, n_demos]``.
 
     ``likelihood="maxent"``: the finite-horizon soft policy of the maxent family (the ``causal`` form of
-    :func:`psirl.likelihood.causal_log_likelihood`); ``"boltzmann"``: ``softmax(beta Q)`` with ``Q`` from
-    ``n_iter`` value-iteration backups (default :func:`psirl.irl.birl.planning_iterations`).
+    :func:`psirl.likelihood.demo_log_likelihoods`); ``"boltzmann"``: BIRL's model,
+    :func:`psirl.likelihood.boltzmann_log_likelihoods` (``softmax(beta Q_W)`` with ``Q_W`` from
+    :func:`psirl.planning.optimal_q`, at most ``n_iter`` backups, default
+    :func:`psirl.planning.planning_iterations`).
     """
     rewards, demos = _prepare(mdp, rewards, demos)
-    states, actions, mask, _, times = _demo_index_arrays(demos)
     if likelihood == "maxent":
-        fn = partial(_soft_chunk, mdp, states=states, actions=actions, mask=mask, times=times, horizon=demos.horizon)
-    elif likelihood == "boltzmann":
-        if n_iter is None:
-            from psirl.irl.birl import planning_iterations
-
-            n_iter = planning_iterations(mdp.discount)
-        fn = partial(
-            _boltzmann_chunk, mdp, states=states, actions=actions, mask=mask, beta=float(beta), n_iter=int(n_iter)
-        )
-    else:
-        raise ValueError(f"unknown likelihood {likelihood!r}; expected one of {', '.join(LIKELIHOODS)}")
-    return _chunked(lambda r: fn(r), rewards, chunk)
+        return _blocked(lambda r: _maxent_family_block(mdp, r, demos, form="causal"), rewards, block)
+    if likelihood == "boltzmann":
+        n_iter = planning_iterations(mdp.discount) if n_iter is None else int(n_iter)
+        beta = jnp.asarray(beta, rewards.dtype)
+        return _blocked(lambda r: _boltzmann_block(mdp, r, demos, beta, n_iter=n_iter), rewards, block)
+    raise ValueError(f"unknown likelihood {likelihood!r}; expected one of {', '.join(LIKELIHOODS)}")
 
 
 # ------------------------------------------------------------------------------------------- results
-
-
-def reward_draws(tree: xr.DataTree) -> xr.DataArray:
-    """``reward[chain, draw, state]`` of a result: the ``rewards`` group, or ``posterior/reward`` in files
-    written before that group existed (the same lookup as :func:`psirl.io.reward_draws`, which builds on this
-    module: psirl.io imports psirl.heldout, not the reverse)."""
-    if "rewards" in tree.children and "reward" in tree["rewards"].data_vars:
-        return tree["rewards"]["reward"]
-    if "posterior" in tree.children and "reward" in tree["posterior"].data_vars:
-        return tree["posterior"]["reward"]
-    raise ValueError("result has no per-draw rewards (variable rewards/reward)")
 
 
 def likelihood_of(tree: xr.DataTree) -> dict:
@@ -234,10 +190,7 @@ def log_likelihood_dataset(
         ll = maxent_log_likelihoods(mdp, flat, demos)
         attrs = {"likelihood": "maxent", "description": "maxent-form log g per demo (psirl.likelihood)"}
     else:
-        if n_iter is None:
-            from psirl.irl.birl import planning_iterations
-
-            n_iter = planning_iterations(mdp.discount)
+        n_iter = planning_iterations(mdp.discount) if n_iter is None else n_iter
         ll = action_log_likelihoods(mdp, flat, demos, likelihood=likelihood, beta=beta, n_iter=n_iter)
         attrs = {"likelihood": likelihood, "beta": float(beta), "n_iter": int(n_iter)}
     ll = ll.reshape(n_chain, n_draw, -1)

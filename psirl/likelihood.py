@@ -34,12 +34,13 @@ import numpyro.distributions as dist
 from psirl import choices
 from psirl.mdp import Demos, TabularMDP
 from psirl.planning import (
+    PLANNING_TOL,
     UNROLL_MAX_HORIZON,
     expected_next,
+    optimal_q,
     propagate,
     soft_backups,
     soft_policy,
-    soft_value_iteration,
     writes_out,
 )
 
@@ -52,6 +53,10 @@ __all__ = [
     "DemoCounts",
     "demo_counts",
     "weighted_counts",
+    "demo_log_likelihoods",
+    "step_log_policies",
+    "boltzmann_logits",
+    "boltzmann_log_likelihoods",
     "maxent_log_likelihood",
     "causal_log_likelihood",
     "maxent_reward_gradient",
@@ -63,10 +68,9 @@ __all__ = [
 #: policies for the forward pass on worlds of at most this many states; on larger worlds, when its backups are
 #: written out (:func:`psirl.planning.writes_out`: a batch of samples, not MaxEnt's single reward), it keeps
 #: only the values (:func:`psirl.planning.soft_backup_values`) and the forward pass recomputes each policy, as
-#: the scanned path does. Measured on 2 CPU cores, in-process A/B of the first stage at length
-#: 5: 1.33x faster at 128x128 (2 x 32 samples), but 0.61-0.63x at 32x32 and 64x64, where the kept policies
-#: go with XLA's single-dot fusion option (:data:`psirl.irl.first_stage.UNROLLED_CPU_COMPILER_OPTIONS`, used
-#: on the same worlds).
+#: the scanned path does. Below the bound, the kept policies go with XLA's single-dot fusion option
+#: (:data:`psirl.irl.first_stage.UNROLLED_CPU_COMPILER_OPTIONS`) and are faster; above it recomputing them is
+#: (docs/design.md section 12, "Measured choices").
 KEEP_POLICIES_MAX_STATES = 4096
 
 
@@ -139,9 +143,7 @@ def weighted_counts(counts: DemoCounts, weights: jax.Array) -> tuple[jax.Array, 
     """Empirical visits ``[S, B]`` and start mass ``[H, S, B]`` of demo weights ``weights[n, B]``.
 
     The start mass ``sum_n starts[t, s, n] weights[n, b]`` is a scatter-add of each demo's weights at its one
-    start entry: ``O(n B)`` work instead of the dense product's ``O(H S n B)`` (it is computed once per
-    ascent, so the measured first-stage throughput at 128x128, length 64 did not change: 2.25e7 vs 2.26e7
-    sample-state-horizon updates/s with m = 2)."""
+    start entry: ``O(n B)`` work instead of the dense product's ``O(H S n B)``."""
     horizon, n_states = counts.starts.shape[:2]
     mass = jnp.zeros((horizon * n_states, weights.shape[1]), weights.dtype).at[counts.start_index].add(weights)
     return counts.visits @ weights, mass.reshape(horizon, n_states, -1)
@@ -189,32 +191,99 @@ def maxent_reward_gradient(
     return empirical - total, log_g
 
 
-def maxent_log_likelihood(mdp: TabularMDP, reward: jax.Array, demos: Demos, *, discount: float = 1.0):
-    """Maxent-form ``log g(O | r)`` of all demos for one reward ``r[S]`` (differentiable by ``jax.grad``)."""
-    horizon = demos.horizon
-    plan = soft_value_iteration(mdp, reward, horizon=horizon, discount=discount)
-    lengths = demos.mask.sum(axis=1)
-    v_start = plan.values[horizon - lengths, demos.states[:, 0]]
-    return jnp.sum(jnp.where(demos.mask, reward[demos.states], 0.0)) - jnp.sum(v_start)
-
-
-def _log_policy_per_step(mdp, reward, demos, discount):
-    """``log pi_{t_i + t}(. | s_t^i)`` for every demo step: ``[n, T, A]`` (``t_i = H - L_i``)."""
-    horizon = demos.horizon
-    plan = soft_value_iteration(mdp, reward, horizon=horizon, discount=discount)
-    # Q_t = r + discount * E[V_{t+1}], t = 0..H-1, from the plan's values (batch axis = time)
-    q = reward[:, None, None] + discount * expected_next(mdp, plan.values[1:].T)  # [S, A, H]
-    log_pi = jnp.moveaxis(q, -1, 0) - plan.values[:-1, :, None]  # [H, S, A]
-    offsets = horizon - demos.mask.sum(axis=1)
+def _per_demo_times(demos: Demos):
+    """``offsets[n] = H - L_n`` (the time index a demo's scoring starts at) and ``times[n, T]``, the time index
+    of each of its steps (clipped on the padding, which the mask removes)."""
+    horizon = demos.states.shape[1]
+    offsets = horizon - jnp.asarray(demos.mask).sum(axis=1)
     times = jnp.clip(offsets[:, None] + jnp.arange(horizon)[None, :], 0, horizon - 1)
-    return log_pi[times, demos.states]
+    return offsets, times
+
+
+def _step_log_policy(mdp: TabularMDP, r: jax.Array, values: jax.Array, discount) -> jax.Array:
+    """``log pi_t[s, a, t, b] = Q_t - V_t`` with ``Q_t = r + discount E[V_{t+1}]`` and ``V_H = 0`` (no log of an
+    underflowed probability), from the backups ``values[H, S, B]``."""
+    n_states, n_batch = r.shape
+    horizon = values.shape[0]
+    v_next = jnp.concatenate([values[1:], jnp.zeros_like(r)[None]])  # V_{t+1}, V_H = 0
+    flat = jnp.moveaxis(v_next, 0, 1).reshape(n_states, horizon * n_batch)
+    e_next = expected_next(mdp, flat).reshape(n_states, -1, horizon, n_batch)  # [S, A, H, B]
+    return r[:, None, None, :] + discount * e_next - jnp.moveaxis(values, 0, 1)[:, None]
+
+
+def demo_log_likelihoods(
+    mdp: TabularMDP, reward: jax.Array, demos: Demos, *, form: str = "maxent", discount: float = 1.0
+) -> jax.Array:
+    """``log g_i`` of each demo ``i`` under each reward: ``reward[S] -> [n]``, ``reward[S, B] -> [n, B]``.
+
+    The one implementation of the per-demo likelihood (design.md section 6), in both forms:
+
+    - ``"maxent"``: ``log g_i = sum_t r(s_t^i) - V_{H - L_i}(s_0^i)``;
+    - ``"causal"``: ``log g_i = sum_t log pi_{H - L_i + t}(a_t^i | s_t^i)``.
+
+    ``V_t`` and ``pi_t`` are the finite-horizon soft backups (:func:`psirl.planning.soft_backups`) with
+    ``H`` = the demos' padded length and ``V_H = 0``; padded steps (``mask == False``) do not count. The fits'
+    summed ``log g`` (:func:`maxent_log_likelihood`, the models) and the held-out scores
+    (:mod:`psirl.heldout`) are this function; :func:`maxent_reward_gradient` returns the same weighted sum
+    from its own backward pass (a test holds them together).
+    """
+    if form not in ("maxent", "causal"):
+        raise ValueError(f"unknown likelihood form {form!r}; expected 'maxent' or 'causal'")
+    r = jnp.asarray(reward)
+    squeeze = r.ndim == 1
+    if squeeze:
+        r = r[:, None]
+    states, mask = jnp.asarray(demos.states), jnp.asarray(demos.mask)
+    horizon = states.shape[1]
+    values, _ = soft_backups(mdp, r, horizon, discount)  # V_t[S, B], t = 0..H-1
+    offsets, times = _per_demo_times(demos)
+    if form == "maxent":
+        visits = jnp.where(mask[..., None], r[states], 0.0).sum(axis=1)  # [n, B]
+        out = visits - values[offsets, states[:, 0]]
+    else:
+        chosen = _step_log_policy(mdp, r, values, discount)[states, jnp.asarray(demos.actions), times]  # [n, T, B]
+        out = jnp.where(mask[..., None], chosen, 0.0).sum(axis=1)
+    return out[:, 0] if squeeze else out
+
+
+def step_log_policies(mdp: TabularMDP, reward: jax.Array, demos: Demos, *, discount: float = 1.0) -> jax.Array:
+    """``log pi_{H - L_i + t}(. | s_t^i)`` at every demo step for one reward ``r[S]``: ``[n, T, A]`` (the
+    causal form's action logits, as :func:`demo_log_likelihoods` scores them)."""
+    r = jnp.asarray(reward)[:, None]
+    values, _ = soft_backups(mdp, r, demos.states.shape[1], discount)
+    _, times = _per_demo_times(demos)
+    log_pi = _step_log_policy(mdp, r, values, discount)[..., 0]  # [S, A, H]
+    return jnp.moveaxis(log_pi, -1, 0)[times, demos.states]
+
+
+def boltzmann_logits(mdp: TabularMDP, reward, demos: Demos, *, beta: float, n_iter: int) -> jax.Array:
+    """BIRL's action logits ``beta * Q_W(s_t^i, .)`` at every demo step: ``[n_demos, horizon, n_actions]``.
+
+    ``Q_W`` by :func:`psirl.planning.optimal_q` (value iteration stopped on ``PLANNING_TOL``, at most ``n_iter``
+    backups, implicit-function gradient). The BIRL model (:mod:`psirl.models.birl`) samples the demonstrated
+    actions from these logits; :func:`boltzmann_log_likelihoods` scores them.
+    """
+    q = optimal_q(mdp, reward, tol=PLANNING_TOL, max_iter=n_iter)
+    return beta * q[demos.states]
+
+
+def boltzmann_log_likelihoods(mdp: TabularMDP, reward, demos: Demos, *, beta: float, n_iter: int) -> jax.Array:
+    """``sum_t log Categorical(a_t^i | logits = beta Q_W(s_t^i, .))`` of each demo ``i`` for one reward ``r[S]``:
+    ``[n_demos]``, padded steps left out. The BIRL model's ``actions`` site summed over steps: held-out scores
+    (:mod:`psirl.heldout`) and the result's ``log_likelihood`` group are this function."""
+    logits = boltzmann_logits(mdp, reward, demos, beta=beta, n_iter=n_iter)
+    per_step = dist.Categorical(logits=logits).log_prob(demos.actions)
+    return jnp.where(demos.mask, per_step, 0.0).sum(axis=1)
+
+
+def maxent_log_likelihood(mdp: TabularMDP, reward: jax.Array, demos: Demos, *, discount: float = 1.0):
+    """Maxent-form ``log g(O | r) = sum_i log g_i`` of all demos for one reward ``r[S]`` (differentiable)."""
+    return jnp.sum(demo_log_likelihoods(mdp, reward, demos, form="maxent", discount=discount))
 
 
 def causal_log_likelihood(mdp: TabularMDP, reward: jax.Array, demos: Demos, *, discount: float = 1.0):
     """Causal-form ``log g = sum_i sum_t log pi_t(a_t^i | s_t^i)`` for one reward ``r[S]``."""
-    log_pi = _log_policy_per_step(mdp, reward, demos, discount)
-    chosen = jnp.take_along_axis(log_pi, demos.actions[..., None], axis=-1)[..., 0]
-    return jnp.sum(jnp.where(demos.mask, chosen, 0.0))
+    return jnp.sum(demo_log_likelihoods(mdp, reward, demos, form="causal", discount=discount))
 
 
 def trajectory_likelihood(
@@ -228,7 +297,7 @@ def trajectory_likelihood(
     if form == "maxent":
         numpyro.factor("log_g", maxent_log_likelihood(mdp, reward, demos, discount=discount))
     elif form == "causal":
-        log_pi = _log_policy_per_step(mdp, reward, demos, discount)
+        log_pi = step_log_policies(mdp, reward, demos, discount=discount)
         with numpyro.plate("demos", demos.n_demos, dim=-2), numpyro.plate("steps", demos.horizon, dim=-1):
             with numpyro.handlers.mask(mask=demos.mask):
                 numpyro.sample("actions", dist.Categorical(logits=log_pi), obs=demos.actions)

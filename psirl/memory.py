@@ -1,6 +1,6 @@
 """Memory budgets: how many samples (or rewards) one compiled call may hold at once.
 
-The first stage (:class:`psirl.irl.first_stage.Ascent`) and EVD over many rewards
+The first stage (:class:`psirl.irl.ascent.Ascent`) and EVD over many rewards
 (:func:`psirl.metrics.evd_function`) process their batch in blocks whose size comes from a byte budget and the
 known per-item footprint, instead of a fixed count: small worlds keep the throughput-best block
 (:data:`MAX_BLOCK`), large worlds get smaller blocks and never run out of memory.
@@ -34,9 +34,8 @@ BUDGET_ENV = "PSIRL_MEMORY_BUDGET"
 #: Fraction of the currently available memory used when no budget is given ...
 DEFAULT_FRACTION = 0.5
 
-#: ... but at most this many bytes: bigger blocks stop paying off long before (a 128 x 128 world with
-#: length-64 demos needs 21 MiB per first-stage sample; blocks of 32 on 2 threads already saturate 2 cores),
-#: and a process stays well inside a shared machine's memory.
+#: ... but at most this many bytes: bigger blocks stop paying off long before (docs/design.md section 12), and a
+#: process stays well inside a shared machine's memory.
 DEFAULT_CAP = 2 * 2**30
 
 #: Concurrent blocks are used only while each stays at least this big (else fewer threads, bigger blocks).
@@ -45,14 +44,13 @@ DEFAULT_CAP = 2 * 2**30
 #: blocks) can change the last bits.
 MIN_PARALLEL_BLOCK = 32
 
-#: The largest block: on 2 CPU cores blocks of 128-256 samples gave the highest first-stage throughput
-#: (about 280,000 steps/s; 512: 256,000; 5120: 156,000) on the paper's world.
+#: The largest block: larger blocks gave a lower first-stage throughput on the paper's world (docs/design.md
+#: section 12, "Measured choices").
 MAX_BLOCK = 256
 
 #: Cache-aware cap of a block over a world of S states: at most ``CACHE_BLOCK_STATES / S`` samples (a power of
-#: two, at least :data:`MIN_PARALLEL_BLOCK`), so one step's ``[S, A, block]`` arrays stay a few MiB. Measured
-#: (analysis/benchmark.py, 2 CPU cores, m = 20): at 128x128, length 64, blocks of 32 ran 12 % faster than 64;
-#: at 64x64, length 32, 128 ran 15 % faster than 256; smaller than 32, the short batch axis vectorises poorly.
+#: two, at least :data:`MIN_PARALLEL_BLOCK`), so one step's ``[S, A, block]`` arrays stay a few MiB (smaller
+#: blocks than that vectorise poorly on the short batch axis; docs/design.md section 12).
 CACHE_BLOCK_STATES = 2**19
 
 

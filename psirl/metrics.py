@@ -7,8 +7,8 @@ say which aggregate its figures use.
 
 Scale: policy evaluation is the planning core's (dense for small worlds, iterative on the successor table
 above :data:`psirl.planning.DENSE_MAX_STATES`), and EVD over many rewards always goes through
-:func:`evd_function`, whose callable splits a batch into chunks sized from a memory budget
-(:func:`evd_chunk_size`): the CLI, the analysis drivers and BIRL share this one path.
+:func:`evd_function`, whose callable splits a batch into blocks sized from a memory budget
+(:func:`evd_block_size`): the CLI, the analysis drivers and BIRL share this one path.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ __all__ = [
     "evd",
     "evd_function",
     "evd_of_rewards",
-    "evd_chunk_size",
+    "evd_block_size",
     "reward_correlation",
     "misprediction",
     "evaluate_reward",
@@ -93,7 +93,7 @@ def _evd_batch(mdp: TabularMDP, true_reward, reward, v_star) -> EVD:
 def evd(mdp: TabularMDP, true_reward, reward, *, v_star=None) -> EVD:
     """Expected value difference of reward(s) ``reward[S]`` or ``reward[S, B]`` under ``true_reward``.
 
-    A batch goes through :func:`evd_function` (chunked under a memory budget).
+    A batch goes through :func:`evd_function` (in blocks under a memory budget).
     """
     true_reward = jnp.asarray(true_reward)
     reward = jnp.asarray(reward)
@@ -101,7 +101,7 @@ def evd(mdp: TabularMDP, true_reward, reward, *, v_star=None) -> EVD:
         v_star, _ = optimal_values(mdp, true_reward)
     if reward.ndim == 1:
         return EVD(*(x[0] for x in _evd_batch(mdp, true_reward, reward[:, None], v_star)))
-    return _chunked_evd(mdp, true_reward, v_star, evd_chunk_size(mdp))(reward)
+    return _blocked_evd(mdp, true_reward, v_star, evd_block_size(mdp))(reward)
 
 
 def evd_footprint(mdp: TabularMDP, itemsize: int = 4) -> int:
@@ -114,51 +114,51 @@ def evd_footprint(mdp: TabularMDP, itemsize: int = 4) -> int:
     return itemsize * (vi + pe)
 
 
-def evd_chunk_size(mdp: TabularMDP, memory_budget: int | str | None = None, *, max_chunk: int = 256) -> int:
-    """Rewards per compiled EVD call: the largest power of two ``<= max_chunk`` whose working memory
+def evd_block_size(mdp: TabularMDP, memory_budget: int | str | None = None, *, max_block: int = 256) -> int:
+    """Rewards per compiled EVD call: the largest power of two ``<= max_block`` whose working memory
     (:func:`evd_footprint`) fits ``memory_budget`` (default :func:`psirl.memory.default_budget`)."""
     budget = memory.default_budget() if memory_budget is None else memory.parse_bytes(memory_budget)
     itemsize = jnp.dtype(mdp.probs.dtype).itemsize
-    return memory.block_plan(evd_footprint(mdp, itemsize), budget, max_block=max_chunk)[0]
+    return memory.block_plan(evd_footprint(mdp, itemsize), budget, max_block=max_block)[0]
 
 
-def _chunked_evd(mdp, true_reward, v_star, chunk: int):
+def _blocked_evd(mdp, true_reward, v_star, block: int):
     def evd_of(reward) -> EVD:
         reward = jnp.asarray(reward)
         if reward.ndim != 2 or reward.shape[0] != mdp.n_states:
             raise ValueError(f"rewards must have shape [{mdp.n_states}, B], got {reward.shape}")
         n = reward.shape[1]
-        if n <= chunk:  # one call (compiled once per batch size)
+        if n <= block:  # one call (compiled once per batch size)
             return _evd_batch(mdp, true_reward, reward, v_star)
-        # whole chunks, the last padded by repeating its last reward: one compilation for any n
-        padded = jnp.concatenate([reward, jnp.repeat(reward[:, -1:], (-n) % chunk, axis=1)], axis=1)
-        parts = [_evd_batch(mdp, true_reward, padded[:, i : i + chunk], v_star) for i in range(0, n, chunk)]
+        # whole blocks, the last padded by repeating its last reward: one compilation for any n
+        padded = jnp.concatenate([reward, jnp.repeat(reward[:, -1:], (-n) % block, axis=1)], axis=1)
+        parts = [_evd_batch(mdp, true_reward, padded[:, i : i + block], v_star) for i in range(0, n, block)]
         return EVD(*(jnp.concatenate([getattr(p, f) for p in parts])[:n] for f in EVD._fields))
 
-    evd_of.chunk_size = chunk
+    evd_of.block_size = block
     return evd_of
 
 
 def evd_function(mdp: TabularMDP, true_reward, *, memory_budget: int | str | None = None):
     """``reward[S, B] -> EVD`` for one world, with ``V*`` computed once.
 
-    Batches larger than :func:`evd_chunk_size` (from ``memory_budget``, default half the available memory)
-    run in whole chunks, so memory stays bounded for any ``B`` and one compilation serves them all; smaller
-    batches run in one call. The chunk size is the callable's ``chunk_size`` attribute.
+    Batches larger than :func:`evd_block_size` (from ``memory_budget``, default half the available memory)
+    run in whole blocks, so memory stays bounded for any ``B`` and one compilation serves them all; smaller
+    batches run in one call. The block size is the callable's ``block_size`` attribute.
     """
     true_reward = jnp.asarray(true_reward)
     v_star, _ = optimal_values(mdp, true_reward)
-    return _chunked_evd(mdp, true_reward, v_star, evd_chunk_size(mdp, memory_budget))
+    return _blocked_evd(mdp, true_reward, v_star, evd_block_size(mdp, memory_budget))
 
 
-def evd_of_rewards(evd_of, rewards, *, chunk_size: int | None = None) -> EVD:
+def evd_of_rewards(evd_of, rewards, *, block_size: int | None = None) -> EVD:
     """EVD of each reward ``rewards[n, S]`` (as numpy arrays ``[n]``) through ``evd_of`` from
-    :func:`evd_function` (which chunks under its memory budget; ``chunk_size`` caps the chunk further)."""
+    :func:`evd_function` (which makes blocks under its memory budget; ``block_size`` caps the block further)."""
     rewards = np.asarray(rewards)
     n = rewards.shape[0]
     if n == 0:
         raise ValueError("no rewards to evaluate")
-    size = n if chunk_size is None else max(1, min(int(chunk_size), n))
+    size = n if block_size is None else max(1, min(int(block_size), n))
     padded = np.concatenate([rewards, np.repeat(rewards[-1:], (-n) % size, axis=0)])
     parts = [evd_of(jnp.asarray(padded[i : i + size].T)) for i in range(0, len(padded), size)]
     return EVD(*(np.concatenate([np.asarray(getattr(p, f)) for p in parts])[:n] for f in EVD._fields))

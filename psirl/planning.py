@@ -14,7 +14,7 @@ horizon), and nothing builds an ``S x S`` matrix except the dense policy-evaluat
 for small worlds (``S <= DENSE_MAX_STATES``); larger worlds solve ``(I - gamma P_pi) V = r`` by successive
 approximation on the successor table (:func:`policy_evaluation`, :func:`occupancy`), linear in ``S`` per sweep.
 
-Tolerances are relative (issue 12 item 6): value iteration stops column ``b`` when
+Tolerances are relative: value iteration stops column ``b`` when
 ``max_s |V_new - V| <= tol * span(r_b) * (1 - gamma) / (2 gamma)`` — the classic ``eps (1 - gamma) / (2 gamma)``
 bound with ``eps = tol * span(r_b)``, so the greedy policy is ``tol * span(r_b)``-optimal — or when the change
 is at round-off level (``4 eps_machine max_s |V_new|``). Converged columns are frozen, so a column's result
@@ -32,6 +32,7 @@ also be called under an outer ``jit``.
 from __future__ import annotations
 
 import functools
+import math
 from typing import NamedTuple
 
 import jax
@@ -44,7 +45,6 @@ __all__ = [
     "SoftPlan",
     "DENSE_MAX_STATES",
     "expected_next",
-    "finite_horizon_backups",
     "soft_backups",
     "soft_backup_values",
     "soft_policy",
@@ -55,6 +55,8 @@ __all__ = [
     "propagate",
     "value_iteration",
     "optimal_q",
+    "PLANNING_TOL",
+    "planning_iterations",
     "soft_value_iteration",
     "greedy_policy",
     "policy_matrix",
@@ -63,19 +65,16 @@ __all__ = [
 ]
 
 #: Policy evaluation and discounted occupancy use a dense ``S x S`` LU solve up to this many states and
-#: successive approximation on the successor table above (analysis/benchmark.py, ``--only solve``: on 2 CPU
-#: cores the iterative path overtakes the dense one between 256 and 1024 states for a batch of 256 policies).
+#: successive approximation on the successor table above, where the iterative path is faster
+#: (``python -m psirl.analysis.benchmark --only solve``; docs/design.md section 12).
 DENSE_MAX_STATES = 512
 
 #: Sparse sums over at most this many actions (:func:`propagate`) or predecessors per state are written out
 #: term by term when the arrays outgrow the cache (at least :data:`WRITTEN_OUT_MIN_ELEMENTS` state-batch
 #: entries ``S x B``): XLA fuses the terms into one loop over ``[S, B]`` rows instead of materialising the
 #: ``[S, J, B]`` / ``[S, I, B]`` intermediates of a batched einsum over tiny ``A x J`` matrices and a padded
-#: gather. On 2 CPU cores (in-process A/B of the maxent first stage, m = 20 / 4) this was 1.22-1.28x faster at
-#: 32x32 (length 16, 256 samples per block), 1.17x at 64x64 (length 32, 128) and 1.20-1.28x at 128x128
-#: (length 64, 32), with results equal up to float summation order; at 10x10 (length 5) it ran 1.07x faster
-#: but its extra terms compiled 0.25 s longer per fit, more than they saved, so cache-sized arrays keep the
-#: einsum.
+#: gather, with results equal up to float summation order. Cache-sized arrays keep the einsum: there the extra
+#: terms cost more compile time than they save (docs/design.md section 12, "Measured choices").
 UNROLL_MAX_FANIN = 16
 
 #: The smallest ``S x B`` for which :func:`propagate` writes its sums out (see :data:`UNROLL_MAX_FANIN`):
@@ -88,6 +87,22 @@ SOLVE_TOL = {np.dtype(np.float32): 1e-6, np.dtype(np.float64): 1e-12}
 
 #: Iteration cap of the iterative solve (reached only for ``gamma`` very close to 1 in float64).
 SOLVE_MAX_ITER = 100_000
+
+
+#: Default ``gamma^K`` bound that fixes the number of value-iteration backups ``K`` per potential evaluation.
+PLANNING_TOL = 1e-6
+
+
+def planning_iterations(discount: float, tol: float = PLANNING_TOL) -> int:
+    """``K = ceil(log(tol) / log(gamma))``: backups after which ``gamma^K <= tol`` (1 when ``gamma = 0``)."""
+    gamma = float(discount)
+    if not 0.0 <= gamma < 1.0:
+        raise ValueError(f"discount must be in [0, 1), got {gamma}")
+    if not 0.0 < tol < 1.0:
+        raise ValueError(f"tol must be in (0, 1), got {tol}")
+    if gamma == 0.0:
+        return 1
+    return max(1, math.ceil(math.log(tol) / math.log(gamma) - 1e-9))
 
 
 class SoftPlan(NamedTuple):
@@ -312,7 +327,7 @@ def soft_value_iteration(
 
 @functools.partial(jax.jit, static_argnames=("horizon",))
 def _soft_finite(mdp, r, gamma, *, horizon):
-    values, policies = finite_horizon_backups(mdp, r, horizon, gamma)
+    values, policies = soft_backups(mdp, r, horizon, gamma)
     n_actions = mdp.successors.shape[1]
     last = jnp.full((1, r.shape[0], n_actions, r.shape[1]), 1.0 / n_actions, r.dtype)
     return jnp.concatenate([values, jnp.zeros_like(r)[None]]), jnp.concatenate([policies, last])
@@ -328,48 +343,31 @@ def _soft_discounted(mdp, r, gamma, *, tol, max_iter, n_iter):
     return _soft_backup(r[:, None, :] + gamma * expected_next(mdp, v))
 
 
-#: Horizons up to this length are unrolled in Python (XLA fuses across steps: 1.6x faster at the paper's
-#: length 5 on 2 CPU cores); longer ones run as one ``lax.scan``, so compile time stops growing with H.
+#: Horizons up to this length are unrolled in Python (XLA fuses across steps, faster at the paper's length 5);
+#: longer ones run as one ``lax.scan``, so compile time stops growing with H.
 UNROLL_MAX_HORIZON = 8
 
 
-def finite_horizon_backups(
-    mdp: TabularMDP, reward: jax.Array, horizon: int, discount=1.0
-) -> tuple[jax.Array, jax.Array]:
+def soft_backups(
+    mdp: TabularMDP, reward: jax.Array, horizon: int, discount=1.0, *, keep_policies: bool = True
+) -> tuple[jax.Array, jax.Array | None]:
     """The finite-horizon soft backups behind :func:`soft_value_iteration`, for a batch ``reward[S, B]``.
 
     Returns ``values[t, s, b]`` (``V_t``) for t = 0..H-1 (``V_H = 0`` is not included) and
     ``policies[t, s, a, b]`` (``pi_t``) for t = 0..H-2: the last policy ``pi_{H-1}`` is uniform and left out
     (``Q_{H-1} = r`` for every action, so ``V_{H-1} = r + log A`` in closed form). Up to
-    :data:`UNROLL_MAX_HORIZON` steps the loop is unrolled, beyond it is one ``lax.scan`` over time (compile
-    time independent of ``H``). The policies are the memory footprint of a call: ``(H - 1) * S * A * B``
-    floats.
-    """
-    values, policies = soft_backups(mdp, reward, horizon, discount)
-    if isinstance(values, list):
-        if not policies:  # horizon 1
-            return jnp.stack(values), jnp.zeros((0, reward.shape[0], mdp.n_actions, reward.shape[1]), reward.dtype)
-        return jnp.stack(values), jnp.stack(policies)
-    return values, policies[:-1]
-
-
-def soft_backups(mdp: TabularMDP, reward: jax.Array, horizon: int, discount=1.0, *, keep_policies: bool = True):
-    """The backups of :func:`finite_horizon_backups` in the form that is cheapest for a caller that goes on to
-    a forward pass (the maxent gradient, :func:`psirl.likelihood.maxent_reward_gradient`).
-
-    Up to :data:`UNROLL_MAX_HORIZON` steps: Python lists ``values = [V_0 .. V_{H-1}]`` and ``policies =
-    [pi_0 .. pi_{H-2}]`` (unrolled). Beyond: arrays ``values[H, S, B]`` and ``policies[H, S, A, B]`` from one
-    ``lax.scan`` started at ``V_H = 0``, so the scan's stacked outputs are the result with no copy;
-    ``policies[H - 1]`` is the uniform ``pi_{H-1}`` (one extra ``[S, A, B]``, against an ``[H, S, B]`` copy to
-    join ``V_{H-1}`` to the stack). ``keep_policies=False``: ``policies`` is ``None`` and only the values are
-    kept, ``A`` times less memory, each from :func:`soft_backup_values` (written out for large arrays); a
-    forward pass recomputes ``pi_t = exp(r + discount * E[V_{t+1}] - V_t)`` from them (:func:`soft_policy`).
+    :data:`UNROLL_MAX_HORIZON` steps the loop is unrolled (XLA fuses across steps), beyond it is one
+    ``lax.scan`` over time started at ``V_H = 0`` (compile time independent of ``H``). The policies are the
+    memory footprint of a call, ``(H - 1) S A B`` floats; ``keep_policies=False`` keeps only the values, ``A``
+    times less memory, each from :func:`soft_backup_values` (written out for large arrays), and returns
+    ``policies=None``: a forward pass then recomputes ``pi_t = exp(r + discount E[V_{t+1}] - V_t)`` from them
+    (:func:`soft_policy`), as the maxent gradient does (:func:`psirl.likelihood.maxent_reward_gradient`).
     """
     n_actions = mdp.successors.shape[1]
-    v_last = reward + jnp.log(n_actions).astype(reward.dtype)
     horizon = int(horizon)
     if horizon <= UNROLL_MAX_HORIZON:
-        values, policies, v = [v_last], [], v_last
+        v = reward + jnp.log(n_actions).astype(reward.dtype)
+        values, policies = [v], []
         for _ in range(1, horizon):
             if keep_policies:
                 v, pi = _soft_backup(reward[:, None, :] + discount * expected_next(mdp, v))
@@ -377,7 +375,11 @@ def soft_backups(mdp: TabularMDP, reward: jax.Array, horizon: int, discount=1.0,
             else:
                 v = soft_backup_values(mdp, reward, v, discount)
             values.append(v)
-        return values[::-1], policies[::-1] if keep_policies else None
+        if not keep_policies:
+            return jnp.stack(values[::-1]), None
+        if not policies:  # horizon 1
+            return jnp.stack(values), jnp.zeros((0, reward.shape[0], n_actions, reward.shape[1]), reward.dtype)
+        return jnp.stack(values[::-1]), jnp.stack(policies[::-1])
 
     def backup(v_next, _):
         if not keep_policies:
@@ -387,7 +389,10 @@ def soft_backups(mdp: TabularMDP, reward: jax.Array, horizon: int, discount=1.0,
         return v, (v, pi)
 
     _, out = jax.lax.scan(backup, jnp.zeros_like(reward), None, length=horizon, reverse=True)
-    return out if keep_policies else (out, None)
+    if not keep_policies:
+        return out, None
+    values, policies = out
+    return values, policies[:-1]
 
 
 def soft_backup_values(mdp: TabularMDP, reward: jax.Array, v_next: jax.Array, discount=1.0) -> jax.Array:
@@ -397,10 +402,9 @@ def soft_backup_values(mdp: TabularMDP, reward: jax.Array, v_next: jax.Array, di
     For arrays beyond the cache (:data:`WRITTEN_OUT_MIN_ELEMENTS`, at most :data:`UNROLL_MAX_FANIN` actions and
     successors) the backup is written out over ``[S, B]`` rows: ``J`` whole-row gathers of ``V_{t+1}``, the
     ``A x J`` products, the max, the exponentials and the log are one loop fusion that writes only ``V_t``,
-    where the einsum form materialises the gathered ``[S, J, B]`` and works through ``[S, A, B]`` arrays.
-    Measured on 2 CPU cores (in-process A/B of the maxent first stage, 2 worker threads): 1.33x faster at
-    32x32 (length 16, 2 x 256 samples), 1.37x at 64x64 (32, 2 x 128), 1.38x at 128x128 (64, 2 x 32), results
-    equal up to float summation order. Smaller arrays, or wider tables, take the einsum and :func:`_soft_backup`.
+    where the einsum form materialises the gathered ``[S, J, B]`` and works through ``[S, A, B]`` arrays;
+    results are equal up to float summation order (speed: docs/design.md section 12). Smaller arrays, or wider
+    tables, take the einsum and :func:`_soft_backup`.
     """
     if reward.ndim != 2 or v_next.shape != reward.shape:
         raise ValueError(f"reward and v_next must both have shape [S, B], got {reward.shape} and {v_next.shape}")

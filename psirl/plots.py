@@ -27,7 +27,7 @@ import numpy as np
 import xarray as xr
 from matplotlib.figure import Figure
 
-from psirl.diagnostics import result_config, weight_draws
+from psirl.results import result_config, weight_draws
 
 __all__ = [
     "plot_trace",
@@ -219,7 +219,7 @@ def result_reward(tree: xr.DataTree) -> tuple[np.ndarray, str]:
     (the paper's headline, as ``psirl evaluate``), else the posterior mean of ``rewards/reward``."""
     if "mixture" in tree.children and "mean_reward" in tree["mixture"].data_vars:
         return np.asarray(tree["mixture"]["mean_reward"].values), "reward of the mixture mean"
-    from psirl.io import reward_draws
+    from psirl.results import reward_draws
 
     reward = reward_draws(tree)
     return np.asarray(reward.mean(("chain", "draw")).values).reshape(-1), "posterior mean reward"
@@ -335,12 +335,12 @@ def plot_recovery(rows: list[dict], path=None, *, grid_size: int | None = None) 
 def write_plots(tree: xr.DataTree, directory, *, world=None) -> list[Path]:
     """Write the PNGs that apply to ``tree`` into ``directory`` and return their paths:
 
-    ``trace.png`` (MCMC results, :func:`psirl.diagnostics.is_mcmc`), ``mcem.png`` (an ``mcem`` group),
+    ``trace.png`` (MCMC results, :func:`psirl.results.is_mcmc`), ``mcem.png`` (an ``mcem`` group),
     ``mixture.png`` (a ``mixture`` group), ``optimization.png`` (an ``optimization`` group) and
     ``reward.png`` (:func:`result_reward` on the grid; with ``world``, its grid size and the true reward
     beside; without, only when the number of states is a perfect square).
     """
-    from psirl.diagnostics import is_mcmc
+    from psirl.results import is_mcmc
 
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)

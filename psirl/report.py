@@ -23,7 +23,7 @@ import json
 import re
 from pathlib import Path
 
-from psirl.io import atomic_write
+from psirl.files import atomic_write
 
 __all__ = [
     "MANIFEST",

@@ -4,11 +4,14 @@
   folder, never into the user's home: the command-line tests call ``main``, which enables the cache.
 - ``x64``: float64 for one test (JAX's float32 default elsewhere).
 - ``random_dense``: a factory of random stochastic dense transition tensors ``T[s, a, s']``.
+- ``lake``: a FrozenLake world with recorded episodes, a train / test split and fits, for the tests of the
+  commands on the user's own problem (``lake_world_args``: its ``psirl world`` options).
 - Tests marked ``gpu`` are skipped where JAX's default backend is not a GPU.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import tempfile
@@ -57,3 +60,61 @@ def random_dense():
     """``random_dense(seed, n_states=7, n_actions=3) -> T[s, a, s']``: rows are probability vectors with about
     half of their entries zero (so sparse tables get padded rows); the same seed gives the same tensor."""
     return _random_dense
+
+
+#: ``psirl world`` options of a FrozenLake 4x4 world with slippery dynamics (the :func:`lake` fixture's).
+LAKE_WORLD_ARGS = ["--gym", "FrozenLake-v1", "--gym-kwargs", '{"map_name": "4x4", "is_slippery": true}']
+
+
+@pytest.fixture(scope="session")
+def lake(tmp_path_factory):
+    """A FrozenLake 4x4 world (``psirl world`` with :data:`LAKE_WORLD_ARGS`), recorded episodes from the real
+    environment, a train / test split, and fits (test_cli_user_worlds.py, test_cli_evaluation.py)."""
+    gym = pytest.importorskip("gymnasium")
+    from psirl.cli import main
+    from psirl.demos import noisy_policy, rollout
+    from psirl.io import load_world
+
+    d = tmp_path_factory.mktemp("lake")
+    assert main(["-q", "world", *LAKE_WORLD_ARGS, "--out", str(d / "lake.nc")]) == 0
+    world = load_world(d / "lake.nc")
+    env = gym.make("FrozenLake-v1", map_name="4x4", is_slippery=True)
+    demos = rollout(jax.random.key(0), env, noisy_policy(world.mdp, world.true_reward, epsilon=0.1), 24, 40)
+    lengths = np.asarray(demos.mask).sum(1)
+    episodes = [
+        {"states": np.asarray(demos.states)[i, :n].tolist(), "actions": np.asarray(demos.actions)[i, :n].tolist()}
+        for i, n in enumerate(lengths)
+    ]
+    (d / "episodes.json").write_text(json.dumps(episodes))
+    assert (
+        main(
+            [
+                "-q",
+                "demos",
+                str(d / "lake.nc"),
+                "--from-episodes",
+                str(d / "episodes.json"),
+                "--out",
+                str(d / "demos.nc"),
+            ]
+        )
+        == 0
+    )
+    split = ["-q", "split", str(d / "demos.nc"), "--test-fraction", "0.25", "--seed", "0"]
+    assert main([*split, "--out-train", str(d / "train.nc"), "--out-test", str(d / "test.nc")]) == 0
+    fits = {
+        "maxent": [],
+        "birl": ["--chains", "2", "--warmup", "60", "--draws", "60"],
+        "birl_beta3": ["--chains", "2", "--warmup", "60", "--draws", "60", "--beta", "3"],
+    }
+    for name, options in fits.items():
+        method = name.split("_")[0]
+        argv = ["-q", "fit", method, str(d / "lake.nc"), str(d / "train.nc"), "--out", str(d / f"{name}.nc"), *options]
+        assert main(argv) == 0, name
+    return d
+
+
+@pytest.fixture(scope="session")
+def lake_world_args():
+    """The ``psirl world`` options of the :func:`lake` world."""
+    return list(LAKE_WORLD_ARGS)

@@ -1,10 +1,14 @@
-"""The import structure of the package: no import cycle anywhere, and the layering rule.
+"""The import structure of the package: no import cycle anywhere, the layering rule, no private name used
+across modules.
 
 Every import statement of every module under ``psirl/``, ``models/`` and ``analysis/`` counts, including the
 ones inside functions (a lazy import is still a dependency); imports under ``if TYPE_CHECKING:`` do not.
 The layering rule (docs/design.md section 2): the library (``psirl.*``) never imports the model definitions
 (``psirl.models``) or the experiments (``psirl.analysis``), except the command line (``psirl.cli``, the top of
-the house, which chooses the default models); ``psirl.models`` never imports ``psirl.analysis``.
+the house, which chooses the default models); ``psirl.models`` never imports ``psirl.analysis``; nothing
+below the command line imports it. The storage modules (:data:`STORAGE_IMPORTS`) sit below every method.
+A name starting with ``_`` (dunder names aside) is private to its module: no other module imports it or reads
+it as ``module._name``.
 """
 
 from __future__ import annotations
@@ -115,11 +119,11 @@ def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
 
 def test_the_walk_sees_the_package():
     # the walker itself: it finds the modules and the edges it must (a broken walk would pass vacuously)
-    assert {"psirl.cli", "psirl.irl.sirl", "psirl.irl.mcem", "psirl.models.birl", "psirl.analysis.common"} <= set(
+    assert {"psirl.cli", "psirl.irl.sirl", "psirl.irl.mcem", "psirl.models.birl", "psirl.analysis.methods"} <= set(
         MODULES
     )
-    assert "psirl.irl.birl" in GRAPH["psirl.models.birl"]
-    assert "psirl.irl.mcem" in GRAPH["psirl.irl.sirl"] and "psirl.io" in GRAPH["psirl.irl.sirl"]
+    assert "psirl.mdp" in GRAPH["psirl.models.birl"] and GRAPH["psirl.io"] == {"psirl.files", "psirl.mdp"}
+    assert "psirl.irl.mcem" in GRAPH["psirl.irl.sirl"] and "psirl.irl.sirl_io" in GRAPH["psirl.irl.sirl"]
     assert "psirl.models.birl" in GRAPH["psirl.cli.methods"]  # a lazy import inside a function counts
     assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
 
@@ -136,23 +140,89 @@ def test_layering(module):
     if module.startswith("psirl.models"):
         assert not {t for t in targets if t.startswith("psirl.analysis")}
         return
-    if module == "psirl.cli" or module.startswith("psirl.cli."):
+    if module in ("psirl.cli", "psirl.__main__") or module.startswith("psirl.cli."):
         assert not {t for t in targets if t.startswith("psirl.analysis")}  # analysis/ adds commands by entry point
         return
-    upward = {t for t in targets if t.startswith(("psirl.models", "psirl.analysis"))}
+    upward = {t for t in targets if t == "psirl.cli" or t.startswith(("psirl.cli.", "psirl.models", "psirl.analysis"))}
     assert not upward, f"library module {module} imports {sorted(upward)}"
 
 
-def test_no_private_imports_across_packages():
-    """``from psirl.X import _name`` only inside the same package as psirl.X (models/dsirl.py once imported the
-    first stage's private ``_flat_spec``)."""
+#: The storage modules and the only psirl modules each may import, lazily or not: files below everything,
+#: worlds and demos (``psirl.io``) and the shared result layout (``psirl.results``) below every method, so
+#: that no method is reached from them by an import inside a function (each method's own result builder lives
+#: beside it: ``psirl.irl.point_io``, ``psirl.irl.sirl_io``, ``psirl.irl.birl_io``).
+STORAGE_IMPORTS = {
+    "psirl.files": set(),
+    "psirl.io": {"psirl.files", "psirl.mdp"},
+    "psirl.results": {"psirl.files", "psirl.likelihood", "psirl.mdp"},
+}
+
+
+@pytest.mark.parametrize("module", sorted(STORAGE_IMPORTS))
+def test_storage_modules_import_no_method(module):
+    extra = GRAPH[module] - STORAGE_IMPORTS[module]
+    assert not extra, f"{module} imports {sorted(extra)}"
+
+
+def _private(name: str) -> bool:
+    return name.startswith("_") and not (name.startswith("__") and name.endswith("__"))
+
+
+def _private_uses(module: str, tree: ast.AST) -> list[str]:
+    """``module``'s uses of another package module's private names: ``from psirl.X import _name`` and
+    ``X._name`` where ``X`` is bound to a package module (``import psirl.X as X``, ``from psirl import X``)."""
+    found = []
+    bound: dict[str, str] = {}  # local name -> the dotted name it is bound to
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            for alias in node.names:
+                source = _internal(f"{node.module}.{alias.name}")
+                if source is None:
+                    continue
+                bound[alias.asname or alias.name] = f"{node.module}.{alias.name}"
+                if _private(alias.name) and _internal(node.module) != module:
+                    found.append(f"{module}: from {node.module} import {alias.name}")
+        elif isinstance(node, ast.Import):
+            for alias in node.names:
+                if _internal(alias.name) is not None:
+                    local = alias.asname or alias.name.split(".")[0]
+                    bound[local] = alias.name if alias.asname else local
+    for node in ast.walk(tree):
+        if not (isinstance(node, ast.Attribute) and _private(node.attr)):
+            continue
+        parts, base = [], node.value
+        while isinstance(base, ast.Attribute):
+            parts.append(base.attr)
+            base = base.value
+        if isinstance(base, ast.Name) and base.id in bound:
+            target = ".".join([bound[base.id], *reversed(parts)])
+            if target in MODULES and target != module:
+                found.append(f"{module}: {target}.{node.attr}")
+    return found
+
+
+def test_the_private_name_walk_finds_both_forms():
+    code = (
+        "import psirl.io as pio\n"
+        "from psirl import files\n"
+        "from psirl.results import _hidden, reward_draws\n"
+        "def f(world):\n"
+        "    return pio._x, files._y, files.__name__, world._replace(), reward_draws._z\n"
+    )
+    assert _private_uses("psirl.plots", ast.parse(code)) == [
+        "psirl.plots: from psirl.results import _hidden",
+        "psirl.plots: psirl.io._x",
+        "psirl.plots: psirl.files._y",
+    ]
+    assert _private_uses("psirl.results", ast.parse("from psirl.results import _hidden")) == []
+
+
+def test_no_private_name_is_used_across_modules():
+    """No module imports another's ``_name`` or reads ``module._name`` (models/dsirl.py once imported the first
+    stage's private ``_flat_spec``): what another module needs is public, named for what it is."""
     offenders = []
     for module, path in MODULES.items():
-        if not module.startswith("psirl.models"):
-            continue
-        for node in ast.walk(ast.parse(path.read_text())):
-            if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("psirl."):
-                offenders += [f"{module}: {node.module}.{a.name}" for a in node.names if a.name.startswith("_")]
+        offenders += _private_uses(module, ast.parse(path.read_text(), str(path)))
     assert offenders == []
 
 

@@ -1,4 +1,4 @@
-"""ArviZ conventions of result files (issue 12 item 11, issue 11): every posterior has chain and draw
+"""ArviZ conventions of result files: every posterior has chain and draw
 dimensions with coordinates, per-state rewards live outside ``posterior``, and every result carries a
 ``log_likelihood`` group, so ArviZ's own calls work on the files as written by ``psirl fit``."""
 
@@ -13,7 +13,8 @@ from matplotlib import pyplot as plt  # noqa: E402
 
 from psirl.cli import main  # noqa: E402
 from psirl.heldout import maxent_log_likelihoods  # noqa: E402
-from psirl.io import load_demos, load_result, load_world  # noqa: E402
+from psirl.io import load_demos, load_world  # noqa: E402
+from psirl.results import load_result  # noqa: E402
 
 FITS = {
     "maxent": [],

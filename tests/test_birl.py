@@ -39,11 +39,12 @@ from psirl import cli
 from psirl.cli import main
 from psirl.demos import optimal_policy, sample_demos
 from psirl.envs import gridworld
-from psirl.io import load_result, save_result
 from psirl.irl import birl, birl_io
 from psirl.mdp import Demos, from_dense, make_demos
 from psirl.metrics import evaluate_reward, evd
 from psirl.models import birl as model_birl
+from psirl.planning import planning_iterations
+from psirl.results import load_result, save_result
 
 
 def _fit_birl(key, mdp, features, demos, *, progress=None, **options):
@@ -51,24 +52,6 @@ def _fit_birl(key, mdp, features, demos, *, progress=None, **options):
     return birl.fit_birl(
         key, mdp, features, demos, model=model_birl.model, config=birl.BIRLConfig(**options), progress=progress
     )
-
-
-# ------------------------------------------------------------------------------------------- planning K
-
-
-@pytest.mark.parametrize("gamma", [0.3, 0.5, 0.8, 0.9, 0.95, 0.99])
-def test_planning_iterations_is_the_smallest_k_with_gamma_k_below_tol(gamma):
-    k = birl.planning_iterations(gamma)
-    assert gamma**k <= 1e-6 < gamma ** (k - 1)
-
-
-def test_planning_iterations_values_and_validation():
-    assert birl.planning_iterations(0.9) == 132  # ceil(log(1e-6) / log(0.9)) = ceil(131.1)
-    assert birl.planning_iterations(0.0) == 1
-    assert birl.planning_iterations(0.5, tol=0.25) == 2
-    for bad in (1.0, -0.1):
-        with pytest.raises(ValueError, match="discount"):
-            birl.planning_iterations(bad)
 
 
 # ---------------------------------------------------------------------------------- the log density
@@ -126,7 +109,7 @@ def test_log_density_equals_hand_computation(random_problem, prior):
             np.testing.assert_allclose(float(exact), expected, rtol=1e-12, atol=1e-10)
             # the default K = ceil(log(1e-6) / log(gamma)): each logit is off by at most
             # beta gamma^(K+1) ||r||_inf / (1 - gamma), each log-softmax term by twice that
-            k = birl.planning_iterations(p["gamma"])
+            k = planning_iterations(p["gamma"])
             default, _ = log_density(model_birl.model, (mdp, features, demos), kwargs, {"W": w})
             bound = p["mask"].sum() * 2 * beta * p["gamma"] ** (k + 1) * np.abs(p["F"] @ w).max() / (1 - p["gamma"])
             assert abs(float(default) - expected) <= bound + 1e-12
@@ -583,7 +566,7 @@ def _sbc_ranks(key, *, n_replications, beta_true, beta_fit, n_draws=99, warmup=2
 
     world = gridworld(3, goal=(2, 2), features="coords", discount=0.5)
     mdp, features = world.mdp, world.features
-    k = birl.planning_iterations(mdp.discount)
+    k = planning_iterations(mdp.discount)
     n_demos, length = 10, 5
     model = functools.partial(model_birl.model, beta=beta_fit, n_iter=k)
     shape = (n_demos, length)

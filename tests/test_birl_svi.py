@@ -25,14 +25,15 @@ import pytest
 from numpyro.infer.util import log_density
 from scipy import optimize
 
-from psirl import diagnostics
+from psirl import checks, diagnostics, results
 from psirl.cli import main
 from psirl.demos import optimal_policy, sample_demos
 from psirl.envs import objectworld
-from psirl.io import load_result, save_result
 from psirl.irl import birl, birl_io, birl_svi
 from psirl.mdp import make_mdp
 from psirl.models import birl as model_birl
+from psirl.planning import planning_iterations
+from psirl.results import load_result, save_result
 
 MIN_CORRELATION = 0.98
 MAX_ENERGY_DISTANCE = 0.75
@@ -90,7 +91,7 @@ def test_delta_guide_reaches_the_map(small):
         m = world.mdp
         mdp = make_mdp(m.successors, m.probs, float(m.discount), m.init_dist, dtype=jnp.float64)
         features = jnp.asarray(world.features, jnp.float64)
-        bound = functools.partial(model_birl.model, n_iter=birl.planning_iterations(float(mdp.discount)))
+        bound = functools.partial(model_birl.model, n_iter=planning_iterations(float(mdp.discount)))
         neg = jax.jit(jax.value_and_grad(lambda w: -log_density(bound, (mdp, features, demos), {}, {"W": w})[0]))
 
         def fun(w):
@@ -164,8 +165,8 @@ def test_datatree_layout_arviz_and_round_trip(small, small_svi, tmp_path):
     )
     table = az.summary(tree, var_names=["W"])
     assert len(table) == world.features.shape[1]
-    assert not diagnostics.is_mcmc(tree)  # no R-hat / ESS checks on guide draws
-    codes = {f.code for f in diagnostics.check(tree)}
+    assert not results.is_mcmc(tree)  # no R-hat / ESS checks on guide draws
+    codes = {f.code for f in checks.check(tree)}
     assert not codes & {"rhat", "few_chains", "ess_bulk", "ess_tail"}
     assert diagnostics.diagnose(tree)["approximation"] == tree.attrs["approximation"]
     path = tmp_path / "svi.nc"
@@ -182,7 +183,7 @@ def test_unconverged_elbo_is_flagged(small):
     result = _fit(*small, svi_steps=200, svi_restarts=1, svi_learning_rate=0.01)  # still climbing
     tree = birl_io.birl_datatree(result, demos, world.features)
     assert tree.attrs["converged"] == 0
-    found = {f.code: f for f in diagnostics.check(tree)}
+    found = {f.code: f for f in checks.check(tree)}
     assert "elbo_not_converged" in found and found["elbo_not_converged"].threshold == birl_svi.ELBO_REL_TOL
 
 

@@ -12,8 +12,10 @@ import xarray as xr
 
 from psirl import cli
 from psirl.cli import main
-from psirl.io import load_demos, load_result, load_world, point_fit_datatree, save_demos, save_result
+from psirl.io import load_demos, load_world, save_demos
+from psirl.irl.point_io import point_fit_datatree
 from psirl.mdp import make_demos
+from psirl.results import load_result, save_result
 
 # A small world keeps every fit fast; the CLI passes sizes through unchanged.
 WORLD_ARGS = ["--grid-size", "5", "--n-objects", "6", "--seed", "0"]

@@ -1,4 +1,4 @@
-"""The ``psirl`` command never loses or silently corrupts data (issue 12): --out never overwrites an input
+"""The ``psirl`` command never loses or silently corrupts data: --out never overwrites an input
 (property test over every command with an output), checkpoints of another run are refused, non-finite fits
 write nothing, solutions refuse a world of another shape, empty layouts are refused."""
 
@@ -244,7 +244,7 @@ def test_kill_9_then_resume_is_bit_identical(files, tmp_path):
     import sys
     import time
 
-    from psirl.io import load_checkpoint
+    from psirl.irl.sirl_io import load_checkpoint
 
     ckpt = tmp_path / "ck.nc"
     argv = ["fit", "sirl", files["world"], files["demos"], "--components", "2", "--n-max", "40", "--draws", "20"]

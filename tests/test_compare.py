@@ -4,7 +4,8 @@ import math
 
 import pytest
 
-from psirl.analysis.common import fmt, fmt_ci, mean_se
+from psirl.analysis.stats import mean_se
+from psirl.analysis.tables import format_interval, format_mean_se
 from psirl.cli import main
 
 
@@ -16,11 +17,14 @@ def test_mean_se_hand_values():
     # 95% t-interval with 3 degrees of freedom: t = 3.182446305284263
     assert stat["hi"] - stat["mean"] == pytest.approx(3.182446305284263 * stat["se"])
     assert stat["mean"] - stat["lo"] == pytest.approx(stat["hi"] - stat["mean"])
-    assert fmt(stat, 2) == "3.00 ± 1.08"
-    assert fmt_ci(stat, 1) == f"[{3 - 3.182446305284263 * 1.0801234:.1f}, {3 + 3.182446305284263 * 1.0801234:.1f}]"
+    assert format_mean_se(stat, 2) == "3.00 ± 1.08"
+    assert (
+        format_interval(stat, 1)
+        == f"[{3 - 3.182446305284263 * 1.0801234:.1f}, {3 + 3.182446305284263 * 1.0801234:.1f}]"
+    )
     single = mean_se([2.5])
     assert single["mean"] == 2.5 and math.isnan(single["se"])
-    assert fmt(single) == "2.500" and fmt_ci(single) == "–"
+    assert format_mean_se(single) == "2.500" and format_interval(single) == "–"
 
 
 def test_mean_se_refuses_nan_and_empty():

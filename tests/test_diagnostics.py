@@ -1,7 +1,7 @@
 """Tests for psirl.diagnostics, psirl.plots and ``psirl diagnose``.
 
 Each diagnostic must fire on a planted problem of its kind and stay quiet on a healthy result; the trees
-are built directly with xarray in the psirl.io layouts (MCMC / BIRL, SIRL, MaxEnt), plus two real small
+are built directly with xarray in the psirl.results layouts (MCMC / BIRL, SIRL, MaxEnt), plus two real small
 fits. Energy distances are checked against scipy (1-D) and hand-computed values (multi-D).
 """
 
@@ -18,18 +18,25 @@ import xarray as xr
 
 matplotlib.use("Agg")
 
+from psirl import (
+    checks,  # noqa: E402
+    plots,  # noqa: E402
+    results,  # noqa: E402
+)
 from psirl import diagnostics as dg  # noqa: E402
-from psirl import plots  # noqa: E402
 from psirl.cli import main  # noqa: E402
-from psirl.io import point_fit_datatree, save_result, save_world, sirl_datatree  # noqa: E402
+from psirl.io import save_world  # noqa: E402
+from psirl.irl.point_io import point_fit_datatree  # noqa: E402
+from psirl.irl.sirl_io import sirl_datatree  # noqa: E402
 from psirl.mixture import EMPTY_COMPONENT_THRESHOLD  # noqa: E402
+from psirl.results import save_result  # noqa: E402
 
 N_STATES, N_WEIGHTS = 25, 3
 FEATURES = np.random.default_rng(99).normal(size=(N_STATES, N_WEIGHTS))
 
 
 def codes(tree) -> set[str]:
-    return {w.code for w in dg.check(tree)}
+    return {w.code for w in checks.check(tree)}
 
 
 def root(method: str, config: dict | None = None, **extra) -> xr.Dataset:
@@ -60,8 +67,8 @@ def iid_draws(n_chains=4, n_draws=1000, seed=0) -> np.ndarray:
 
 def test_healthy_mcmc_has_no_warnings():
     tree = mcmc_tree(iid_draws())
-    assert dg.is_mcmc(tree)
-    assert dg.check(tree) == []
+    assert results.is_mcmc(tree)
+    assert checks.check(tree) == []
 
 
 def test_stuck_chain_is_flagged():
@@ -76,14 +83,14 @@ def test_stuck_chain_is_flagged():
 def test_all_chains_constant_rhat_undefined_is_flagged():
     # every chain constant: R-hat is 0/0 = NaN (ArviZ then reports ESS = number of draws, so only R-hat fires)
     w = np.broadcast_to(np.arange(N_WEIGHTS, dtype=float), (4, 200, N_WEIGHTS)).copy()
-    found = dg.check(mcmc_tree(w))
+    found = checks.check(mcmc_tree(w))
     assert [x.code for x in found] == ["rhat"] and "undefined" in found[0].message
 
 
 def test_two_chains_flagged_fewer_chains_only():
-    found = dg.check(mcmc_tree(iid_draws(n_chains=2)))
+    found = checks.check(mcmc_tree(iid_draws(n_chains=2)))
     assert [w.code for w in found] == ["few_chains"]
-    assert found[0].threshold == dg.MIN_CHAINS
+    assert found[0].threshold == checks.MIN_CHAINS
 
 
 def test_one_chain_skips_rhat_but_checks_ess():
@@ -94,7 +101,7 @@ def test_one_chain_skips_rhat_but_checks_ess():
 def test_divergences_are_flagged():
     diverging = np.zeros((4, 1000), bool)
     diverging[2, 17] = True
-    found = dg.check(mcmc_tree(iid_draws(), diverging=diverging))
+    found = checks.check(mcmc_tree(iid_draws(), diverging=diverging))
     assert [w.code for w in found] == ["divergences"]
     assert "1 divergent" in found[0].message
 
@@ -102,9 +109,9 @@ def test_divergences_are_flagged():
 def test_mcmc_detected_by_method_without_diverging():
     tree = mcmc_tree(iid_draws(n_chains=2))
     del tree["sample_stats"]["diverging"]
-    assert dg.is_mcmc(tree) and codes(tree) == {"few_chains"}
+    assert results.is_mcmc(tree) and codes(tree) == {"few_chains"}
     tree.attrs["method"] = "sirl"  # i.i.d. draws of a fitted distribution: no MCMC checks
-    assert not dg.is_mcmc(tree) and dg.check(tree) == []
+    assert not results.is_mcmc(tree) and checks.check(tree) == []
 
 
 def test_from_dict_layout_with_arviz_dims():
@@ -114,21 +121,21 @@ def test_from_dict_layout_with_arviz_dims():
     w = iid_draws()
     tree = from_dict({"posterior": {"W": w}, "sample_stats": {"diverging": np.zeros((4, 1000), bool)}})
     tree.attrs["method"] = "birl"
-    assert dg.weight_draws(tree).shape == (4, 1000, N_WEIGHTS)
-    assert dg.check(tree) == []
-    np.testing.assert_allclose(dg.summary(tree)["mean"].to_numpy(), w.mean(axis=(0, 1)))
+    assert results.weight_draws(tree).shape == (4, 1000, N_WEIGHTS)
+    assert checks.check(tree) == []
+    np.testing.assert_allclose(checks.summary(tree)["mean"].to_numpy(), w.mean(axis=(0, 1)))
 
 
 def test_summary_columns_and_values():
     w = iid_draws()
-    table = dg.summary(mcmc_tree(w))
+    table = checks.summary(mcmc_tree(w))
     assert list(table.index) == ["W[0]", "W[1]", "W[2]"]
     for column in ("mean", "sd", "ess_bulk", "ess_tail", "r_hat"):
         assert column in table.columns
     assert any(c.endswith("_lb") for c in table.columns) and any(c.endswith("_ub") for c in table.columns)
     np.testing.assert_allclose(table["mean"].to_numpy(), w.mean(axis=(0, 1)), rtol=1e-12)
     np.testing.assert_allclose(table["sd"].to_numpy(), w.reshape(-1, N_WEIGHTS).std(axis=0, ddof=0), rtol=1e-3)
-    assert np.all(table["r_hat"].to_numpy() < dg.RHAT_MAX)
+    assert np.all(table["r_hat"].to_numpy() < checks.RHAT_MAX)
 
 
 # ----------------------------------------------------------------------------------------- SIRL trees
@@ -144,7 +151,7 @@ def sirl_tree(
     em_converged=(1, 1),
     reg_covar=1e-6,
 ) -> xr.DataTree:
-    """A SIRL-like result (psirl.io.sirl_datatree layout), healthy by default."""
+    """A SIRL-like result (psirl.irl.sirl_io.sirl_datatree layout), healthy by default."""
     rng = np.random.default_rng(1)
     weights = np.asarray(weights, float)
     k = len(weights)
@@ -198,12 +205,12 @@ def sirl_tree(
 
 def test_healthy_sirl_has_no_warnings():
     tree = sirl_tree()
-    assert not dg.is_mcmc(tree)
-    assert dg.check(tree) == []
+    assert not results.is_mcmc(tree)
+    assert checks.check(tree) == []
 
 
 def test_mcem_not_converged():
-    found = dg.check(sirl_tree(converged=0))
+    found = checks.check(sirl_tree(converged=0))
     assert [w.code for w in found] == ["mcem_not_converged"]
     assert found[0].threshold == 1e-2
 
@@ -221,7 +228,7 @@ def test_small_weight_collapsed_but_not_empty():
 
 def test_n_empty_in_last_iteration_is_flagged():
     assert codes(sirl_tree(n_empty=(0, 1))) == {"empty_component"}
-    assert dg.check(sirl_tree(n_empty=(1, 0))) == []  # only the final mixture matters
+    assert checks.check(sirl_tree(n_empty=(1, 0))) == []  # only the final mixture matters
 
 
 def rotated_cov(eigenvalues) -> np.ndarray:
@@ -231,22 +238,22 @@ def rotated_cov(eigenvalues) -> np.ndarray:
 
 def test_near_singular_covariance():
     cov = np.stack([np.eye(N_WEIGHTS), rotated_cov([1e4, 1.0, 1e-4]), np.eye(N_WEIGHTS)])  # cond 1e8
-    found = dg.check(sirl_tree(covariances=cov))
+    found = checks.check(sirl_tree(covariances=cov))
     assert [w.code for w in found] == ["near_singular_covariance"]
     assert "component(s) [1]" in found[0].message
 
 
 def test_collapsed_covariance_eigenvalue():
     cov = np.stack([np.eye(N_WEIGHTS), np.eye(N_WEIGHTS), rotated_cov([1.0, 1.0, 3e-6])])  # < 10 * 1e-6
-    found = dg.check(sirl_tree(covariances=cov))
+    found = checks.check(sirl_tree(covariances=cov))
     assert [w.code for w in found] == ["collapsed_component"]
     assert "component(s) [2]" in found[0].message
-    assert dg.check(sirl_tree(covariances=cov, reg_covar=1e-7)) == []  # the floor follows reg_covar
+    assert checks.check(sirl_tree(covariances=cov, reg_covar=1e-7)) == []  # the floor follows reg_covar
 
 
 def test_not_positive_definite_covariance():
     cov = np.stack([np.eye(N_WEIGHTS), np.diag([1.0, 1.0, -0.1]), np.eye(N_WEIGHTS)])
-    found = dg.check(sirl_tree(covariances=cov))
+    found = checks.check(sirl_tree(covariances=cov))
     assert {"collapsed_component", "near_singular_covariance"} == {w.code for w in found}
     assert "not positive definite" in next(w.message for w in found if w.code == "near_singular_covariance")
 
@@ -255,7 +262,7 @@ def test_nonfinite_samples_and_values():
     assert codes(sirl_tree(n_nonfinite=(3, 0))) == {"nonfinite_samples"}
     tree = sirl_tree()
     tree["posterior"]["W"][0, 4, 1] = np.nan
-    found = dg.check(tree)
+    found = checks.check(tree)
     assert [w.code for w in found] == ["nonfinite_values"] and "posterior/W (1 of" in found[0].message
 
 
@@ -291,13 +298,13 @@ def maxent_tree(converged: int, epochs: int = 20) -> xr.DataTree:
 
 
 def test_maxent_optimizer_warning():
-    assert dg.check(maxent_tree(converged=1)) == []
-    found = dg.check(maxent_tree(converged=0))
+    assert checks.check(maxent_tree(converged=1)) == []
+    found = checks.check(maxent_tree(converged=0))
     assert [w.code for w in found] == ["optimizer_not_converged"] and found[0].threshold == 1e-3
 
 
 def test_point_fit_summary_has_undefined_spread():
-    table = dg.summary(maxent_tree(1))
+    table = checks.summary(maxent_tree(1))
     np.testing.assert_allclose(table["mean"].to_numpy(), [0.5, -1.0, 2.0])
     assert table[["sd", "ess_bulk", "ess_tail", "r_hat"]].isna().all().all()
 
@@ -430,9 +437,9 @@ def test_compare_distributions():
     assert same["energy_W"] == 0.0 and same["energy_reward"] == 0.0 and same["mean_reward_l2"] == 0.0
     b = mcmc_tree(iid_draws(n_chains=2, n_draws=150, seed=2) + np.array([1.0, 0.0, 0.0]))
     diff = dg.compare_distributions(a, b, key=key, n=None)
-    wa, wb = dg.weight_draws(a).reshape(-1, 3), dg.weight_draws(b).reshape(-1, 3)
+    wa, wb = results.weight_draws(a).reshape(-1, 3), results.weight_draws(b).reshape(-1, 3)
     assert diff["energy_W"] == pytest.approx(dg.energy_distance(wa, wb))
-    ra, rb = dg.reward_draws(a).reshape(-1, N_STATES), dg.reward_draws(b).reshape(-1, N_STATES)
+    ra, rb = results.reward_draws_array(a).reshape(-1, N_STATES), results.reward_draws_array(b).reshape(-1, N_STATES)
     assert diff["energy_reward"] == pytest.approx(dg.energy_distance(ra, rb))
     assert diff["mean_reward_l2"] == pytest.approx(np.linalg.norm(ra.mean(0) - rb.mean(0)))
     assert diff["energy_W"] > 0.3 and diff["n_a"] == diff["n_b"] == 300
@@ -568,5 +575,5 @@ def test_cli_diagnose_sirl_and_missing_file(sirl_fit, tmp_path, capsys):
 
 
 def test_thresholds_are_the_documented_values():
-    assert (dg.RHAT_MAX, dg.ESS_MIN_PER_CHAIN, dg.MIN_CHAINS, dg.MAX_DIVERGENCES) == (1.01, 100, 4, 0)
-    assert dg.Finding._fields == ("code", "message", "threshold")
+    assert (checks.RHAT_MAX, checks.ESS_MIN_PER_CHAIN, checks.MIN_CHAINS, checks.MAX_DIVERGENCES) == (1.01, 100, 4, 0)
+    assert checks.Finding._fields == ("code", "message", "threshold")

@@ -1,4 +1,4 @@
-"""Divergence reported as data, never a numpyro traceback (issue 9 item 3, issue 12 item 2's SIRL part).
+"""Divergence reported as data, never a numpyro traceback.
 
 - ``psirl fit sirl world.nc demos.nc --init-scale 10`` (the CLI's default world and demos) used to run on a
   NaN mixture from its first iteration (EM returned NaN from finite draws) and fail after the last one with
@@ -18,14 +18,15 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from psirl import diagnostics
+from psirl import checks
 from psirl.cli import main
 from psirl.demos import optimal_policy, sample_demos
 from psirl.envs.objectworld import objectworld
-from psirl.io import point_fit_datatree, sirl_datatree
 from psirl.irl import sirl
 from psirl.irl.maxent import PointFitConfig, fit_maxent
 from psirl.irl.mcem import count_falling
+from psirl.irl.point_io import point_fit_datatree
+from psirl.irl.sirl_io import sirl_datatree
 from psirl.models import sirl as model_sirl
 
 
@@ -51,7 +52,7 @@ def test_cli_init_scale_10_gives_a_finite_mixture(tmp_path, capsys):
     for name in ("weights", "means", "covariances"):
         assert np.all(np.isfinite(tree["mixture"][name].values)), name
     assert np.all(tree["mcem"]["n_nonfinite"].values == 0)
-    assert not [w for w in diagnostics.check(tree) if w.code == "nonfinite_values"]
+    assert not [w for w in checks.check(tree) if w.code == "nonfinite_values"]
 
 
 def test_diverging_first_stage_stops_with_a_clear_error(paper, tmp_path):
@@ -76,13 +77,13 @@ def test_falling_log_g_is_counted_and_flagged(paper):
     # sum scale at rate 0.2: 20 steps of 0.2 x a 20-demo gradient overshoot (measured: 64 and 22 of 64 fall)
     fast = sirl.fit(jax.random.key(1), stage, config=sirl.SIRLConfig(learning_rate=0.2, gradient_scale="sum", **base))
     assert fast.history["n_falling"].sum() > 0
-    codes = {w.code: w for w in diagnostics.check(sirl_datatree(fast, stage, demos))}
+    codes = {w.code: w for w in checks.check(sirl_datatree(fast, stage, demos))}
     assert "first_stage_diverging" in codes
     assert "--gradient-scale mean" in codes["first_stage_diverging"].message
     # negative control: the paper's rate on the default (mean) scale: log g rises for every sample
     ok = sirl.fit(jax.random.key(1), stage, config=sirl.SIRLConfig(**base))
     assert ok.history["n_falling"].sum() == 0
-    assert "first_stage_diverging" not in {w.code for w in diagnostics.check(sirl_datatree(ok, stage, demos))}
+    assert "first_stage_diverging" not in {w.code for w in checks.check(sirl_datatree(ok, stage, demos))}
 
 
 def test_falling_count_tolerates_round_off():
@@ -103,10 +104,10 @@ def test_maxent_falling_log_likelihood_is_flagged(paper):
     )
     ll = np.asarray(bad.log_likelihood)
     assert ll[-1] < ll[0]  # the planted failure: 20 steps of rate 1 on the summed gradient
-    codes = {w.code: w for w in diagnostics.check(point_fit_datatree(bad, demos))}
+    codes = {w.code: w for w in checks.check(point_fit_datatree(bad, demos))}
     assert "optimizer_diverging" in codes and "--gradient-scale mean" in codes["optimizer_diverging"].message
     good = fit_maxent(jax.random.key(0), world.mdp, world.features, demos)
-    assert "optimizer_diverging" not in {w.code for w in diagnostics.check(point_fit_datatree(good, demos))}
+    assert "optimizer_diverging" not in {w.code for w in checks.check(point_fit_datatree(good, demos))}
 
 
 @pytest.fixture(scope="module")
@@ -168,7 +169,7 @@ def test_sum_scale_diverges_at_size_and_mean_does_not():
     with 20 optimal demos of length 16. On the sum scale 20 steps of rate 0.01 overshoot for some samples (log g
     falls; measured 9 of 64, and at 64x64 with length 32: 140 of 256), on the mean scale for none."""
     from psirl import mixture as gmm
-    from psirl.irl.first_stage import Ascent
+    from psirl.irl.ascent import Ascent
 
     k_world, k_demos = jax.random.split(jax.random.key(0))
     world = objectworld(k_world, grid_size=32, n_objects=256, n_colours=2)
@@ -178,8 +179,7 @@ def test_sum_scale_diverges_at_size_and_mean_does_not():
     subsets = sirl.draw_subsets(jax.random.key(3), 20, 64, 19)
     falling = {}
     for scale in ("sum", "mean"):
-        with Ascent(stage, m_steps=20, learning_rate=0.01, gradient_scale=scale, chunk=64) as ascent:
-            out = ascent(w, subsets)
+        out = Ascent(stage, m_steps=20, learning_rate=0.01, gradient_scale=scale, block=64)(w, subsets)
         assert int(out.n_nonfinite) == 0
         falling[scale] = int(count_falling(out.log_g, out.log_g_start, np.ones(64, bool)))
     assert falling["sum"] > 0 and falling["mean"] == 0, falling

@@ -8,8 +8,9 @@ import pytest
 import xarray as xr
 
 from psirl.analysis import hyperparameter, recovery, robustness, transfer
-from psirl.analysis.common import ALL_METHODS, METHOD_LABELS, Budget, Setting, mean_se, summarise, trial_key
 from psirl.analysis.executor import InProcess, ProcessPool, make_executor
+from psirl.analysis.methods import ALL_METHODS, METHOD_LABELS, Budget, Setting, trial_key
+from psirl.analysis.stats import mean_se, summarise
 from psirl.irl.birl import BIRLConfig
 from psirl.irl.mcem import SIRLConfig
 
@@ -76,7 +77,8 @@ def test_recovery_tiny(tmp_path):
 def test_paired_differences_hand_values():
     """Three worlds: MaxEnt EVDs 1, 2, 4; SIRL 0.5, 2.5, 3 -> differences -0.5, 0.5, -1 (mean -1/3, s.e. and
     t-interval below), SIRL lower on 2 of 3 worlds; a method is paired only on worlds the baseline has."""
-    from psirl.analysis.common import paired_differences, paired_table
+    from psirl.analysis.stats import paired_differences
+    from psirl.analysis.tables import paired_table
 
     rows = [
         *({"trial": t, "method": "maxent", "evd_mean": v} for t, v in enumerate([1.0, 2.0, 4.0])),
@@ -106,7 +108,7 @@ def test_gradient_scale_flag_reaches_the_budget():
     from psirl.analysis import driver
 
     parser = argparse.ArgumentParser()
-    recovery.add_arguments(parser)
+    recovery.COMMAND.add_arguments(parser)
     args = parser.parse_args(["--gradient-scale", "sum", "--trials", "3"])
     config = driver.config_from_args(args, quick=recovery.QUICK, full=recovery.FULL)
     assert config.budget.gradient_scale == "sum" and config.n_trials == 3
@@ -144,7 +146,7 @@ def test_birl_trials_share_one_compiled_sampler():
     each compile their own."""
     import pickle
 
-    from psirl.analysis.common import BIRLSamplers
+    from psirl.analysis.methods import BIRLSamplers
 
     config = recovery.RecoveryConfig(setting=TINY, budget=TINY_BUDGET, methods=("birl",), n_trials=2)
     samplers = BIRLSamplers()
@@ -322,7 +324,7 @@ def test_a_new_run_replaces_the_previous_outputs(tmp_path):
 
 @pytest.mark.parametrize("name", ["maxent", "deepmaxent_long", "sirl", "dsirl", "birl"])
 def test_headline_reward_is_the_model_applied_to_the_params(name):
-    from psirl.analysis.common import fit_method, make_trial
+    from psirl.analysis.methods import fit_method, make_trial
 
     world, demos = make_trial(trial_key(0, 0), TINY)
     fit = fit_method(name, trial_key(0, 0, 1), world, demos, TINY_BUDGET)
@@ -330,3 +332,25 @@ def test_headline_reward_is_the_model_applied_to_the_params(name):
     np.testing.assert_allclose(fit.reward_on(world.features), fit.reward, rtol=1e-4, atol=1e-4)
     if name in ("sirl", "dsirl", "birl"):
         assert fit.draws_on(world.features).shape == (len(fit.draws), 25)
+
+
+def test_same_results_finds_a_changed_bit_and_ignores_timings(tmp_path):
+    from psirl.analysis.same_results import folder_differences, main
+
+    def tree(w, seconds):
+        return xr.DataTree.from_dict(
+            {"/": xr.Dataset(), "posterior": xr.Dataset({"W": ("w", np.asarray(w, np.float32)), "wall_time": seconds})}
+        )
+
+    for name, w, seconds in (("a", [1.0, np.nan], 1.0), ("b", [1.0, np.nan], 2.0)):
+        (tmp_path / name).mkdir()
+        tree(w, seconds).to_netcdf(tmp_path / name / "fit.nc", engine="h5netcdf")
+        (tmp_path / name / "eval.json").write_text(json.dumps({"lpd": 0.5, "time": seconds, "execution": [seconds]}))
+    assert folder_differences(tmp_path / "a", tmp_path / "b") == []
+    assert main([str(tmp_path / "a"), str(tmp_path / "b")]) == 0
+    w = np.asarray([1.0, np.nan], np.float32)
+    w[0] = np.nextafter(w[0], np.float32(2))  # one ulp
+    tree(w, 2.0).to_netcdf(tmp_path / "b" / "fit.nc", engine="h5netcdf")
+    (tmp_path / "b" / "eval.json").write_text(json.dumps({"lpd": 0.25, "time": 9}))
+    found = folder_differences(tmp_path / "a", tmp_path / "b")
+    assert len(found) == 2 and "fit.nc:/posterior/W: differs" in found[1] and "lpd: 0.5 -> 0.25" in found[0]

@@ -1,4 +1,4 @@
-"""The gradient scale (design.md section 6, issue 10): ``"mean"`` ascends ``(1/|O|) log g(O | W)``, ``"sum"``
+"""The gradient scale (design.md section 6): ``"mean"`` ascends ``(1/|O|) log g(O | W)``, ``"sum"``
 ascends ``log g(O | W)``, in SIRL's first stage, MaxEnt and Deep MaxEnt.
 
 Hand-computed case. Two states, two deterministic actions (0: stay, 1: switch), identity features so that
@@ -25,7 +25,8 @@ from psirl import rewards
 from psirl.demos import optimal_policy, sample_demos
 from psirl.envs.objectworld import objectworld
 from psirl.irl import sirl
-from psirl.irl.first_stage import Ascent, maxent_first_stage
+from psirl.irl.ascent import Ascent
+from psirl.irl.first_stage import maxent_first_stage
 from psirl.irl.maxent import PointFitConfig, fit_deep_maxent, fit_maxent, fit_point
 from psirl.likelihood import demo_counts, demo_scale, maxent_reward_gradient, weighted_counts
 from psirl.mdp import make_demos, make_mdp
@@ -179,7 +180,8 @@ def test_results_record_the_scale(two_states, scale):
     """The config attribute carries gradient_scale and the reported likelihoods say which scale they are on."""
     import json
 
-    from psirl.io import point_fit_datatree, sirl_datatree
+    from psirl.irl.point_io import point_fit_datatree
+    from psirl.irl.sirl_io import sirl_datatree
 
     mdp, features, demos = two_states
     point = fit_point(

@@ -9,11 +9,12 @@ pytest.importorskip("gymnasium")
 
 from psirl.analysis import gym  # noqa: E402
 from psirl.analysis.cli import EXPERIMENTS  # noqa: E402
-from psirl.analysis.common import Budget  # noqa: E402
+from psirl.analysis.methods import Budget  # noqa: E402
 from psirl.heldout import evaluate_heldout  # noqa: E402
-from psirl.io import load_demos, load_result, load_world  # noqa: E402
+from psirl.io import load_demos, load_world  # noqa: E402
 from psirl.irl.birl import BIRLConfig  # noqa: E402
 from psirl.irl.mcem import SIRLConfig  # noqa: E402
+from psirl.results import load_result  # noqa: E402
 
 TINY_LAKE = gym.EnvSpec(
     "lake4", "FrozenLake-v1", (("map_name", "4x4"), ("is_slippery", True)), n_demos=12, max_steps=20

@@ -14,12 +14,23 @@ So p(A) = 1/8, 1/4; p(B) = 3/8, 1/4; p(C) = 1/2, 1/2.
 
 import math
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
+from numpyro.infer.util import log_likelihood
 
 from psirl import heldout
-from psirl.likelihood import causal_log_likelihood, maxent_log_likelihood
+from psirl.demos import sample_demos
+from psirl.likelihood import (
+    boltzmann_log_likelihoods,
+    causal_log_likelihood,
+    demo_log_likelihoods,
+    maxent_log_likelihood,
+)
 from psirl.mdp import from_dense, make_demos
+from psirl.models import birl as birl_model
+from psirl.planning import planning_iterations
 
 LOG3 = math.log(3.0)
 
@@ -126,3 +137,54 @@ def test_bad_inputs(two_state):
     bad = make_demos(np.array([[0, 2]]), np.array([[0, 0]]))
     with pytest.raises(ValueError, match="state"):
         heldout.heldout_metrics(mdp, rewards, bad)
+
+
+# ------------------------------------------------------------------ the likelihoods are the methods' own
+
+
+@pytest.fixture(scope="module")
+def stochastic(random_dense):
+    """A random 7-state, 3-action stochastic MDP (maxent and causal forms differ), ragged demos, 3 reward draws."""
+    mdp = from_dense(random_dense(3), 0.8)
+    policy = jnp.full((mdp.n_states, mdp.n_actions), 1.0 / mdp.n_actions)
+    full = sample_demos(jax.random.key(0), mdp, policy, n=5, length=4)
+    mask = np.arange(4)[None, :] < np.array([4, 2, 3, 1, 4])[:, None]
+    demos = make_demos(full.states, full.actions, mask, n_states=mdp.n_states, n_actions=mdp.n_actions)
+    rewards = np.asarray(jax.random.normal(jax.random.key(1), (3, mdp.n_states)))
+    return mdp, demos, rewards
+
+
+def test_maxent_family_scores_are_the_likelihood_modules(stochastic):
+    """MaxEnt, Deep MaxEnt, SIRL, DSIRL: the per-demo maxent form (the ``log_likelihood`` group) and the causal
+    form (the held-out action predictive) are :func:`psirl.likelihood.demo_log_likelihoods`, draw by draw."""
+    mdp, demos, rewards = stochastic
+    r = jnp.asarray(rewards.T, jnp.float32)  # [S, D]
+    maxent = np.asarray(demo_log_likelihoods(mdp, r, demos, form="maxent")).T
+    causal = np.asarray(demo_log_likelihoods(mdp, r, demos, form="causal")).T
+    assert not np.allclose(maxent, causal, atol=1e-3)  # stochastic dynamics: the two forms differ
+    np.testing.assert_allclose(heldout.maxent_log_likelihoods(mdp, rewards, demos), maxent, rtol=1e-5, atol=1e-5)
+    got = heldout.action_log_likelihoods(mdp, rewards, demos, likelihood="maxent")
+    np.testing.assert_allclose(got, causal, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("beta", [1.0, 2.5])
+def test_boltzmann_scores_are_the_birl_models(stochastic, beta):
+    """BIRL: the held-out and ``log_likelihood`` scores are :func:`psirl.likelihood.boltzmann_log_likelihoods`
+    vmapped over draws, which is NumPyro's log-likelihood of the BIRL model's (:func:`psirl.models.birl.model`)
+    ``actions`` site (``r = I W``), summed over the valid steps."""
+    mdp, demos, rewards = stochastic
+    n_iter = planning_iterations(mdp.discount)
+    got = heldout.action_log_likelihoods(mdp, rewards, demos, likelihood="boltzmann", beta=beta, n_iter=n_iter)
+    r = jnp.asarray(rewards, jnp.float32)
+    own = jax.vmap(lambda x: boltzmann_log_likelihoods(mdp, x, demos, beta=beta, n_iter=n_iter))(r)
+    np.testing.assert_allclose(got, own, rtol=1e-5, atol=1e-5)
+    identity = jnp.eye(mdp.n_states, dtype=jnp.float32)  # features = I: the weights are the rewards
+    sites = log_likelihood(birl_model.model, {"W": r}, mdp, identity, demos, beta=beta, n_iter=n_iter)
+    per_step = np.asarray(sites["actions"])  # [D, n, T], padding not masked by log_likelihood
+    assert per_step.shape == (len(rewards), demos.n_demos, demos.horizon)
+    numpyro_ll = np.where(np.asarray(demos.mask)[None], per_step, 0.0).sum(axis=-1)
+    np.testing.assert_allclose(got, numpyro_ll, rtol=1e-5, atol=1e-5)
+    # n_iter defaults to planning_iterations of the world's discount
+    default = heldout.action_log_likelihoods(mdp, rewards, demos, likelihood="boltzmann", beta=beta)
+    np.testing.assert_array_equal(default, got)
+    assert heldout.LIKELIHOODS == ("maxent", "boltzmann")

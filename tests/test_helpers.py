@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from psirl.diagnostics import result_config
 from psirl.jsonsafe import jsonsafe
 from psirl.metrics import draws_summary
+from psirl.results import result_config
 
 
 def test_jsonsafe_cleans_recursively():

@@ -22,11 +22,15 @@ from psirl.envs import grid_transitions, gridworld, objectworld
 from psirl.likelihood import (
     causal_log_likelihood,
     demo_counts,
+    demo_log_likelihoods,
+    maxent_log_likelihood,
     maxent_reward_gradient,
+    step_log_policies,
     trajectory_likelihood,
     weighted_counts,
 )
 from psirl.mdp import Demos, dense_transitions, from_dense, make_demos, make_mdp
+from psirl.planning import soft_value_iteration
 
 # Ragged demos: lengths of the 8 demos of horizon 6 (mask prefixes), including a length-1 demo.
 HORIZON = 6
@@ -338,3 +342,86 @@ def test_unknown_form_raises(worlds):
         trajectory_likelihood(w["mdp"], w["reward"], w["demos"], form="bogus")
     with pytest.raises(ValueError, match="unknown likelihood form"):
         model_log_density(w["mdp"], w["reward"], w["demos"], form="Maxent")
+
+
+# ------------------------------------------------------------------------------------ per-demo likelihoods
+
+
+@pytest.mark.parametrize("discount", [1.0, 0.9])
+@pytest.mark.parametrize("name", WORLDS)
+def test_demo_log_likelihoods_sum_to_the_totals(worlds, name, discount):
+    """Summed over demos, the per-demo values are maxent_log_likelihood / causal_log_likelihood (and the NumPy
+    references); a batch of rewards ``[S, B]`` gives the columns of separate calls."""
+    w = worlds[name]
+    mdp, r, demos = w["mdp"], w["reward"], w["demos"]
+    t = dense_transitions(mdp)
+    for form, total, reference in (
+        ("maxent", maxent_log_likelihood, np_maxent),
+        ("causal", causal_log_likelihood, np_causal),
+    ):
+        per_demo = demo_log_likelihoods(mdp, r, demos, form=form, discount=discount)
+        assert per_demo.shape == (demos.n_demos,)
+        assert float(per_demo.sum()) == pytest.approx(float(total(mdp, r, demos, discount=discount)), rel=0, abs=TOL)
+        assert float(per_demo.sum()) == pytest.approx(reference(t, np.asarray(r), demos, discount), rel=0, abs=TOL)
+        batch = jnp.stack([r, 2.0 * r - 1.0], axis=1)
+        both = demo_log_likelihoods(mdp, batch, demos, form=form, discount=discount)
+        assert both.shape == (demos.n_demos, 2)
+        np.testing.assert_allclose(both[:, 0], per_demo, rtol=0, atol=TOL)
+        second = demo_log_likelihoods(mdp, batch[:, 1], demos, form=form, discount=discount)
+        np.testing.assert_allclose(both[:, 1], second, rtol=0, atol=TOL)
+    with pytest.raises(ValueError, match="unknown likelihood form"):
+        demo_log_likelihoods(mdp, r, demos, form="bogus")
+
+
+@pytest.mark.parametrize("name", WORLDS)
+def test_subset_weighted_demo_log_likelihoods_are_the_gradients_log_g(worlds, name):
+    """``sum_i w[i, b] log g_i`` of the per-demo maxent values is the ``log g[b]`` that maxent_reward_gradient
+    returns from its own backward pass, for the 0/1 subset weights of SUBSETS (the first stage's scores)."""
+    w = worlds[name]
+    mdp, demos = w["mdp"], w["demos"]
+    n = demos.n_demos
+    weights = np.zeros((n, len(SUBSETS)))
+    for b, rows in enumerate(SUBSETS):
+        weights[rows, b] = 1.0
+    rewards = jax.random.normal(jax.random.key(12), (mdp.n_states, len(SUBSETS)), jnp.float64)
+    counts = demo_counts(demos, mdp.n_states, dtype=jnp.float64)
+    _, log_g = _maxent_gradient(mdp, rewards, *weighted_counts(counts, jnp.asarray(weights)))
+    per_demo = np.asarray(demo_log_likelihoods(mdp, rewards, demos))  # [n, B]
+    np.testing.assert_allclose(np.sum(weights * per_demo, axis=0), log_g, rtol=0, atol=TOL)
+
+
+def _tiny_mdp():
+    """3 states, 2 actions, stochastic: action 0 mostly stays, action 1 mostly moves to the next state."""
+    t = np.zeros((3, 2, 3))
+    for s in range(3):
+        t[s, 0, s], t[s, 0, (s + 1) % 3] = 0.8, 0.2
+        t[s, 1, (s + 1) % 3], t[s, 1, (s + 2) % 3] = 0.7, 0.3
+    return t, from_dense(t, 0.9, dtype=jnp.float64)
+
+
+@pytest.mark.parametrize("discount", [1.0, 0.9])
+def test_causal_demo_log_likelihoods_by_hand_from_soft_value_iteration(discount):
+    """Demo ``i`` of length ``L_i`` scores ``sum_k log pi_{H - L_i + k}(a_k | s_k)`` with ``pi_t`` the
+    finite-horizon soft policy of :func:`psirl.planning.soft_value_iteration` (horizon H, the padded length)."""
+    t, mdp = _tiny_mdp()
+    states = np.array([[0, 0, 1, 2], [1, 2, 0, 0], [2, 2, 2, 0]])
+    actions = np.array([[0, 1, 1, 0], [1, 1, 0, 0], [0, 0, 1, 1]])
+    lengths = np.array([4, 2, 3])
+    mask = np.arange(4)[None, :] < lengths[:, None]
+    demos = make_demos(states, actions, mask)
+    _assert_valid(mdp, demos)
+    r = jnp.asarray([0.3, -1.2, 2.0], jnp.float64)
+    plan = soft_value_iteration(mdp, r, horizon=4, discount=discount)
+    log_pi = np.log(np.asarray(plan.policy))  # [H, S, A]
+    hand = [sum(log_pi[4 - n + k, states[i, k], actions[i, k]] for k in range(n)) for i, n in enumerate(lengths)]
+    got = demo_log_likelihoods(mdp, r, demos, form="causal", discount=discount)
+    np.testing.assert_allclose(got, hand, rtol=0, atol=TOL)
+    # the logits the causal NumPyro model samples from are the same log policies, step by step
+    steps = np.asarray(step_log_policies(mdp, r, demos, discount=discount))  # [n, T, A]
+    for i, n in enumerate(lengths):
+        for k in range(n):
+            np.testing.assert_allclose(steps[i, k], log_pi[4 - n + k, states[i, k]], rtol=0, atol=TOL)
+    # and the NumPy reference on the dense T agrees demo by demo
+    for i in range(len(lengths)):
+        one = make_demos(states[i : i + 1], actions[i : i + 1], mask[i : i + 1])
+        assert float(got[i]) == pytest.approx(np_causal(t, np.asarray(r), one, discount), rel=0, abs=TOL)

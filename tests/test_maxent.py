@@ -1,4 +1,4 @@
-"""Tests for psirl.irl.maxent (MaxEnt and Deep MaxEnt IRL) and the point-fit DataTree I/O in psirl.io.
+"""Tests for psirl.irl.maxent (MaxEnt and Deep MaxEnt IRL) and the point-fit DataTree I/O (psirl.irl.point_io).
 
 References: EVD against the true reward (recovery), a NumPy soft value iteration and forward recursion on the
 dense ``T[s, a, s']`` for the exact MaxEnt update (feature-count difference), and a save/load round trip.
@@ -21,10 +21,12 @@ from scipy.special import logsumexp
 from psirl import rewards
 from psirl.demos import optimal_policy, sample_demos
 from psirl.envs import gridworld
-from psirl.io import load_result, point_fit_datatree, save_demos, save_result
+from psirl.io import save_demos
 from psirl.irl.maxent import PointFitConfig, fit_deep_maxent, fit_maxent, fit_point
+from psirl.irl.point_io import point_fit_datatree
 from psirl.mdp import dense_transitions
 from psirl.metrics import evd
+from psirl.results import load_result, save_result
 
 N_DEMOS, LENGTH = 50, 8
 # MaxEnt: plain gradient ascent with a small rate (the paper's optimiser), long enough to converge here.

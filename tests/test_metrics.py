@@ -230,7 +230,7 @@ def test_evd_of_rewards_matches_one_at_a_time():
 
     world = objectworld(jax.random.key(3), grid_size=5, n_objects=6)
     rewards = np.asarray(jax.random.normal(jax.random.key(4), (7, 25)))
-    out = evd_of_rewards(evd_function(world.mdp, world.true_reward), rewards, chunk_size=3)  # 3 + 3 + 1 (padded)
+    out = evd_of_rewards(evd_function(world.mdp, world.true_reward), rewards, block_size=3)  # 3 + 3 + 1 (padded)
     for i, r in enumerate(rewards):
         one = evd(world.mdp, world.true_reward, r)
         assert out.mean[i] == pytest.approx(float(one.mean), abs=1e-5)

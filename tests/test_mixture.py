@@ -220,7 +220,7 @@ def test_nonfinite_data_is_reported_not_raised(x64):
 
 
 def test_rank_deficient_components_in_float32_stay_positive_definite():
-    """SIRL's first MCEM iteration at init scale 10 (issue 12 item 2): 10 finite draws, 3 full-covariance
+    """SIRL's first MCEM iteration at init scale 10: 10 finite draws, 3 full-covariance
     components in 4 dimensions. A component holding ~3 points has a rank-2 scatter; in float32 its round-off
     (~1e-7 x |Sigma| ~ 1e-5) exceeded reg_covar = 1e-6, the covariance was not positive definite, and EM
     returned NaN weights, means and covariances (at its 4th iteration, measured before the fix). The M step's

@@ -18,10 +18,13 @@ from scipy.special import logsumexp
 from psirl.envs import grid_transitions, objectworld_from_objects
 from psirl.mdp import dense_transitions, from_dense, make_demos, make_mdp
 from psirl.planning import (
+    PLANNING_TOL,
     greedy_policy,
     occupancy,
+    planning_iterations,
     policy_evaluation,
     policy_matrix,
+    soft_backups,
     soft_value_iteration,
     value_iteration,
 )
@@ -239,6 +242,51 @@ def test_two_state_finite_horizon_hand_derived():
     np.testing.assert_allclose(plan.policy[1], 0.5, rtol=1e-6)
     d = occupancy(mdp, plan.policy, jnp.array([1.0, 0.0]), horizon=2)
     np.testing.assert_allclose(d, [1 + 1 / (1 + np.e), pe], rtol=1e-6)
+
+
+# ------------------------------------------------------------------------------------ planning K
+
+
+@pytest.mark.parametrize("gamma", [0.3, 0.5, 0.8, 0.9, 0.95, 0.99])
+def test_planning_iterations_is_the_smallest_k_with_gamma_k_below_tol(gamma):
+    k = planning_iterations(gamma)
+    assert gamma**k <= 1e-6 < gamma ** (k - 1)
+
+
+def test_planning_iterations_values_and_validation():
+    assert PLANNING_TOL == 1e-6
+    assert planning_iterations(0.9) == 132  # ceil(log(1e-6) / log(0.9)) = ceil(131.1)
+    assert planning_iterations(0.0) == 1
+    assert planning_iterations(0.5, tol=0.25) == 2
+    for bad in (1.0, -0.1):
+        with pytest.raises(ValueError, match="discount"):
+            planning_iterations(bad)
+
+
+# ------------------------------------------------------------------------------------ soft backups
+
+
+@pytest.mark.parametrize("keep_policies", [True, False])
+@pytest.mark.parametrize("horizon", [1, 3, 12])  # unrolled (<= UNROLL_MAX_HORIZON) and scanned
+def test_soft_backups_returns_stacked_values_and_policies(horizon, keep_policies):
+    """``values[H, S, B]`` (``V_0..V_{H-1}``) and ``policies[H-1, S, A, B]`` (``pi_0..pi_{H-2}``, the uniform last
+    one left out) as arrays on both paths; ``keep_policies=False`` gives the same values and no policies."""
+    rng = np.random.default_rng(horizon)
+    t = random_dense(rng, 5, 3)
+    rewards = rng.normal(size=(5, 2))
+    with jax.enable_x64(True):
+        mdp = from_dense(t, 0.9, dtype=jnp.float64)
+        values, policies = soft_backups(mdp, jnp.asarray(rewards), horizon, 0.8, keep_policies=keep_policies)
+    assert isinstance(values, jax.Array) and values.shape == (horizon, 5, 2)
+    for b in range(2):
+        ref_v, ref_pi = np_soft_finite(t, rewards[:, b], horizon, 0.8)
+        np.testing.assert_allclose(values[..., b], ref_v[:horizon], rtol=1e-12, atol=1e-12)
+        if keep_policies:
+            np.testing.assert_allclose(policies[..., b], ref_pi[: horizon - 1], rtol=1e-12, atol=1e-12)
+    if keep_policies:
+        assert isinstance(policies, jax.Array) and policies.shape == (horizon - 1, 5, 3, 2)
+    else:
+        assert policies is None
 
 
 # ------------------------------------------------------------------------------- random MDPs, exact solves

@@ -1,4 +1,4 @@
-"""Scale (issue 9) and tolerance (issue 12 items 6, 7) tests: the iterative solves against the dense ones,
+"""Scale and tolerance tests: the iterative solves against the dense ones,
 relative tolerances (scale invariance, batch independence), compile-once planning, memory-budgeted blocks,
 objectworld's distance transforms, and invariants on a 4096-state world."""
 
@@ -15,7 +15,7 @@ from psirl import memory, planning
 from psirl.envs import grid_transitions, objectworld
 from psirl.envs.objectworld import _nearest_distances_pairwise, nearest_distances
 from psirl.mdp import _operator_tables, from_dense, make_mdp
-from psirl.metrics import evd, evd_chunk_size, evd_function, optimal_values
+from psirl.metrics import evd, evd_block_size, evd_function, optimal_values
 from psirl.planning import greedy_policy, occupancy, policy_evaluation, soft_value_iteration, value_iteration
 
 FAST = settings(max_examples=20, deadline=None)
@@ -118,7 +118,7 @@ def test_auto_method_switches_on_the_state_count():
 
 
 def test_minimal_case_small_reward():
-    # issue 12 item 6: absolute tolerance 1e-6 stopped after one backup (1.9e-6); exact is 1e-5
+    # an absolute tolerance 1e-6 stopped after one backup (1.9e-6); exact is 1e-5
     mdp = make_mdp(np.zeros((1, 1, 1), int), np.ones((1, 1, 1)), 0.9)
     v, q = value_iteration(mdp, jnp.array([1e-6]))
     np.testing.assert_allclose(v, [1e-5], rtol=1e-5)
@@ -174,7 +174,7 @@ def test_evd_of_true_reward_is_zero_and_scale_free(gamma):
 
 
 def test_planning_functions_compile_once():
-    # issue 12 item 7: a direct call compiled a fresh while_loop each time
+    # before: a direct call compiled a fresh while_loop each time
     mdp = make_mdp(*grid_transitions(4, wind=0.2, wind_mode="uniform"), 0.9)
     r = jnp.arange(16.0)
     value_iteration(mdp, r)
@@ -221,7 +221,7 @@ def test_first_stage_block_chosen_under_the_budget():
     import psirl.models.sirl as linear_sirl
     from psirl import mixture as gmm
     from psirl.demos import optimal_policy, sample_demos
-    from psirl.irl.first_stage import Ascent
+    from psirl.irl.ascent import Ascent
     from psirl.irl.sirl import draw_subsets
 
     world = objectworld(jax.random.key(0), grid_size=8, n_objects=16)
@@ -231,19 +231,19 @@ def test_first_stage_block_chosen_under_the_budget():
     assert stage.footprint >= 4 * (6 - 1) * 64 * 5
     budget = 40 * stage.footprint
     small = Ascent(stage, m_steps=3, learning_rate=0.01, memory_budget=budget)
-    assert (small.chunk, small.workers) == memory.block_plan(stage.footprint, budget, max_workers=small.workers)
-    assert small.chunk in (16, 32) and small.workers * small.chunk * stage.footprint <= budget
+    assert (small.block_per_device, small.workers) == memory.block_plan(
+        stage.footprint * jax.device_count(), budget, max_workers=small.workers
+    )
+    assert small.block_per_device in (16, 32)
+    assert small.workers * small.block * stage.footprint <= budget
     big = Ascent(stage, m_steps=3, learning_rate=0.01, memory_budget="8GiB")
-    assert big.chunk == 256
+    assert big.block_per_device == 256
     # the draws do not depend on the budget, and neither do the ascended weights
     assert small.padded_size(300) == big.padded_size(300) == 512
     mix = gmm.init_mixture(jax.random.key(0), n_components=2, n_features=stage.n_params)
     w = gmm.sample(jax.random.key(1), mix, 512)
     subsets = draw_subsets(jax.random.key(2), demos.n_demos, 512, 9)
-    with small, big:
-        np.testing.assert_array_equal(small(w, subsets)[0], big(w, subsets)[0])
-    with pytest.raises(RuntimeError, match="closed"):
-        small(w, subsets)
+    np.testing.assert_array_equal(small(w, subsets)[0], big(w, subsets)[0])
     with pytest.raises(ValueError, match="below the footprint"):
         Ascent(stage, m_steps=3, learning_rate=0.01, memory_budget=stage.footprint // 2)
 
@@ -252,12 +252,12 @@ def test_evd_chunks_under_the_budget_and_match_one_call():
     world = objectworld(jax.random.key(2), grid_size=6, n_objects=9)
     rewards = jax.random.normal(jax.random.key(3), (36, 37))
     whole = evd_function(world.mdp, world.true_reward, memory_budget="4GiB")
-    assert whole.chunk_size == 256
+    assert whole.block_size == 256
     from psirl.metrics import evd_footprint
 
     budget = 8 * evd_footprint(world.mdp)
     chunked = evd_function(world.mdp, world.true_reward, memory_budget=budget)
-    assert chunked.chunk_size == 8 == evd_chunk_size(world.mdp, budget)
+    assert chunked.block_size == 8 == evd_block_size(world.mdp, budget)
     a, b = whole(rewards), chunked(rewards)
     for x, y in zip(a, b, strict=True):
         np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
@@ -423,7 +423,7 @@ def test_footprint_bounds_the_compiled_ascents_memory(grid, length, block):
     the budget) and should not over-count by much (blocks would be needlessly small)."""
     import psirl.models.sirl as linear_sirl
     from psirl.demos import optimal_policy, sample_demos
-    from psirl.irl.first_stage import Ascent
+    from psirl.irl.ascent import Ascent
 
     world = objectworld(jax.random.key(0), grid_size=grid, n_objects=grid * grid // 4)
     policy = optimal_policy(world.mdp, world.true_reward)
@@ -431,8 +431,8 @@ def test_footprint_bounds_the_compiled_ascents_memory(grid, length, block):
     stage = linear_sirl.first_stage(world.mdp, world.features, demos)
     w = jnp.zeros((block, stage.n_params))
     subsets = jnp.ones((demos.n_demos, block))
-    with Ascent(stage, m_steps=5, learning_rate=0.01, chunk=block) as ascent:
-        temp = ascent._run.lower(stage.data, w, subsets).compile().memory_analysis().temp_size_in_bytes
+    ascent = Ascent(stage, m_steps=5, learning_rate=0.01, block=block)
+    temp = ascent.program.lower(stage.data, w, subsets).compile().memory_analysis().temp_size_in_bytes
     assert temp <= stage.footprint * block
     assert temp >= 0.6 * stage.footprint * block
 
@@ -440,10 +440,10 @@ def test_footprint_bounds_the_compiled_ascents_memory(grid, length, block):
 def test_blocks_are_capped_by_the_worlds_size():
     """The cache-aware cap (psirl.memory.cache_block): at most CACHE_BLOCK_STATES / S samples per block, a power
     of two within [MIN_PARALLEL_BLOCK, MAX_BLOCK]; the Ascent's plan respects it under a budget that would allow
-    more, and an explicit chunk overrides it."""
+    more, and an explicit block overrides it."""
     import psirl.models.sirl as linear_sirl
     from psirl.demos import optimal_policy, sample_demos
-    from psirl.irl.first_stage import Ascent
+    from psirl.irl.ascent import Ascent
 
     assert memory.cache_block(100) == memory.MAX_BLOCK
     assert memory.cache_block(64 * 64) == memory.CACHE_BLOCK_STATES // 4096 == 128
@@ -453,8 +453,8 @@ def test_blocks_are_capped_by_the_worlds_size():
     demos = sample_demos(jax.random.key(1), world.mdp, policy, n=4, length=3)
     stage = linear_sirl.first_stage(world.mdp, world.features, demos)
     assert stage.max_block == 128
-    with Ascent(stage, m_steps=1, learning_rate=0.01, memory_budget="8GiB") as capped:
-        assert capped.chunk == 128
-        assert capped.padded_size(300) == 512  # draws stay in whole 256-sample blocks
-    with Ascent(stage, m_steps=1, learning_rate=0.01, memory_budget="8GiB", chunk=256) as explicit:
-        assert explicit.chunk == 256
+    capped = Ascent(stage, m_steps=1, learning_rate=0.01, memory_budget="8GiB")
+    assert capped.block_per_device == 128
+    assert capped.padded_size(300) == 512  # draws stay in whole 256-sample blocks
+    explicit = Ascent(stage, m_steps=1, learning_rate=0.01, memory_budget="8GiB", block=256)
+    assert explicit.block_per_device == 256

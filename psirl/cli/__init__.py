@@ -12,7 +12,7 @@
     psirl compare [--full]                  # the main job (added by analysis/, see below)
     psirl experiment robustness [--full]    # recovery, robustness, hyperparameter, transfer, gym
 
-Your own environment (:mod:`psirl.cli.outside`)::
+Your own environment (:mod:`psirl.cli.user_worlds`, :mod:`psirl.cli.evaluation`)::
 
     psirl world --gym FrozenLake-v1 --gym-kwargs '{"map_name": "8x8", "is_slippery": true}' --out world.nc
     psirl demos world.nc --from-episodes episodes.json --out demos.nc
@@ -31,7 +31,7 @@ Extending
 - A fit method is one entry of :data:`FIT_METHODS`: ``name -> FitMethod(help, add_arguments, run)``.
   ``add_arguments(parser)`` adds the method's own options to ``psirl fit NAME`` (the positional world and
   demos files, ``--seed`` and ``--out`` are added for every method); ``run(args, world, demos)`` returns the
-  result ``xarray.DataTree`` (:mod:`psirl.io` layout), which the command saves to ``--out``.
+  result ``xarray.DataTree`` (:mod:`psirl.results` layout), which the command saves to ``--out``.
 - Other packages add commands through the entry-point group :data:`COMMAND_GROUP` (``psirl.commands``):
   each entry is ``register(commands, parents)``; that is how analysis/ adds ``compare`` and ``experiment``
   without psirl importing it.
@@ -52,7 +52,7 @@ from pathlib import Path
 
 from psirl.cli.commands import FOUNDATION_METRICS, evaluate_result
 from psirl.cli.methods import FIT_METHODS, FitMethod
-from psirl.cli.options import UsageError, _one_line
+from psirl.cli.options import UsageError, one_line
 from psirl.cli.parser import COMMAND_GROUP, build_parser
 
 __all__ = [
@@ -117,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         check_paths(args)
     except ValueError as err:
-        print(f"psirl: error: {_one_line(err)}", file=sys.stderr)
+        print(f"psirl: error: {one_line(err)}", file=sys.stderr)
         return 2
     if getattr(args, "memory_budget", None) is not None:  # read by psirl.memory.default_budget
         from psirl.memory import BUDGET_ENV
@@ -135,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
     # ValueError covers json.JSONDecodeError, OSError covers FileNotFoundError; RuntimeError covers JAX's
     # runtime failures (e.g. out of memory)
     except (ValueError, OSError, KeyError, RuntimeError, ImportError) as err:
-        print(f"psirl: error: {_one_line(err)}", file=sys.stderr)
+        print(f"psirl: error: {one_line(err)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("psirl: interrupted", file=sys.stderr)

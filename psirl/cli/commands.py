@@ -1,4 +1,4 @@
-"""Handlers of the ``psirl`` commands: each ``_cmd_NAME(args) -> exit status`` (heavy imports inside)."""
+"""Handlers of the ``psirl`` commands: each ``cmd_NAME(args) -> exit status`` (heavy imports inside)."""
 
 from __future__ import annotations
 
@@ -7,11 +7,23 @@ import json
 import sys
 from pathlib import Path
 
-from psirl.cli.methods import FIT_METHODS, _stage_from_tree
-from psirl.cli.options import UsageError, _check_world_fits_result, _log
+from psirl.cli.methods import FIT_METHODS, first_stage_from_tree
+from psirl.cli.options import UsageError, check_world_fits_result, log_progress
 from psirl.jsonsafe import jsonsafe
 
-__all__ = ["FOUNDATION_METRICS", "evaluate_result"]
+__all__ = [
+    "FOUNDATION_METRICS",
+    "NONFINITE_HINTS",
+    "DIVERGENCE_CODES",
+    "evaluate_result",
+    "cmd_world",
+    "cmd_demos",
+    "cmd_fit",
+    "cmd_evaluate",
+    "cmd_solutions",
+    "cmd_report",
+    "cmd_diagnose",
+]
 
 #: Order of the foundation metrics in the table printed by ``psirl evaluate``.
 FOUNDATION_METRICS = ("evd_mean", "evd_sum", "evd_l2", "reward_correlation", "misprediction")
@@ -40,15 +52,16 @@ def _read_layout(path: Path) -> list:
     return layout
 
 
-def _cmd_world(args: argparse.Namespace) -> int:
+def cmd_world(args: argparse.Namespace) -> int:
+    """``psirl world``: build an objectworld (or a ``--gym`` world) and save it."""
     if args.gym is not None:
-        from psirl.cli.outside import world_from_gym
+        from psirl.cli.user_worlds import world_from_gym
         from psirl.io import save_world
 
         world = world_from_gym(args)
         save_world(world, args.out)
         mapping = world.settings["reward_mapping"]
-        _log(args, f"wrote {args.out}: {args.gym}, {world.mdp.n_states} states, reward mapping {mapping}")
+        log_progress(args, f"wrote {args.out}: {args.gym}, {world.mdp.n_states} states, reward mapping {mapping}")
         return 0
     if args.gym_kwargs is not None:
         raise UsageError("--gym-kwargs applies to --gym only")
@@ -82,18 +95,19 @@ def _cmd_world(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
     save_world(world, args.out)
-    _log(args, f"wrote {args.out}: {args.grid_size}x{args.grid_size} objectworld, {len(world.objects)} objects")
+    log_progress(args, f"wrote {args.out}: {args.grid_size}x{args.grid_size} objectworld, {len(world.objects)} objects")
     return 0
 
 
-def _cmd_demos(args: argparse.Namespace) -> int:
+def cmd_demos(args: argparse.Namespace) -> int:
+    """``psirl demos``: sample expert demos in a world, or read recorded episodes / a Minari dataset."""
     if args.temperature is not None and args.expert != "boltzmann":
         raise UsageError("--temperature applies to --expert boltzmann only")
     if args.epsilon is not None and args.expert != "noisy":
         raise UsageError("--epsilon applies to --expert noisy only")
     import jax
 
-    from psirl.cli.outside import demos_from_episodes, has_true_reward
+    from psirl.cli.user_worlds import demos_from_episodes, has_true_reward
     from psirl.demos import expert_policy, sample_demos
     from psirl.io import load_world, save_demos
 
@@ -105,12 +119,12 @@ def _cmd_demos(args: argparse.Namespace) -> int:
 
         demos = from_minari(args.from_minari, world=world)
         save_demos(demos, args.out, attrs={"source": f"minari:{args.from_minari}", "world_file": str(args.world)})
-        _log(args, f"wrote {args.out}: {demos.n_demos} Minari episodes, up to {demos.horizon} steps")
+        log_progress(args, f"wrote {args.out}: {demos.n_demos} Minari episodes, up to {demos.horizon} steps")
         return 0
     if args.from_episodes is not None:
         demos = demos_from_episodes(args, world)
         save_demos(demos, args.out, attrs={"source": str(args.from_episodes), "world_file": str(args.world)})
-        _log(args, f"wrote {args.out}: {demos.n_demos} recorded episodes, up to {demos.horizon} steps")
+        log_progress(args, f"wrote {args.out}: {demos.n_demos} recorded episodes, up to {demos.horizon} steps")
         return 0
     if not has_true_reward(world):
         raise ValueError(
@@ -127,7 +141,7 @@ def _cmd_demos(args: argparse.Namespace) -> int:
         "world_file": str(args.world),
     }
     save_demos(demos, args.out, attrs=attrs)
-    _log(args, f"wrote {args.out}: {args.n} demos of {args.length} steps ({args.expert} expert)")
+    log_progress(args, f"wrote {args.out}: {args.n} demos of {args.length} steps ({args.expert} expert)")
     return 0
 
 
@@ -156,11 +170,12 @@ NONFINITE_HINTS = {
 }
 
 
-def _cmd_fit(args: argparse.Namespace) -> int:
-    from psirl.io import nonfinite_parameters, save_result
+def cmd_fit(args: argparse.Namespace) -> int:
+    """``psirl fit METHOD``: fit a reward to demos and save the result, refusing non-finite parameters."""
+    from psirl.results import nonfinite_parameters, save_result
 
     world, demos = _load_world_and_demos(args.world, args.demos)
-    _log(args, f"fitting {args.method} to {demos.n_demos} demos ...")
+    log_progress(args, f"fitting {args.method} to {demos.n_demos} demos ...")
     tree = args.fit_method.run(args, world, demos)
     bad = nonfinite_parameters(tree)
     if bad is not None:
@@ -179,7 +194,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     _warn_divergence(tree)
     tree.attrs.update(world_file=str(args.world), demos_file=str(args.demos))
     save_result(tree, args.out)
-    _log(args, f"wrote {args.out}")
+    log_progress(args, f"wrote {args.out}")
     return 0
 
 
@@ -188,7 +203,7 @@ DIVERGENCE_CODES = ("first_stage_diverging", "nonfinite_samples", "degenerate_co
 
 
 def _warn_divergence(tree) -> None:
-    from psirl.diagnostics import check
+    from psirl.checks import check
 
     for warning in check(tree):
         if warning.code in DIVERGENCE_CODES:
@@ -202,8 +217,8 @@ def evaluate_result(world, tree) -> dict:
     draw of a point fit). Returns the foundation keys :data:`FOUNDATION_METRICS` from
     :func:`psirl.metrics.evaluate_reward`, plus whatever the result method's ``FitMethod.evaluate`` adds.
     """
-    from psirl.io import reward_draws
     from psirl.metrics import evaluate_reward
+    from psirl.results import reward_draws
 
     draws = reward_draws(tree)
     if "mixture" in tree.children:  # SIRL / DSIRL: the paper's headline is the mixture mean's reward
@@ -219,13 +234,16 @@ def evaluate_result(world, tree) -> dict:
     return metrics
 
 
-def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from psirl.cli.outside import has_true_reward, heldout_metrics_of, load_heldout
-    from psirl.io import load_result, load_world
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    """``psirl evaluate``: the metrics of a result in its world (EVD; held-out metrics with ``--demos``)."""
+    from psirl.cli.evaluation import heldout_metrics_of, load_heldout
+    from psirl.cli.user_worlds import has_true_reward
+    from psirl.io import load_world
+    from psirl.results import load_result
 
     world = load_world(args.world)
     tree = load_result(args.result)
-    _check_world_fits_result(world, tree, args.world, args.result)
+    check_world_fits_result(world, tree, args.world, args.result)
     if not has_true_reward(world) and args.demos is None:
         raise ValueError(
             f"world {args.world} has no true reward (no EVD): give --demos HELDOUT.nc for held-out metrics"
@@ -244,27 +262,30 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_solutions(args: argparse.Namespace) -> int:
+def cmd_solutions(args: argparse.Namespace) -> int:
+    """``psirl solutions``: a robust solution set from a SIRL/DSIRL result's mixture."""
     import jax
     import numpy as np
     import xarray as xr
 
-    from psirl.io import atomic_write, load_result, load_world
+    from psirl.files import ENGINE, atomic_write
+    from psirl.io import load_world
     from psirl.irl.generative import solution_set
     from psirl.metrics import evd_function
     from psirl.mixture import GaussianMixture
+    from psirl.results import load_result
 
     world = load_world(args.world)
     tree = load_result(args.result)
     if "mixture" not in tree.children:
         raise ValueError(f"{args.result} has no mixture group: solution sets need a SIRL or DSIRL result")
     m = tree["mixture"]
-    _check_world_fits_result(world, tree, args.world, args.result)
+    check_world_fits_result(world, tree, args.world, args.result)
     mixture = GaussianMixture(*(jax.numpy.asarray(m[k].values) for k in ("weights", "means", "covariances")))
-    stage = _stage_from_tree(world, tree)
-    if stage.n_params != m["means"].shape[1]:
+    first_stage = first_stage_from_tree(world, tree)
+    if first_stage.n_params != m["means"].shape[1]:
         raise ValueError(
-            f"world {args.world} has {world.features.shape[1]} features, giving {stage.n_params} reward "
+            f"world {args.world} has {world.features.shape[1]} features, giving {first_stage.n_params} reward "
             f"parameters, but result {args.result} has {m['means'].shape[1]}: it was fitted on another world"
         )
     evd_of = evd_function(world.mdp, world.true_reward)
@@ -272,14 +293,14 @@ def _cmd_solutions(args: argparse.Namespace) -> int:
     result = solution_set(
         jax.random.key(args.seed),
         mixture,
-        lambda w: evd_of(stage.reward(w))[which],
+        lambda w: evd_of(first_stage.reward(w))[which],
         size=args.n,
         evd_below=args.evd_below,
         min_distance=args.min_distance,
         max_draws=args.max_draws,
     )
     rewards = (
-        np.asarray(stage.reward(jax.numpy.asarray(result.members))).T
+        np.asarray(first_stage.reward(jax.numpy.asarray(result.members))).T
         if len(result.members)
         else np.zeros((0, world.mdp.n_states))
     )
@@ -303,7 +324,7 @@ def _cmd_solutions(args: argparse.Namespace) -> int:
             "source": str(args.result),
         },
     )
-    atomic_write(args.out, lambda tmp: ds.to_netcdf(tmp, engine="h5netcdf"))
+    atomic_write(args.out, lambda tmp: ds.to_netcdf(tmp, engine=ENGINE))
     print(
         f"{len(result.members)}/{args.n} members after {result.n_drawn} draws "
         f"({result.n_below_threshold} below EVD {args.evd_below}, {result.n_rejected_separation} too close)"
@@ -311,7 +332,8 @@ def _cmd_solutions(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_report(args: argparse.Namespace) -> int:
+def cmd_report(args: argparse.Namespace) -> int:
+    """``psirl report``: render a results folder's report.json as report.md and report.html."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -322,22 +344,24 @@ def _cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_diagnose(args: argparse.Namespace) -> int:
-    from psirl import diagnostics
-    from psirl.io import load_result, load_world
+def cmd_diagnose(args: argparse.Namespace) -> int:
+    """``psirl diagnose``: a summary of W, the diagnostics' warnings and, with ``--plots``, figures."""
+    from psirl import checks, diagnostics
+    from psirl.io import load_world
+    from psirl.results import load_result
 
     tree = load_result(args.result)
     world = load_world(args.world) if args.world is not None else None
     if args.json:
         print(json.dumps(diagnostics.diagnose(tree), allow_nan=False))
     else:
-        table = diagnostics.summary(tree)
+        table = checks.summary(tree)
         shown = [c for c in table.columns if not c.startswith("mcse_")]
         print(f"method: {tree.attrs.get('method', 'unknown')}")
         if tree.attrs.get("approximation"):
             print(f"approximation: {tree.attrs['approximation']}")
         print(table[shown].to_string(float_format=lambda v: f"{v:.4g}"))
-        found = diagnostics.check(tree)
+        found = checks.check(tree)
         print(f"warnings: {len(found)}" if found else "warnings: none")
         for warning in found:
             print(f"  [{warning.code}] {warning.message}")
@@ -348,5 +372,5 @@ def _cmd_diagnose(args: argparse.Namespace) -> int:
         from psirl.plots import write_plots
 
         for path in write_plots(tree, args.plots, world=world):
-            _log(args, f"wrote {path}")
+            log_progress(args, f"wrote {path}")
     return 0

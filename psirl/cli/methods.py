@@ -9,11 +9,11 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NamedTuple
 
-from psirl.cli.options import _hidden_sizes, _int_at_least
-from psirl.cli.outside import add_select_arguments, components_list, select_components
+from psirl.cli.evaluation import add_select_arguments, components_list, select_components
+from psirl.cli.options import hidden_sizes, int_at_least
 from psirl.config import add_arguments, from_args
 
-__all__ = ["FIT_METHODS", "FitMethod"]
+__all__ = ["FIT_METHODS", "FitMethod", "first_stage_from_tree"]
 
 
 class FitMethod(NamedTuple):
@@ -35,7 +35,7 @@ def _add_point_fit_arguments(parser: argparse.ArgumentParser) -> None:
 def _add_hidden(parser: argparse.ArgumentParser, default: tuple[int, ...], what: str) -> None:
     parser.add_argument(
         "--hidden",
-        type=_hidden_sizes,
+        type=hidden_sizes,
         default=tuple(default),
         metavar="N[,N...]",
         help=f"hidden layer widths of the sigmoid MLP reward (default: {','.join(map(str, default))}{what})",
@@ -58,8 +58,8 @@ def _point_fit_config(args: argparse.Namespace):
 def _run_maxent(args, world, demos):
     import jax
 
-    from psirl.io import point_fit_datatree
     from psirl.irl.maxent import fit_maxent
+    from psirl.irl.point_io import point_fit_datatree
 
     result = fit_maxent(jax.random.key(args.seed), world.mdp, world.features, demos, config=_point_fit_config(args))
     return point_fit_datatree(result, demos, seed=args.seed, mdp=world.mdp)
@@ -68,8 +68,8 @@ def _run_maxent(args, world, demos):
 def _run_deep_maxent(args, world, demos):
     import jax
 
-    from psirl.io import point_fit_datatree
     from psirl.irl.maxent import fit_deep_maxent
+    from psirl.irl.point_io import point_fit_datatree
 
     result = fit_deep_maxent(
         jax.random.key(args.seed),
@@ -138,19 +138,19 @@ def _fit_mcem(args, world, demos, *, hidden=None, n_components: int):
 
     import jax
 
-    from psirl.cli.outside import has_true_reward
-    from psirl.io import sirl_datatree
+    from psirl.cli.user_worlds import has_true_reward
     from psirl.irl import sirl
+    from psirl.irl.sirl_io import sirl_datatree
     from psirl.metrics import evd_function
 
     config = dataclasses.replace(_sirl_config(args), n_components=int(n_components))
-    stage = _first_stage(world, demos, hidden)
+    first_stage = _first_stage(world, demos, hidden)
     evd_of = evd_function(world.mdp, world.true_reward) if has_true_reward(world) else None
     result = sirl.fit(
         jax.random.key(args.seed),
-        stage,
+        first_stage,
         config=config,
-        evd_fn=None if evd_of is None else (lambda w: evd_of(stage.reward(w[None]))[0][0]),
+        evd_fn=None if evd_of is None else (lambda w: evd_of(first_stage.reward(w[None]))[0][0]),
         progress=not args.quiet and sys.stderr.isatty(),
         checkpoint=args.checkpoint,
         identity={
@@ -161,7 +161,9 @@ def _fit_mcem(args, world, demos, *, hidden=None, n_components: int):
         notify=None if args.quiet else lambda message: print(f"psirl: {message}", file=sys.stderr),
     )
     extra = {"reward_model": "linear" if hidden is None else "mlp", "hidden": json.dumps(list(hidden or []))}
-    return sirl_datatree(result, stage, demos, method=args.method, seed=args.seed, extra_attrs=extra, mdp=world.mdp)
+    return sirl_datatree(
+        result, first_stage, demos, method=args.method, seed=args.seed, extra_attrs=extra, mdp=world.mdp
+    )
 
 
 def _first_stage(world, demos, hidden):
@@ -174,7 +176,7 @@ def _first_stage(world, demos, hidden):
     return model.first_stage(world.mdp, world.features, demos)
 
 
-def _stage_from_tree(world, tree):
+def first_stage_from_tree(world, tree):
     """Rebuild a SIRL/DSIRL result's first stage (its reward function) from the file's attrs and demos."""
     from psirl.mdp import make_demos
 
@@ -189,11 +191,10 @@ def _evaluate_distribution(world, tree) -> dict:
     import numpy as np
 
     from psirl.metrics import draws_summary, evd_function
+    from psirl.results import reward_draws
 
     evd_of = evd_function(world.mdp, world.true_reward)
     components = tree["mixture"]["component_reward"].values.T  # [state, component]
-    from psirl.io import reward_draws
-
     draws = reward_draws(tree).values.reshape(-1, world.mdp.n_states).T  # [state, draw]
     evd_draws = np.asarray(evd_of(draws)[0])
     return {
@@ -219,7 +220,7 @@ def _add_birl_arguments(parser: argparse.ArgumentParser) -> None:
     add_arguments(parser, BIRLConfig)
     draws = defaults.num_samples // defaults.thinning
     parser.add_argument(
-        "--draws", type=_int_at_least(1), default=draws, help=f"draws kept per chain, after thinning (default: {draws})"
+        "--draws", type=int_at_least(1), default=draws, help=f"draws kept per chain, after thinning (default: {draws})"
     )
 
 

@@ -7,7 +7,17 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-__all__ = ["UsageError", "Parser", "int_at_least", "hidden_sizes", "add_seed", "add_out", "log", "one_line"]
+__all__ = [
+    "UsageError",
+    "Parser",
+    "int_at_least",
+    "hidden_sizes",
+    "add_seed",
+    "add_out",
+    "log_progress",
+    "one_line",
+    "check_world_fits_result",
+]
 
 
 class UsageError(Exception):
@@ -39,7 +49,7 @@ class _LazySubParsers(argparse._SubParsersAction):
         super().__call__(parser, namespace, values, option_string)
 
 
-class _Parser(argparse.ArgumentParser):
+class Parser(argparse.ArgumentParser):
     """An ArgumentParser whose usage errors are one line on stderr (exit status 2) and whose sub-commands may
     add their options lazily (:class:`_LazySubParsers`)."""
 
@@ -51,7 +61,9 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"psirl: error: {message} (see '{self.prog} --help')\n")
 
 
-def _int_at_least(lowest: int) -> Callable[[str], int]:
+def int_at_least(lowest: int) -> Callable[[str], int]:
+    """An argparse ``type``: an integer ``>= lowest``."""
+
     def parse(text: str) -> int:
         try:
             value = int(text)
@@ -64,7 +76,7 @@ def _int_at_least(lowest: int) -> Callable[[str], int]:
     return parse
 
 
-def _hidden_sizes(text: str) -> tuple[int, ...]:
+def hidden_sizes(text: str) -> tuple[int, ...]:
     """``"32,32"`` -> ``(32, 32)``: comma-separated positive layer widths."""
     try:
         sizes = tuple(int(part) for part in text.split(","))
@@ -75,32 +87,34 @@ def _hidden_sizes(text: str) -> tuple[int, ...]:
     return sizes
 
 
-def _add_seed(parser: argparse.ArgumentParser) -> None:
+def add_seed(parser: argparse.ArgumentParser) -> None:
+    """The ``--seed`` option (default 0)."""
     parser.add_argument(
         "--seed",
-        type=_int_at_least(0),
+        type=int_at_least(0),
         default=0,
         help="random seed: all randomness comes from jax.random.key(SEED) (default: 0)",
     )
 
 
-def _add_out(parser: argparse.ArgumentParser, what: str) -> None:
+def add_out(parser: argparse.ArgumentParser, what: str) -> None:
+    """The required ``--out FILE`` option; ``what`` names the file in the help."""
     parser.add_argument("--out", type=Path, required=True, metavar="FILE", help=f"{what} file to write (.nc)")
 
 
-def _log(args: argparse.Namespace, message: str) -> None:
+def log_progress(args: argparse.Namespace, message: str) -> None:
     """Print a progress message to stderr when it is a terminal and ``--quiet`` was not given."""
     if not args.quiet and sys.stderr.isatty():
         print(message, file=sys.stderr)
 
 
-def _one_line(err: BaseException) -> str:
+def one_line(err: BaseException) -> str:
     """An exception as one line of text (``KeyError`` says which entry is missing)."""
     text = f"missing entry {err}" if isinstance(err, KeyError) else str(err) or type(err).__name__
     return " ".join(text.split())
 
 
-def _check_world_fits_result(world, tree, world_path, result_path) -> None:
+def check_world_fits_result(world, tree, world_path, result_path) -> None:
     """Refuse a world whose state count differs from the result's rewards (the result was fitted elsewhere)."""
     for node in tree.subtree:
         n = node.dataset.sizes.get("state")
@@ -109,12 +123,3 @@ def _check_world_fits_result(world, tree, world_path, result_path) -> None:
                 f"world {world_path} has {world.mdp.n_states} states but result {result_path} has rewards over {n} "
                 "states: it was fitted on another world"
             )
-
-
-Parser = _Parser
-int_at_least = _int_at_least
-hidden_sizes = _hidden_sizes
-add_seed = _add_seed
-add_out = _add_out
-log = _log
-one_line = _one_line

@@ -11,22 +11,23 @@ from psirl import __version__
 from psirl.choices import EXPERTS, OBJECTWORLD_FEATURES, OBJECTWORLD_PRESETS
 from psirl.cli.commands import (
     FOUNDATION_METRICS,
-    _cmd_demos,
-    _cmd_diagnose,
-    _cmd_evaluate,
-    _cmd_fit,
-    _cmd_report,
-    _cmd_solutions,
-    _cmd_world,
+    cmd_demos,
+    cmd_diagnose,
+    cmd_evaluate,
+    cmd_fit,
+    cmd_report,
+    cmd_solutions,
+    cmd_world,
 )
+from psirl.cli.evaluation import add_compare_fits_parser, add_split_parser
 from psirl.cli.methods import FIT_METHODS
-from psirl.cli.options import _add_out, _add_seed, _int_at_least, _one_line, _Parser
-from psirl.cli.outside import add_compare_fits_parser, add_split_parser, add_world_gym_arguments
+from psirl.cli.options import Parser, add_out, add_seed, int_at_least, one_line
+from psirl.cli.user_worlds import add_world_gym_arguments
 
 __all__ = ["COMMAND_GROUP", "build_parser"]
 
 MEMORY_BUDGET_HELP = (
-    "memory the first stage's sample blocks and EVD's reward chunks may use, e.g. 4GiB "
+    "memory the first stage's sample blocks and EVD's reward blocks may use, e.g. 4GiB "
     "(default: half the available memory, at most 2 GiB); it sets block sizes, not results"
 )
 
@@ -41,14 +42,15 @@ def _memory_budget(text: str) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``psirl`` argument parser: every command, its options and its handler (plugins included)."""
     # --quiet is accepted before or after the command; SUPPRESS keeps a subcommand from resetting it
-    quiet = _Parser(add_help=False)
+    quiet = Parser(add_help=False)
     quiet.add_argument("-q", "--quiet", action="store_true", default=argparse.SUPPRESS, help="no progress messages")
     quiet.add_argument(
         "--memory-budget", type=_memory_budget, default=argparse.SUPPRESS, metavar="SIZE", help=MEMORY_BUDGET_HELP
     )
 
-    parser = _Parser(
+    parser = Parser(
         prog="psirl",
         description="Stochastic inverse reinforcement learning on tabular MDPs.",
         epilog="Run 'psirl COMMAND --help' for a command's options.",
@@ -69,14 +71,14 @@ def build_parser() -> argparse.ArgumentParser:
     world.add_argument(
         "--preset", choices=tuple(OBJECTWORLD_PRESETS), default="sirl", help="objectworld preset (default: sirl)"
     )
-    world.add_argument("--grid-size", type=_int_at_least(2), default=10, help="grid side N (default: 10)")
+    world.add_argument("--grid-size", type=int_at_least(2), default=10, help="grid side N (default: 10)")
     world.add_argument(
         "--n-objects",
-        type=_int_at_least(0),
+        type=int_at_least(0),
         default=None,
         help="number of random objects, preset sirl (default: 25; not with --objects)",
     )
-    world.add_argument("--n-colours", type=_int_at_least(2), default=2, help="number of colours (default: 2)")
+    world.add_argument("--n-colours", type=int_at_least(2), default=2, help="number of colours (default: 2)")
     world.add_argument(
         "--features", choices=OBJECTWORLD_FEATURES, default="continuous", help="feature kind (default: continuous)"
     )
@@ -91,9 +93,9 @@ def build_parser() -> argparse.ArgumentParser:
         "[x, y, inner, outer] (replaces the random objects)",
     )
     add_world_gym_arguments(world)
-    _add_seed(world)
-    _add_out(world, "world")
-    world.set_defaults(command=_cmd_world)
+    add_seed(world)
+    add_out(world, "world")
+    world.set_defaults(command=cmd_world)
 
     demos = commands.add_parser(
         "demos",
@@ -103,8 +105,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--from-episodes read recorded episodes (validated against the world).",
     )
     demos.add_argument("world", type=Path, help="world file")
-    demos.add_argument("--n", type=_int_at_least(1), default=20, help="number of demos (default: 20)")
-    demos.add_argument("--length", type=_int_at_least(1), default=5, help="steps per demo (default: 5)")
+    demos.add_argument("--n", type=int_at_least(1), default=20, help="number of demos (default: 20)")
+    demos.add_argument("--length", type=int_at_least(1), default=5, help="steps per demo (default: 5)")
     demos.add_argument("--expert", choices=EXPERTS, default="optimal", help="expert policy (default: optimal)")
     demos.add_argument(
         "--temperature",
@@ -130,9 +132,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="a local Minari dataset (Discrete spaces; MINARI_DATASETS_PATH; never downloaded) instead of "
         "sampling (psirl.demos.from_minari; needs psirl[minari])",
     )
-    _add_seed(demos)
-    _add_out(demos, "demos")
-    demos.set_defaults(command=_cmd_demos)
+    add_seed(demos)
+    add_out(demos, "demos")
+    demos.set_defaults(command=cmd_demos)
 
     fit = commands.add_parser(
         "fit",
@@ -148,14 +150,14 @@ def build_parser() -> argparse.ArgumentParser:
         )
         sub.add_argument("world", type=Path, help="world file")
         sub.add_argument("demos", type=Path, help="demos file")
-        _add_seed(sub)
-        _add_out(sub, "result")
+        add_seed(sub)
+        add_out(sub, "result")
         sub.add_argument(
             "--keep-nonfinite",
             action="store_true",
             help="write the result even if its parameters are NaN or infinite (default: refuse, write nothing)",
         )
-        sub.set_defaults(command=_cmd_fit, fit_method=method)
+        sub.set_defaults(command=cmd_fit, fit_method=method)
 
     evaluate = commands.add_parser(
         "evaluate",
@@ -175,7 +177,7 @@ def build_parser() -> argparse.ArgumentParser:
         "distance (psirl.heldout; no true reward needed)",
     )
     evaluate.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
-    evaluate.set_defaults(command=_cmd_evaluate)
+    evaluate.set_defaults(command=cmd_evaluate)
 
     solutions = commands.add_parser(
         "solutions",
@@ -186,7 +188,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     solutions.add_argument("world", type=Path, help="world file")
     solutions.add_argument("result", type=Path, help="SIRL or DSIRL result file")
-    solutions.add_argument("--n", type=_int_at_least(1), default=5, help="members wanted (default: 5)")
+    solutions.add_argument("--n", type=int_at_least(1), default=5, help="members wanted (default: 5)")
     solutions.add_argument("--evd-below", type=float, required=True, help="EVD threshold (aggregate below)")
     solutions.add_argument(
         "--aggregate", choices=("mean", "sum", "l2"), default="mean", help="EVD aggregate (default: mean)"
@@ -194,10 +196,10 @@ def build_parser() -> argparse.ArgumentParser:
     solutions.add_argument(
         "--min-distance", type=float, required=True, help="minimum Frobenius distance between members"
     )
-    solutions.add_argument("--max-draws", type=_int_at_least(1), default=10_000, help="draw budget (default: 10000)")
-    _add_seed(solutions)
-    _add_out(solutions, "solution set")
-    solutions.set_defaults(command=_cmd_solutions)
+    solutions.add_argument("--max-draws", type=int_at_least(1), default=10_000, help="draw budget (default: 10000)")
+    add_seed(solutions)
+    add_out(solutions, "solution set")
+    solutions.set_defaults(command=cmd_solutions)
 
     diagnose = commands.add_parser(
         "diagnose",
@@ -205,7 +207,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="diagnostics of a result: summary of W, warnings, plots",
         description="Print an ArviZ summary of a result's reward weights W and the diagnostics' warnings "
         "(R-hat, ESS, divergences, chains; MCEM convergence, empty/collapsed/near-singular components; "
-        "optimiser convergence; non-finite values). See psirl.diagnostics.",
+        "optimiser convergence; non-finite values). See psirl.checks and psirl.diagnostics.",
     )
     diagnose.add_argument("result", type=Path, help="result file (from psirl fit)")
     diagnose.add_argument(
@@ -225,7 +227,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="WORLD.nc",
         help="world file: grid size and true reward for the reward heat map of --plots",
     )
-    diagnose.set_defaults(command=_cmd_diagnose)
+    diagnose.set_defaults(command=cmd_diagnose)
 
     report = commands.add_parser(
         "report",
@@ -235,7 +237,7 @@ def build_parser() -> argparse.ArgumentParser:
         "(figures embedded, no external resources). A folder of experiment folders gets one combined report.",
     )
     report.add_argument("results", type=Path, metavar="RESULTS_DIR", help="an experiment's output folder")
-    report.set_defaults(command=_cmd_report)
+    report.set_defaults(command=cmd_report)
 
     add_split_parser(commands, [quiet])
     add_compare_fits_parser(commands, [quiet])
@@ -258,5 +260,5 @@ def _plugin_commands() -> list[Callable]:
         try:
             found.append(entry.load())
         except ImportError as err:  # an installed plugin that cannot load must not break the other commands
-            print(f"psirl: warning: command {entry.name!r} unavailable: {_one_line(err)}", file=sys.stderr)
+            print(f"psirl: warning: command {entry.name!r} unavailable: {one_line(err)}", file=sys.stderr)
     return found

@@ -44,13 +44,14 @@ import numpy as np
 from psirl.choices import GYM_REWARDS
 from psirl.mdp import World, check_features, make_mdp
 
-__all__ = ["REWARDS", "from_env", "make_world", "tabular_model"]
+__all__ = ["REWARDS", "require_gymnasium", "from_env", "make_world", "tabular_model"]
 
 #: ``reward=`` choices of :func:`from_env` (the one source: :data:`psirl.choices.GYM_REWARDS`).
 REWARDS = GYM_REWARDS
 
 
-def _require_gymnasium():
+def require_gymnasium():
+    """The ``gymnasium`` module, or an ``ImportError`` that says how to install it."""
     try:
         import gymnasium
     except ImportError as err:
@@ -236,7 +237,7 @@ def from_env(env, features=None, *, discount: float = 0.9, reward: str = "auto")
 
 def make_world(env_id: str, *, env_kwargs: dict | None = None, features=None, discount: float = 0.9, reward="auto"):
     """``from_env(gymnasium.make(env_id, **env_kwargs), ...)`` (the environment is closed afterwards)."""
-    gymnasium = _require_gymnasium()
+    gymnasium = require_gymnasium()
     try:
         env = gymnasium.make(env_id, **(env_kwargs or {}))
     except Exception as err:  # gymnasium raises its own error types for unknown ids and bad kwargs

@@ -30,22 +30,12 @@ Chain method
 compiled program (``jax.lax.map`` over the chains, passed to :class:`numpyro.infer.MCMC` as its callable
 ``chain_method``): the chain is compiled once, and no ``vmap`` over the planning core. Every chain method
 runs inside the sampler's one compiled program, so NumPyro's per-step progress bars are never shown
-(:func:`fit_birl` prints its own lines). Measured on 2 CPU cores, 4 chains, wall times including compilation
-(before the whole run became one program; ``"mapped"`` draws and runs the same program as then):
-
-=====================================================  ==========  ==========  ==========
-run                                                      mapped    sequential  vectorized
-=====================================================  ==========  ==========  ==========
-paper's world, NUTS, 100 warm-up + 200 draws / chain      14.1 s      22.1 s    > 16 min
-paper's world, PolicyWalk, 1000 + 2000 steps / chain       5.2 s       9.7 s      22.9 s
-3x3 gridworld (gamma 0.5), NUTS, 300 + 1000 / chain        3.8 s      13.3 s       6.8 s
-=====================================================  ==========  ==========  ==========
-
-(the paper's world: 10x10 objectworld, 20 demos x 5 steps, K = 132 backups; the vectorized NUTS run was
-stopped after 16 minutes.) ``"sequential"`` puts one copy of the chain per chain into the program.
-``"vectorized"`` batches the planning core under ``vmap``, which hits a slow path on XLA:CPU: one 132-backup
-value iteration takes 0.27 ms for one reward but 6-7 ms for a batch of 2 or 4 (1.5 ms for 16); vectorized
-NUTS also waits for the longest trajectory of the batch at every draw. On a GPU ``"vectorized"`` may win:
+(:func:`fit_birl` prints its own lines). ``"mapped"`` was the fastest on the paper's world and on a small
+gridworld (docs/design.md section 12, "Measured choices"); ``"sequential"`` puts one copy of the chain per
+chain into the program.
+``"vectorized"`` batches the planning core under ``vmap``, which hits a slow path on XLA:CPU (design.md
+section 12); vectorized NUTS also waits for the longest trajectory of the batch at every draw. On a GPU
+``"vectorized"`` may win:
 measure. ``"parallel"`` needs one JAX device per chain (on CPU,
 ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` set before JAX starts, which psirl never does for
 you). The chain method can change NUTS draws at round-off level (the chains are chaotic), so it is recorded
@@ -73,22 +63,19 @@ from psirl.irl.birl_config import (
     CHAIN_METHODS,
     GUIDES,
     INFERENCES,
-    PLANNING_TOL,
     PRIORS,
     SAMPLERS,
     BIRLConfig,
-    planning_iterations,
 )
 from psirl.irl.policywalk import PolicyWalk, PolicyWalkState, metropolis_acceptance
 from psirl.mdp import Demos, TabularMDP, check_demos, check_features
+from psirl.planning import planning_iterations
 
 __all__ = [
     "SAMPLERS",
     "INFERENCES",
     "GUIDES",
     "PRIORS",
-    "PLANNING_TOL",
-    "planning_iterations",
     "CHAIN_METHODS",
     "CHAIN_METHOD",
     "PolicyWalkState",

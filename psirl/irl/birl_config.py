@@ -1,4 +1,4 @@
-"""The settings of a BIRL fit (:class:`BIRLConfig`) and the planning budget of its model; JAX-free.
+"""The settings of a BIRL fit (:class:`BIRLConfig`).
 
 :mod:`psirl.irl.birl` (MCMC) and :mod:`psirl.irl.birl_svi` (variational inference) both read them;
 :mod:`psirl.irl.birl` re-exports every name.
@@ -7,9 +7,9 @@
 from __future__ import annotations
 
 import dataclasses
-import math
 
 from psirl.config import option
+from psirl.planning import PLANNING_TOL
 
 __all__ = [
     "SAMPLERS",
@@ -18,8 +18,6 @@ __all__ = [
     "CHAIN_METHODS",
     "CHAIN_METHOD",
     "PRIORS",
-    "PLANNING_TOL",
-    "planning_iterations",
     "BIRLConfig",
 ]
 
@@ -37,24 +35,8 @@ CHAIN_METHODS = ("mapped", "sequential", "vectorized", "parallel")
 #: Prior families over each reward weight (:func:`psirl.models.birl.weight_prior`).
 PRIORS = ("normal", "laplace")
 
-#: Default chain method (measured on 2 CPU cores, 4 chains, the paper's world: see the module docstring).
+#: Default chain method (the fastest on the paper's world: :mod:`psirl.irl.birl`, docs/design.md section 12).
 CHAIN_METHOD = "mapped"
-
-
-#: Default ``gamma^K`` bound that fixes the number of value-iteration backups ``K`` per potential evaluation.
-PLANNING_TOL = 1e-6
-
-
-def planning_iterations(discount: float, tol: float = PLANNING_TOL) -> int:
-    """``K = ceil(log(tol) / log(gamma))``: backups after which ``gamma^K <= tol`` (1 when ``gamma = 0``)."""
-    gamma = float(discount)
-    if not 0.0 <= gamma < 1.0:
-        raise ValueError(f"discount must be in [0, 1), got {gamma}")
-    if not 0.0 < tol < 1.0:
-        raise ValueError(f"tol must be in (0, 1), got {tol}")
-    if gamma == 0.0:
-        return 1
-    return max(1, math.ceil(math.log(tol) / math.log(gamma) - 1e-9))
 
 
 # ----------------------------------------------------------------------------------------------- fitting

@@ -1,4 +1,4 @@
-"""A BIRL fit as an ``xarray.DataTree`` (:mod:`psirl.io` layout, built by ArviZ) and its diagnostics.
+"""A BIRL fit as an ``xarray.DataTree`` (:mod:`psirl.results` layout, built by ArviZ) and its diagnostics.
 
 :func:`birl_datatree` converts a :class:`psirl.irl.birl.BIRLResult`; :func:`mcmc_diagnostics` and
 :func:`evaluate_tree` read such a tree back (R-hat, ESS, divergences; EVD over the posterior draws);
@@ -12,10 +12,20 @@ import json
 import numpy as np
 import xarray as xr
 
+from psirl.io import demos_dataset
 from psirl.irl.birl import BIRLConfig
+from psirl.irl.birl_svi import (
+    ELBO_REL_TOL,
+    ELBO_WINDOW,
+    RESTART_AGREEMENT_NATS,
+    SVIResult,
+    elbo_change,
+    elbo_converged,
+)
 from psirl.jsonsafe import jsonsafe
 from psirl.mdp import Demos, TabularMDP
-from psirl.metrics import draws_summary
+from psirl.metrics import draws_summary, evd_function, evd_of_rewards
+from psirl.results import result_root_attrs, reward_draws
 
 __all__ = [
     "birl_datatree",
@@ -43,7 +53,7 @@ def _bind_numpyro_initialization() -> None:
 def birl_datatree(
     result, demos: Demos, features, *, seed=None, log_likelihood: bool = True, extra_attrs=None
 ) -> xr.DataTree:
-    """A BIRL fit as a DataTree (psirl.io layout): an MCMC :class:`BIRLResult` is built by
+    """A BIRL fit as a DataTree (:mod:`psirl.results` layout): an MCMC :class:`BIRLResult` is built by
     :func:`arviz.from_numpyro`; an SVI fit (:class:`psirl.irl.birl_svi.SVIResult`) by :func:`svi_datatree`.
 
     ``posterior``: ``W[chain, draw, weight]``; ``rewards``: ``reward[chain, draw, state] = features @ W``;
@@ -58,9 +68,6 @@ def birl_datatree(
     al. 2021; a chain stuck in a minor mode of the posterior shows up here).
     """
     import arviz as az
-
-    from psirl.io import _root_attrs, demos_dataset
-    from psirl.irl.birl_svi import SVIResult
 
     if isinstance(result, SVIResult):
         return svi_datatree(result, demos, features, seed=seed, log_likelihood=log_likelihood, extra_attrs=extra_attrs)
@@ -89,7 +96,7 @@ def birl_datatree(
         **(extra_attrs or {}),
     }
     groups = {
-        "/": xr.Dataset(attrs=_root_attrs("birl", result.config, seed, extra)),
+        "/": xr.Dataset(attrs=result_root_attrs("birl", result.config, seed, extra)),
         "posterior": posterior,
         "rewards": rewards,
         "sample_stats": sample_stats,
@@ -128,9 +135,6 @@ def svi_datatree(
     ``restarts_agreeing``, ``elbo_converged`` and ``converged`` (1 when the ELBO converged,
     :data:`psirl.irl.birl_svi.ELBO_REL_TOL`); R-hat and ESS do not apply (NaN).
     """
-    from psirl.io import _root_attrs, demos_dataset
-    from psirl.irl.birl_svi import ELBO_REL_TOL, RESTART_AGREEMENT_NATS, elbo_change, elbo_converged
-
     w = np.asarray(result.W)
     n_chain, n_draw = w.shape[:2]
     coords = {"chain": np.arange(n_chain), "draw": np.arange(n_draw)}
@@ -174,7 +178,7 @@ def svi_datatree(
         **(extra_attrs or {}),
     }
     groups = {
-        "/": xr.Dataset(attrs=_root_attrs("birl", result.config, seed, extra)),
+        "/": xr.Dataset(attrs=result_root_attrs("birl", result.config, seed, extra)),
         "posterior": posterior,
         "rewards": rewards,
         "sample_stats": sample_stats,
@@ -199,11 +203,9 @@ def svi_datatree(
 # ------------------------------------------------------------------------------------------- evaluation
 
 
-def draws_evd(mdp: TabularMDP, true_reward, rewards, *, chunk_size: int = 256) -> np.ndarray:
+def draws_evd(mdp: TabularMDP, true_reward, rewards, *, block_size: int = 256) -> np.ndarray:
     """``EVD.mean`` of each reward ``rewards[n, S]`` (:func:`psirl.metrics.evd_of_rewards`)."""
-    from psirl.metrics import evd_function, evd_of_rewards
-
-    return evd_of_rewards(evd_function(mdp, true_reward), rewards, chunk_size=chunk_size).mean
+    return evd_of_rewards(evd_function(mdp, true_reward), rewards, block_size=block_size).mean
 
 
 def _finite_or_none(x) -> float | None:
@@ -232,8 +234,6 @@ def mcmc_diagnostics(tree: xr.DataTree) -> dict:
 
 def evaluate_tree(mdp: TabularMDP, true_reward, tree: xr.DataTree) -> dict:
     """``evd_draws`` (mean, q05, q50, q95 of EVD over all posterior draws) and :func:`mcmc_diagnostics`."""
-    from psirl.io import reward_draws
-
     rewards = reward_draws(tree).values
     evd = draws_evd(mdp, true_reward, rewards.reshape(-1, rewards.shape[-1]))
     if is_svi(tree):
@@ -251,8 +251,6 @@ def svi_diagnostics(tree: xr.DataTree) -> dict:
     whether it converged, and how many restarts agreed with the kept one."""
     elbo = tree["elbo"]
     attrs = elbo.attrs
-    from psirl.irl.birl_svi import ELBO_WINDOW
-
     trace = np.asarray(elbo["elbo"].values)
     return {
         "approximation": tree.attrs.get("approximation"),

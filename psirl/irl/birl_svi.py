@@ -47,8 +47,9 @@ from numpyro.infer import SVI, Trace_ELBO, init_to_sample
 from numpyro.infer.autoguide import AutoDelta, AutoLowRankMultivariateNormal, AutoNormal
 from numpyro.infer.util import log_density
 
-from psirl.irl.birl_config import BIRLConfig, planning_iterations
+from psirl.irl.birl_config import BIRLConfig
 from psirl.mdp import Demos, TabularMDP
+from psirl.planning import planning_iterations
 
 __all__ = [
     "ELBO_WINDOW",

@@ -3,7 +3,9 @@
 Both maximise the maxent-form trajectory likelihood (psirl.likelihood) by gradient ascent; they differ only
 in the reward model: linear in the features for MaxEnt, an MLP (two sigmoid hidden layers by default) for
 Deep MaxEnt. The reward gradient is the analytic visitation difference, pulled back through the reward model
-by a vector-Jacobian product (for a linear model this is the classic feature-count difference).
+by a vector-Jacobian product (for a linear model this is the classic feature-count difference): the same
+pipeline SIRL's first stage ascends (:func:`psirl.irl.first_stage.reward_gradient`), here for one reward
+and every demo, with the same optax update (:mod:`psirl.irl.ascent`).
 
 Both ascend ``(1/n) log g(O | W)``, the average per-demonstration log-likelihood, by default
 (``gradient_scale="mean"``, as the widely used NumPy MaxEnt that the paper's baselines follow: it divides the
@@ -20,27 +22,22 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import optax
 
 from psirl import rewards
 from psirl.config import option
+from psirl.irl.ascent import OPTIMIZER_NAMES, OPTIMIZERS, ascent_step, make_optimizer
+from psirl.irl.first_stage import reward_gradient
 from psirl.likelihood import (
     GRADIENT_SCALE_HELP,
     GRADIENT_SCALES,
     check_gradient_scale,
     demo_counts,
     demo_scale,
-    maxent_reward_gradient,
     weighted_counts,
 )
 from psirl.mdp import Demos, TabularMDP, check_demos, check_features
 
-__all__ = ["PointFitConfig", "PointFitResult", "fit_point", "fit_maxent", "fit_deep_maxent", "make_optimizer"]
-
-
-OPTIMIZERS = {"sgd": optax.sgd, "adam": optax.adam}
-#: Names of the optimisers (:data:`OPTIMIZERS`).
-OPTIMIZER_NAMES = tuple(OPTIMIZERS)
+__all__ = ["PointFitConfig", "PointFitResult", "fit_point", "fit_maxent", "fit_deep_maxent"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,11 +69,6 @@ class PointFitConfig:
         check_gradient_scale(self.gradient_scale)
 
 
-def make_optimizer(name: str, learning_rate: float) -> optax.GradientTransformation:
-    """An optax optimiser by name (``sgd``: plain gradient steps, as in the paper's baselines)."""
-    return OPTIMIZERS[name](learning_rate)
-
-
 class PointFitResult(NamedTuple):
     """A point estimate: flat parameters, the reward they give, and the optimisation trace."""
 
@@ -106,7 +98,7 @@ def fit_point(
     features = jnp.asarray(check_features(features, mdp.n_states))
     demos = check_demos(demos, mdp)
     counts = demo_counts(demos, mdp.n_states, dtype=features.dtype)
-    ones = jnp.ones((demos.n_demos, 1), features.dtype)
+    ones = jnp.ones((demos.n_demos, 1), features.dtype)  # one reward, every demo
     empirical, starts = weighted_counts(counts, ones)
     scale = demo_scale(ones, config.gradient_scale)[0]  # 1/n or 1
     params0, unravel = rewards.flat(model, key)
@@ -139,11 +131,9 @@ def _ascend(model, unravel, config, mdp, features, empirical, starts, params0, n
 
     def epoch(carry, _):
         p, opt_state = carry
-        r, pullback = jax.vjp(reward_of, p)
-        g_r, log_g = maxent_reward_gradient(mdp, r, empirical, starts)
-        (g,) = pullback(g_r)
-        updates, opt_state = opt.update(-scale * g, opt_state, p)  # ascent
-        return (optax.apply_updates(p, updates), opt_state), (scale * log_g[0], jnp.linalg.norm(g) / n_steps)
+        g, log_g = reward_gradient(reward_of, mdp, p, empirical, starts)
+        p, opt_state = ascent_step(opt, g, opt_state, p, scale=scale)
+        return (p, opt_state), (scale * log_g[0], jnp.linalg.norm(g) / n_steps)
 
     (p, _), (ll, gn) = jax.lax.scan(epoch, (params0, opt.init(params0)), None, length=config.epochs)
     return p, ll, gn

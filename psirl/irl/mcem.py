@@ -2,14 +2,14 @@
 design.md section 7).
 
 The reward weights ``W`` follow a Gaussian mixture ``h(W | Theta2)``. Each MCEM iteration ``t``
-(:func:`step`):
+(the ``step`` of :func:`build_step`):
 
 1. draws ``W_i ~ h(. | Theta2^t)``, ``i = 1..N_t`` (:mod:`psirl.mixture`), and for each ``i`` a uniform
    random subset ``O_i`` of ``ceil(eps * n)`` demos (:func:`subset_size`, :func:`draw_subsets`);
-2. first stage, :func:`first_stage_ascent`: ``W_i^m``, ``m`` gradient-ascent steps of rate ``lambda`` on
+2. first stage, :class:`~psirl.irl.ascent.Ascent`: ``W_i^m``, ``m`` gradient-ascent steps of rate ``lambda`` on
    ``(1/|O_i|) log g(O_i | W)``, the average per-demonstration log-likelihood (``gradient_scale="mean"``, the
    default; ``"sum"``: on ``log g(O_i | W)``, design.md section 6) for all ``i`` at once;
-3. second stage, :func:`fit_em`: EM fit of the K-component mixture to ``{W_i^m}``, warm-started from
+3. second stage, :func:`second_stage`: EM fit of the K-component mixture to ``{W_i^m}``, warm-started from
    ``Theta2^t``;
 4. the stopping statistic, :func:`mcem_relative_change`:
    ``max_j |Theta^t_j - Theta^{t-1}_j| / (|Theta^t_j| + delta)``;
@@ -21,9 +21,11 @@ Sigma) — or (alpha, mu) with ``stop_on="alpha_mu"`` — in the fixed component
 warm-started from the previous mixture, so component ``k`` keeps its identity from one iteration to the next;
 no relabelling is done, and the rule compares components index by index.
 
-:func:`init` and :func:`step` are pure: no clock, no host synchronisation; :class:`MCEMInfo`'s numbers are
-JAX scalars and its two timing fields are NaN. The driver :func:`psirl.irl.sirl.fit` runs the loop and owns
-the timing, progress display, checkpoint I/O and the EVD hook.
+BlackJAX-style kernels: :func:`init` gives the :class:`MCEMState` (which carries its key) and
+:func:`build_step` ``(stage, config)`` gives ``step(state) -> (state, info)``, whose inputs and outputs are
+arrays and NamedTuples: no clock, no thread pool, no wait for the device. The driver
+:func:`psirl.irl.sirl.fit` runs the loop and owns the threads the first stage's blocks run on, the host
+synchronisation, the timing, the progress display, checkpoint I/O and the EVD hook.
 
 Divergence is reported as data in :class:`MCEMInfo`: ``n_nonfinite`` first-stage samples (dropped from EM),
 ``n_falling`` samples whose ``log g`` fell during their m-step ascent (the step is too large for the
@@ -37,6 +39,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import jax
@@ -44,18 +47,19 @@ import jax.numpy as jnp
 
 from psirl import mixture as gmm
 from psirl.config import option
-from psirl.irl.first_stage import DEFAULT_CHUNK, Ascent, FirstStage
+from psirl.irl.ascent import Ascent
+from psirl.irl.first_stage import FirstStage
 from psirl.likelihood import GRADIENT_SCALE_HELP, GRADIENT_SCALES
+from psirl.memory import MAX_BLOCK
 
 __all__ = [
     "SIRLConfig",
     "MCEMState",
     "MCEMInfo",
     "init",
-    "step",
-    "first_stage_ascent",
+    "build_step",
     "count_falling",
-    "fit_em",
+    "second_stage",
     "mcem_relative_change",
     "next_sample_size",
     "subset_size",
@@ -129,18 +133,34 @@ class SIRLConfig:
 
 
 class MCEMState(NamedTuple):
-    """The resumable state of the MCEM loop (it carries its own key)."""
+    """The resumable state of the MCEM loop (it carries its own key).
+
+    Attributes
+    ----------
+    key : jax.Array
+        The key the next iteration splits.
+    mixture : GaussianMixture
+        ``Theta2^t``.
+    n_samples : int32 scalar
+        ``N_t``, the next iteration's Monte Carlo sample size.
+    iteration : int32 scalar
+        ``t``, iterations done.
+    stable_count : int32 scalar
+        Consecutive iterations with the stopping statistic under ``eps_mcem``.
+    converged : bool scalar
+        ``stable_count >= n_consecutive``.
+    """
 
     key: jax.Array
-    mixture: gmm.GaussianMixture  # Theta2^t
-    n_samples: int  # N_t
-    iteration: int  # t
-    stable_count: int  # consecutive iterations under eps_mcem
-    converged: bool
+    mixture: gmm.GaussianMixture
+    n_samples: jax.Array
+    iteration: jax.Array
+    stable_count: jax.Array
+    converged: jax.Array
 
 
 class MCEMInfo(NamedTuple):
-    """What one MCEM iteration measured (trouble reported as data).
+    """What one MCEM iteration measured (trouble reported as data; every field a JAX scalar).
 
     ``mean_log_likelihood`` is the mean over the (finite) samples of ``log g`` at the start of their last
     ascent step, on the config's gradient scale (per demonstration for ``"mean"``). ``n_nonfinite``: samples
@@ -151,18 +171,16 @@ class MCEMInfo(NamedTuple):
     lie far outside every component: EM then keeps the previous mixture).
     """
 
-    n_samples: int
-    relative_change: float
-    mean_log_likelihood: float
-    em_iterations: int
-    em_converged: bool
-    n_empty: int
-    n_nonfinite: int
-    wall_time: float
-    first_stage_time: float  # seconds in the m-step ascent (part of wall_time)
-    n_falling: int = 0
-    em_degenerate: int = 0
-    em_log_likelihood: float = math.nan
+    n_samples: jax.Array
+    relative_change: jax.Array
+    mean_log_likelihood: jax.Array
+    em_iterations: jax.Array
+    em_converged: jax.Array
+    n_empty: jax.Array
+    n_nonfinite: jax.Array
+    n_falling: jax.Array
+    em_degenerate: jax.Array
+    em_log_likelihood: jax.Array
 
 
 #: A sample's ascent counts as falling when its log g dropped by more than this fraction of ``|log g|`` plus
@@ -210,54 +228,9 @@ def _mixture_change(new, old, stop_on, delta):
     return jnp.max(jnp.abs(flat_new - flat_old) / (jnp.abs(flat_new) + delta))
 
 
-def first_stage_ascent(
-    stage: FirstStage,
-    params: jax.Array,
-    demo_weights: jax.Array,
-    *,
-    m_steps: int,
-    learning_rate: float,
-    gradient_scale: str = "mean",
-    ascent: Any = None,
-    n_valid: int | None = None,
-):
-    """The first stage ``W_i^m``: ``m`` steps ``W <- W + lambda * grad c_i log g(O_i | W)`` from each
-    ``W_i^0``, with ``c_i = 1/|O_i|`` (``gradient_scale="mean"``) or 1 (``"sum"``).
-
-    Parameters
-    ----------
-    stage : FirstStage
-        The batched likelihood gradient.
-    params : float[N, P]
-        The starts ``W_i^0`` (draws from the current mixture).
-    demo_weights : float[n, N]
-        0/1 indicators of each sample's demo subset ``O_i``.
-    m_steps, learning_rate
-        ``m`` and ``lambda``.
-    gradient_scale : {"mean", "sum"}
-        The scale of the ascended log-likelihood.
-    ascent : Ascent, optional
-        The compiled ascent for ``(stage, m_steps, learning_rate, gradient_scale)`` (a loop passes the same one
-        each call to avoid recompiling); built here when not given.
-    n_valid : int, optional
-        Only the first ``n_valid`` samples are wanted (:meth:`Ascent.__call__`): MCEM passes arrays of a fixed
-        capacity, so every iteration reuses one compilation.
-
-    Returns
-    -------
-    AscentResult
-        ``(W^m[N, P], log_g[N], n_nonfinite, log_g_start[N])`` (:class:`~psirl.irl.first_stage.AscentResult`);
-        ``log_g`` is the log-likelihood at the start of the last step, ``log_g_start`` at ``W^0``, both on the
-        gradient scale.
-    """
-    if ascent is None:
-        options = dict(m_steps=m_steps, learning_rate=learning_rate, gradient_scale=gradient_scale)
-        with Ascent(stage, **options) as owned:
-            return owned(params, demo_weights, n_valid=n_valid)
-    return ascent(params, demo_weights, n_valid=n_valid)
-
-
-def fit_em(samples: jax.Array, sample_weight: jax.Array, init_mixture: gmm.GaussianMixture, config: SIRLConfig):
+def second_stage(
+    samples: jax.Array, sample_weight: jax.Array, init_mixture: gmm.GaussianMixture, config: SIRLConfig
+) -> tuple[gmm.GaussianMixture, gmm.EMInfo]:
     """The second stage: EM fit of the K-component mixture to the weighted samples ``W^m``, warm-started from
     ``init_mixture`` (``Theta2^t``), with the config's covariance type, iteration cap, tolerance and
     regularisation. Rows of weight 0 (padding, non-finite samples) do not count. Returns
@@ -279,7 +252,8 @@ def init(key: jax.Array, *, n_params: int, config: SIRLConfig = SIRLConfig()) ->
     mix = gmm.init_mixture(
         k_init, n_components=config.n_components, n_features=int(n_params), init_scale=config.init_scale
     )
-    return MCEMState(key, mix, int(config.n0), 0, 0, False)
+    zero = jnp.zeros((), jnp.int32)
+    return MCEMState(key, mix, jnp.asarray(config.n0, jnp.int32), zero, zero, jnp.zeros((), bool))
 
 
 @jax.jit
@@ -308,11 +282,11 @@ def _usable(w_m, log_g, log_g_start, n):
     return x, fitted.astype(w_m.dtype), jnp.sum(valid & ~finite), mean_log_g, _count_falling(log_g, log_g_start, fitted)
 
 
-def capacity(n_samples: int, config: SIRLConfig, ascent: Ascent) -> int:
-    """Rows of every iteration's arrays: ``max(N_t, n_max)`` rounded up to whole blocks
+def capacity(config: SIRLConfig, ascent: Ascent) -> int:
+    """Rows of every iteration's arrays: ``n_max`` (``N_t <= n_max``) rounded up to whole blocks
     (:meth:`Ascent.padded_size`). A fixed size makes the draws, the first stage's bookkeeping and EM one
     compilation each for the whole run; rows past ``N_t`` have weight 0 (and past its blocks, no ascent)."""
-    return ascent.padded_size(max(int(n_samples), int(config.n_max)))
+    return ascent.padded_size(int(config.n_max))
 
 
 def draw(
@@ -320,15 +294,15 @@ def draw(
 ):
     """``size`` weight draws ``W[size, P]`` from the mixture and a demo subset ``[n_demos, size]`` for each.
 
-    Drawn in blocks of :data:`~psirl.irl.first_stage.DEFAULT_CHUNK` (``size`` must be a multiple), block ``b``
+    Drawn in blocks of :data:`~psirl.memory.MAX_BLOCK` (``size`` must be a multiple), block ``b``
     from ``fold_in(key, b)``: the first rows do not depend on ``size``, so the draws of an iteration do not
     depend on the capacity (nor on ``n_max``). ``n_valid``: only the blocks covering the first ``n_valid`` rows
     are drawn (the rest are 0, with empty subsets); one compilation serves every ``n_valid``."""
-    if size % DEFAULT_CHUNK:
-        raise ValueError(f"draw: size {size} is not a multiple of {DEFAULT_CHUNK}")
-    n_blocks = size // DEFAULT_CHUNK
+    if size % MAX_BLOCK:
+        raise ValueError(f"draw: size {size} is not a multiple of {MAX_BLOCK}")
+    n_blocks = size // MAX_BLOCK
     if n_valid is not None:
-        n_blocks = min(n_blocks, -(-int(n_valid) // DEFAULT_CHUNK))
+        n_blocks = min(n_blocks, -(-int(n_valid) // MAX_BLOCK))
     return _draw(key, mixture, int(size), int(n_demos), int(subset), n_blocks)
 
 
@@ -337,9 +311,9 @@ def _draw(key, mixture, size, n_demos, subset, n_blocks):
     def body(b, buffers):
         w, weights = buffers
         k_draw, k_subset = jax.random.split(jax.random.fold_in(key, b))
-        w_b = gmm.sample(k_draw, mixture, DEFAULT_CHUNK)
-        s_b = draw_subsets(k_subset, n_demos, DEFAULT_CHUNK, subset)
-        start = b * DEFAULT_CHUNK
+        w_b = gmm.sample(k_draw, mixture, MAX_BLOCK)
+        s_b = draw_subsets(k_subset, n_demos, MAX_BLOCK, subset)
+        start = b * MAX_BLOCK
         return (
             jax.lax.dynamic_update_slice_in_dim(w, w_b.astype(w.dtype), start, axis=0),
             jax.lax.dynamic_update_slice_in_dim(weights, s_b, start, axis=1),
@@ -350,63 +324,75 @@ def _draw(key, mixture, size, n_demos, subset, n_blocks):
     return jax.lax.fori_loop(0, n_blocks, body, init)
 
 
-def step(
-    state: MCEMState, stage: FirstStage, *, config: SIRLConfig = SIRLConfig(), ascent: Any = None
-) -> tuple[MCEMState, MCEMInfo]:
-    """One MCEM iteration: draws, :func:`first_stage_ascent`, :func:`fit_em`, :func:`mcem_relative_change`,
-    :func:`next_sample_size`.
+def build_step(
+    stage: FirstStage, config: SIRLConfig = SIRLConfig(), *, ascent: Ascent | None = None, map_blocks: Any = map
+) -> Callable[[MCEMState], tuple[MCEMState, MCEMInfo]]:
+    """The MCEM kernel: ``step(state) -> (state, info)``, one iteration of draws (:func:`draw`), first stage,
+    :func:`second_stage`, :func:`mcem_relative_change` and :func:`next_sample_size`.
 
-    Pure: it reads no clock and does not wait for the device, so the returned state's ``stable_count`` and
-    ``converged`` and the info's numbers are JAX scalars (the info's ``wall_time`` and ``first_stage_time``
-    are NaN: the driver :func:`psirl.irl.sirl.fit` measures them). ``ascent`` is the compiled first stage;
-    pass the same one on every call (``fit`` does) to avoid recompiling. ``state.n_samples`` stays a Python
-    int: it fixes array shapes.
+    Parameters
+    ----------
+    stage : FirstStage
+        The batched likelihood gradient.
+    config : SIRLConfig
+    ascent : Ascent, optional
+        The compiled first stage, built here when not given (pass one to share a compilation across fits,
+        :func:`~psirl.irl.ascent.share_ascent`); its ``m_steps``, learning rate and gradient scale must be
+        the config's.
+    map_blocks : callable, optional
+        How the first stage's sample blocks run (:meth:`Ascent.__call__`): the built-in ``map`` (one after
+        another) by default; the driver passes a thread pool's (:func:`~psirl.irl.ascent.block_map`).
+
+    ``step`` reads no clock and does not wait for the device: the new state's and the info's numbers are JAX
+    scalars. Every iteration's arrays have one size (:func:`capacity`), so the run compiles each function once;
+    the state's ``N_t`` is read on the host only to choose how many sample blocks to run.
     """
-    owned = ascent is None
-    if owned:
+    if ascent is None:
         ascent = Ascent(
             stage, m_steps=config.m_steps, learning_rate=config.learning_rate, gradient_scale=config.gradient_scale
         )
-    key, k_step = jax.random.split(state.key)
-    n = int(state.n_samples)
-    # every iteration's arrays have one size (the capacity): N_t rows are used, the rest are real draws that
-    # get weight 0, so the run compiles each function once
-    size = capacity(n, config, ascent)
-    w, weights = draw(k_step, state.mixture, size, stage.n_demos, subset_size(stage.n_demos, config.eps), n_valid=n)
-    w_m, log_g, _, log_g_start = first_stage_ascent(
-        stage,
-        w,
-        weights,
-        m_steps=config.m_steps,
-        learning_rate=config.learning_rate,
-        gradient_scale=config.gradient_scale,
-        ascent=ascent,
-        n_valid=n,
-    )
-    if owned:
-        ascent.close()  # its worker threads (the results are already computed: Ascent waits for its blocks)
-    x, weight, n_bad, mean_log_g, n_falling = _usable(w_m, log_g, log_g_start, n)
-    new_mixture, em_info = fit_em(x, weight, state.mixture, config)
-    change = mcem_relative_change(new_mixture, state.mixture, config.delta, stop_on=config.stop_on)
-    stable = jnp.where(change < config.eps_mcem, state.stable_count + 1, 0)
-    info = MCEMInfo(
-        n_samples=n,
-        relative_change=change,
-        mean_log_likelihood=mean_log_g,
-        em_iterations=em_info.n_iter,
-        em_converged=em_info.converged,
-        n_empty=em_info.n_empty,
-        n_nonfinite=n_bad + em_info.n_nonfinite,
-        wall_time=math.nan,
-        first_stage_time=math.nan,
-        n_falling=n_falling,
-        em_degenerate=em_info.n_degenerate,
-        em_log_likelihood=em_info.log_likelihood,
-    )
-    new_state = MCEMState(
-        key, new_mixture, next_sample_size(n, config), state.iteration + 1, stable, stable >= config.n_consecutive
-    )
-    return new_state, info
+    wanted = (config.m_steps, config.learning_rate, config.gradient_scale)
+    given = (ascent.m_steps, ascent.learning_rate, ascent.gradient_scale)
+    if given != wanted:
+        raise ValueError(
+            f"the ascent runs (m_steps, learning_rate, gradient_scale) = {given}, the config asks {wanted}"
+        )
+    size = capacity(config, ascent)
+    subset = subset_size(stage.n_demos, config.eps)
+
+    def step(state: MCEMState) -> tuple[MCEMState, MCEMInfo]:
+        key, k_step = jax.random.split(state.key)
+        n = int(state.n_samples)  # fixes how many sample blocks run, not an array shape
+        # N_t rows are used, the rest are real draws that get weight 0
+        w, weights = draw(k_step, state.mixture, size, stage.n_demos, subset, n_valid=n)
+        w_m, log_g, _, log_g_start = ascent(w, weights, n_valid=n, map_blocks=map_blocks)
+        x, weight, n_bad, mean_log_g, n_falling = _usable(w_m, log_g, log_g_start, n)
+        new_mixture, em_info = second_stage(x, weight, state.mixture, config)
+        change = mcem_relative_change(new_mixture, state.mixture, config.delta, stop_on=config.stop_on)
+        stable = jnp.where(change < config.eps_mcem, state.stable_count + 1, 0).astype(jnp.int32)
+        info = MCEMInfo(
+            n_samples=jnp.asarray(n, jnp.int32),
+            relative_change=change,
+            mean_log_likelihood=mean_log_g,
+            em_iterations=em_info.n_iter,
+            em_converged=em_info.converged,
+            n_empty=em_info.n_empty,
+            n_nonfinite=n_bad + em_info.n_nonfinite,
+            n_falling=n_falling,
+            em_degenerate=em_info.n_degenerate,
+            em_log_likelihood=em_info.log_likelihood,
+        )
+        new_state = MCEMState(
+            key,
+            new_mixture,
+            jnp.asarray(next_sample_size(n, config), jnp.int32),
+            jnp.asarray(state.iteration, jnp.int32) + 1,
+            stable,
+            stable >= config.n_consecutive,
+        )
+        return new_state, info
+
+    return step
 
 
 def mixture_mean(mixture: gmm.GaussianMixture) -> jax.Array:

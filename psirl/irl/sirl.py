@@ -1,10 +1,12 @@
 """Stochastic IRL by Monte Carlo EM (paper Section 3, Algorithm 1; design.md section 7): the driver.
 
 The MCEM iteration itself is a set of pure kernels in :mod:`psirl.irl.mcem` (re-exported here): one per
-equation — :func:`first_stage_ascent` (``W^m``), :func:`fit_em` (second stage), :func:`mcem_relative_change`
-(stopping statistic), :func:`next_sample_size` (``N_t``) — and :func:`init` / :func:`step` over
-:class:`MCEMState` (which carries its key). :func:`fit` is the driver: the loop to the stopping rule, the
-timing of each iteration, the progress display, checkpoint I/O, the EVD hook and the history.
+equation — the first stage (:class:`~psirl.irl.ascent.Ascent`, ``W^m``), :func:`second_stage` (EM),
+:func:`mcem_relative_change` (stopping statistic), :func:`next_sample_size` (``N_t``) — and :func:`init` /
+:func:`build_step` over :class:`MCEMState` (which carries its key). :func:`fit` is the driver: the loop to the
+stopping rule, the threads the first stage's blocks run on, the one host synchronisation per iteration, the
+timing of each iteration (its ``wall_time`` and ``first_stage_time`` history columns), the progress display,
+checkpoint I/O, the EVD hook and the history.
 
 Divergence: the kernels report it as data (:class:`MCEMInfo` ``n_nonfinite``, ``n_falling``,
 ``em_degenerate``, ``em_log_likelihood``); :func:`fit` stops with a :class:`DivergenceError` (naming the
@@ -26,24 +28,25 @@ import jax.numpy as jnp
 import numpy as np
 
 from psirl import mixture as gmm
-from psirl.io import checkpoint_lock, fingerprint, resume_checkpoint, save_checkpoint
-from psirl.irl.first_stage import Ascent, FirstStage
+from psirl.files import fingerprint
+from psirl.irl.ascent import Ascent, block_map, share_ascent
+from psirl.irl.first_stage import FirstStage
 from psirl.irl.mcem import (
     MCEMInfo,
     MCEMState,
     SIRLConfig,
+    build_step,
     capacity,
     draw,
     draw_subsets,
-    first_stage_ascent,
-    fit_em,
     init,
     mcem_relative_change,
     mixture_mean,
     next_sample_size,
-    step,
+    second_stage,
     subset_size,
 )
+from psirl.irl.sirl_io import checkpoint_lock, resume_checkpoint, save_checkpoint
 
 __all__ = [
     "SIRLConfig",
@@ -52,10 +55,9 @@ __all__ = [
     "MCEMInfo",
     "SIRLResult",
     "init",
-    "step",
+    "build_step",
     "fit",
-    "first_stage_ascent",
-    "fit_em",
+    "second_stage",
     "mcem_relative_change",
     "next_sample_size",
     "subset_size",
@@ -131,43 +133,39 @@ def _divergence(state: MCEMState, info: MCEMInfo, config: SIRLConfig) -> str | N
     )
 
 
-class _TimedAscent:
-    """An :class:`Ascent` that waits for its result and records how long the last call took (the driver's
-    ``first_stage_time``; the kernels themselves read no clock)."""
+class IterationRecord(NamedTuple):
+    """One MCEM iteration as the driver records it: the kernel's :class:`MCEMInfo` on the host (Python
+    numbers) and the driver's own clock readings."""
 
-    def __init__(self, ascent: Ascent):
-        self.ascent = ascent
-        self.seconds = float("nan")
+    info: dict
+    wall_time: float  # seconds of the whole iteration
+    first_stage_time: float  # seconds in the m-step ascent (part of wall_time)
 
-    def padded_size(self, n: int) -> int:
-        return self.ascent.padded_size(n)
 
-    def __call__(self, params, demo_weights, *, n_valid=None):
+def _timed(map_blocks):
+    """``map_blocks`` that also records how long its last call took (the first stage's blocks; each block
+    waits for its result, so the map's time is the first stage's)."""
+
+    def run(fn, items):
         t0 = time.perf_counter()
-        out = jax.block_until_ready(self.ascent(params, demo_weights, n_valid=n_valid))
-        self.seconds = time.perf_counter() - t0
+        out = list(map_blocks(fn, items))
+        run.seconds += time.perf_counter() - t0
         return out
 
+    run.seconds = 0.0
+    return run
 
-def _on_host(state: MCEMState, info: MCEMInfo, t0: float, first_stage_time: float):
-    """``step``'s JAX scalars as Python numbers (the one host synchronisation of an iteration), with the
-    iteration's wall time since ``t0`` (``time.perf_counter``) and its first-stage time."""
-    state = state._replace(stable_count=int(state.stable_count), converged=bool(state.converged))
-    info = MCEMInfo(
-        n_samples=int(info.n_samples),
-        relative_change=float(info.relative_change),
-        mean_log_likelihood=float(info.mean_log_likelihood),
-        em_iterations=int(info.em_iterations),
-        em_converged=bool(info.em_converged),
-        n_empty=int(info.n_empty),
-        n_nonfinite=int(info.n_nonfinite),
-        first_stage_time=float(first_stage_time),
-        wall_time=0.0,
-        n_falling=int(info.n_falling),
-        em_degenerate=int(info.em_degenerate),
-        em_log_likelihood=float(info.em_log_likelihood),
+
+def _on_host(state: MCEMState, info: MCEMInfo) -> tuple[MCEMState, MCEMInfo]:
+    """The step's JAX scalars as Python numbers: the one host synchronisation of an iteration."""
+    state = state._replace(
+        n_samples=int(state.n_samples),
+        iteration=int(state.iteration),
+        stable_count=int(state.stable_count),
+        converged=bool(state.converged),
     )
-    return state, info._replace(wall_time=time.perf_counter() - t0)
+    kinds = {"em_converged": bool, "relative_change": float, "mean_log_likelihood": float, "em_log_likelihood": float}
+    return state, MCEMInfo(**{k: kinds.get(k, int)(v) for k, v in info._asdict().items()})
 
 
 def _progress(enabled: bool | None, gradient_scale: str = "mean"):
@@ -177,11 +175,11 @@ def _progress(enabled: bool | None, gradient_scale: str = "mean"):
         return lambda *_: None
     label = "log g/demo" if gradient_scale == "mean" else "log g"
 
-    def show(t, info: MCEMInfo, extra: str):
+    def show(t, info: MCEMInfo, extra: str, seconds: float):
         falling = f"  falling={info.n_falling}" if info.n_falling else ""
         print(
             f"[sirl] iter {t:3d}  N_t={info.n_samples:5d}  change={info.relative_change:9.3g}  "
-            f"{label}={info.mean_log_likelihood:10.4g}{falling}{extra}  ({info.wall_time:.2f}s)",
+            f"{label}={info.mean_log_likelihood:10.4g}{falling}{extra}  ({seconds:.2f}s)",
             file=sys.stderr,
         )
 
@@ -226,7 +224,7 @@ def fit(
         config, a resumed run gives the same result as an uninterrupted one. A checkpoint of another run
         (other world, demos, model, config or key) is refused, naming what differs; a raised
         ``max_iterations`` extends the run (said on stderr with ``progress``). A checkpoint in use by another
-        running fit is refused (:func:`psirl.io.checkpoint_lock`).
+        running fit is refused (:func:`psirl.irl.sirl_io.checkpoint_lock`).
     identity : dict, optional
         Named parts of what determines the run beyond the first stage's arrays, config and key (e.g. the
         world, the demos and a model description), added to the checkpoint's fingerprint.
@@ -234,15 +232,14 @@ def fit(
         ``notify(message)`` receives one-line notices such as resuming (and extending) a checkpoint; by
         default they are printed to stderr with the progress lines.
     memory_budget : int or str, optional
-        Bytes (or ``"4GiB"``) the first stage's sample blocks may use (:class:`~psirl.irl.first_stage.Ascent`;
+        Bytes (or ``"4GiB"``) the first stage's sample blocks may use (:class:`~psirl.irl.ascent.Ascent`;
         default half the available memory, at most 2 GiB). It sets the block size, not the result: draws are made
-        in whole blocks of :data:`~psirl.irl.first_stage.DEFAULT_CHUNK` whatever the budget, and blocks of 32
+        in whole blocks of :data:`~psirl.memory.MAX_BLOCK` whatever the budget, and blocks of 32
         or more samples give bit-identical ascents (:data:`psirl.memory.MIN_PARALLEL_BLOCK`).
     ascent : Ascent, optional
         A compiled first stage to reuse, e.g. from an earlier fit on another world with the same reward model
-        (:meth:`~psirl.irl.first_stage.Ascent.bind` is applied to ``stage``; its ``m_steps``, learning rate and
-        gradient scale must be the config's). The caller keeps it open; by default ``fit`` builds and closes
-        its own, compiling once per fit.
+        (:func:`~psirl.irl.ascent.share_ascent` is applied to ``stage``; its ``m_steps``, learning rate and
+        gradient scale must be the config's); by default ``fit`` builds its own, compiling once per fit.
     """
     with checkpoint_lock(checkpoint):  # two runs must not share a checkpoint
         return _fit(
@@ -261,18 +258,12 @@ def fit(
         )
 
 
-def _own_ascent(stage: FirstStage, config: SIRLConfig, memory_budget, ascent: Ascent | None):
-    """The fit's Ascent: ``ascent`` bound to ``stage`` (sharing its compiled function) or a new one."""
+def _own_ascent(stage: FirstStage, config: SIRLConfig, memory_budget, ascent: Ascent | None) -> Ascent:
+    """The fit's Ascent: ``ascent`` shared onto ``stage`` (its compiled function) or a new one."""
     if ascent is None:
         options = dict(m_steps=config.m_steps, learning_rate=config.learning_rate, memory_budget=memory_budget)
         return Ascent(stage, gradient_scale=config.gradient_scale, **options)
-    wanted = (config.m_steps, config.learning_rate, config.gradient_scale)
-    given = (ascent.m_steps, ascent.learning_rate, ascent.gradient_scale)
-    if given != wanted:
-        raise ValueError(
-            f"fit: the ascent runs (m_steps, learning_rate, gradient_scale) = {given}, the config asks {wanted}"
-        )
-    return ascent.bind(stage)  # a new thread pool, closed with the fit; the compiled function stays shared
+    return share_ascent(ascent, stage)
 
 
 def _fit(key, stage, *, config, evd_fn, progress, state, callback, checkpoint, identity, notify, memory_budget, ascent):
@@ -300,30 +291,32 @@ def _fit(key, stage, *, config, evd_fn, progress, state, callback, checkpoint, i
     elif state is None:
         state = init(k_init, n_params=stage.n_params, config=config)
     show = _progress(progress, config.gradient_scale)
-    with _own_ascent(stage, config, memory_budget, ascent) as compiled:
-        timed = _TimedAscent(compiled)
+    compiled = _own_ascent(stage, config, memory_budget, ascent)
+    with block_map(compiled) as pool_map:
+        timed = _timed(pool_map)
+        step = build_step(stage, config, ascent=compiled, map_blocks=timed)
         while not state.converged and state.iteration < config.max_iterations:
-            t0 = time.perf_counter()
+            t0, timed.seconds = time.perf_counter(), 0.0
             previous = state
-            state, info = step(state, stage, config=config, ascent=timed)
-            state, info = _on_host(state, info, t0, timed.seconds)
+            state, info = _on_host(*step(state))
+            record = IterationRecord(info._asdict(), time.perf_counter() - t0, timed.seconds)
             trouble = _divergence(state, info, config)
             if trouble is not None:  # stop at the first non-finite mixture; the checkpoint keeps the last good one
                 raise DivergenceError(trouble, iteration=state.iteration, info=info, state=previous, history=rows)
-            row = info._asdict()
+            row = {**record.info, "wall_time": record.wall_time, "first_stage_time": record.first_stage_time}
             row["evd_mixture_mean"] = float(evd_fn(mixture_mean(state.mixture))) if evd_fn is not None else np.nan
             row["stable_count"] = state.stable_count
             rows.append(row)
             extra = f"  EVD={row['evd_mixture_mean']:.4g}" if evd_fn is not None else ""
-            show(state.iteration, info, extra)
+            show(state.iteration, info, extra, record.wall_time)
             if checkpoint is not None:
                 save_checkpoint(checkpoint, state, rows, config_dict, fingerprint=run_id)
             if callback is not None:
                 callback(state, info)
-        # the posterior draws: the first n_draws rows of one iteration's draw (the same compiled function)
-        size = max(capacity(state.n_samples, config, compiled), compiled.padded_size(config.n_draws))
-        subset = subset_size(stage.n_demos, config.eps)
-        draws = draw(k_draws, state.mixture, size, stage.n_demos, subset, n_valid=config.n_draws)[0]
+    # the posterior draws: the first n_draws rows of one iteration's draw (the same compiled function)
+    size = max(capacity(config, compiled), compiled.padded_size(config.n_draws))
+    subset = subset_size(stage.n_demos, config.eps)
+    draws = draw(k_draws, state.mixture, size, stage.n_demos, subset, n_valid=config.n_draws)[0]
     history = {k: np.asarray([r[k] for r in rows]) for k in rows[0]} if rows else {}
     draws = draws[: config.n_draws]
     return SIRLResult(state.mixture, bool(state.converged), history, draws, state, config_dict)

@@ -1,17 +1,16 @@
-"""The commands for the user's own problem (issue 11): gymnasium worlds, recorded episodes, train / held-out
-splits, held-out evaluation without a true reward, comparing fits, choosing SIRL's number of components.
+"""Held-out evaluation on the command line: ``psirl split``, the held-out metrics of ``psirl evaluate --demos``,
+``psirl compare-fits``, and choosing SIRL's number of components by held-out score (``psirl fit sirl
+--components K[,K...] --select heldout``).
 
 ::
 
-    psirl world --gym FrozenLake-v1 --gym-kwargs '{"map_name": "8x8", "is_slippery": true}' --out world.nc
-    psirl demos world.nc --from-episodes episodes.json --out demos.nc
     psirl split demos.nc --test-fraction 0.25 --seed 0 --out-train train.nc --out-test test.nc
     psirl fit sirl world.nc train.nc --components 1,2,3 --select heldout --heldout test.nc --out sirl.nc
     psirl evaluate world.nc sirl.nc --demos test.nc [--json]
     psirl compare-fits maxent.nc sirl.nc birl.nc --world world.nc --demos test.nc [--json]
 
-Held-out metrics: :mod:`psirl.heldout`. A world without a true reward (``psirl world --gym ... --gym-reward
-none``) has no EVD; ``evaluate`` then needs ``--demos``.
+Held-out metrics: :mod:`psirl.heldout`. A world without a true reward has no EVD
+(:func:`psirl.cli.user_worlds.has_true_reward`); ``evaluate`` then needs ``--demos``.
 """
 
 from __future__ import annotations
@@ -21,18 +20,18 @@ import json
 import math
 from pathlib import Path
 
-from psirl.choices import GYM_REWARDS
-from psirl.cli.options import UsageError, _add_seed, _log
+from psirl.cli.options import UsageError, add_seed, check_world_fits_result, log_progress
+from psirl.cli.user_worlds import has_true_reward
 
 __all__ = [
-    "add_world_gym_arguments",
+    "SELECT_CRITERIA",
+    "HELDOUT_KEYS",
     "add_split_parser",
+    "heldout_metrics_of",
+    "load_heldout",
     "add_compare_fits_parser",
     "components_list",
-    "has_true_reward",
-    "world_from_gym",
-    "demos_from_episodes",
-    "heldout_metrics_of",
+    "add_select_arguments",
     "select_components",
 ]
 
@@ -40,71 +39,11 @@ __all__ = [
 SELECT_CRITERIA = ("heldout",)
 
 
-def has_true_reward(world) -> bool:
-    """False for worlds built without a reward (``settings["has_true_reward"] = False``)."""
-    return bool(world.settings.get("has_true_reward", True))
-
-
-# -------------------------------------------------------------------------------------------------- world
-
-
-def add_world_gym_arguments(parser: argparse.ArgumentParser) -> None:
-    add = parser.add_argument
-    add(
-        "--gym",
-        default=None,
-        metavar="ENV_ID",
-        help="build the world from a gymnasium environment's tabular model (env.unwrapped.P), e.g. FrozenLake-v1, "
-        "Taxi-v4, CliffWalking-v1; needs the [gym] extra. Features: one-hot states; the objectworld options "
-        "are not used",
-    )
-    add("--gym-kwargs", default=None, metavar="JSON", help="keyword arguments of gymnasium.make, as a JSON object")
-    add(
-        "--gym-reward",
-        choices=GYM_REWARDS,
-        default="auto",
-        help="auto: the environment's rewards mapped to state rewards by arrival state (psirl.envs.gymnasium); "
-        "none: no true reward (no EVD) (default: auto)",
-    )
-
-
-def world_from_gym(args: argparse.Namespace):
-    """The world of ``psirl world --gym``."""
-    if args.objects is not None or args.n_objects is not None:
-        raise UsageError("--gym builds the world from the environment: not with --objects or --n-objects")
-    kwargs = {}
-    if args.gym_kwargs is not None:
-        try:
-            kwargs = json.loads(args.gym_kwargs)
-        except json.JSONDecodeError as err:
-            raise UsageError(f"--gym-kwargs is not valid JSON ({err})") from None
-        if not isinstance(kwargs, dict):
-            raise UsageError(f"--gym-kwargs must be a JSON object, got {type(kwargs).__name__}")
-    from psirl.envs.gymnasium import make_world
-
-    return make_world(args.gym, env_kwargs=kwargs, discount=args.discount, reward=args.gym_reward)
-
-
-# -------------------------------------------------------------------------------------------------- demos
-
-
-def demos_from_episodes(args: argparse.Namespace, world):
-    """The demos of ``psirl demos --from-episodes``, checked against the world (ranges and dynamics)."""
-    from psirl.demos import load_episodes
-    from psirl.mdp import check_demo_dynamics
-
-    demos = load_episodes(args.from_episodes, world=world)
-    try:
-        check_demo_dynamics(demos, world.mdp)
-    except ValueError as err:
-        raise ValueError(f"episodes file {args.from_episodes} does not fit world {args.world}: {err}") from None
-    return demos
-
-
 # -------------------------------------------------------------------------------------------------- split
 
 
 def add_split_parser(commands, parents) -> None:
+    """The ``psirl split`` command."""
     split = commands.add_parser(
         "split",
         parents=parents,
@@ -115,7 +54,7 @@ def add_split_parser(commands, parents) -> None:
     split.add_argument(
         "--test-fraction", type=float, default=0.25, help="fraction of demos held out, in (0, 1) (default: 0.25)"
     )
-    _add_seed(split)
+    add_seed(split)
     split.add_argument("--out-train", type=Path, required=True, metavar="FILE", help="train demos file to write")
     split.add_argument("--out-test", type=Path, required=True, metavar="FILE", help="held-out demos file to write")
     split.set_defaults(command=_cmd_split)
@@ -138,7 +77,7 @@ def _cmd_split(args: argparse.Namespace) -> int:
     common = {"seed": args.seed, "test_fraction": args.test_fraction, "source": str(args.demos)}
     save_demos(train, args.out_train, attrs={**common, "part": "train", "index": json.dumps(i_train.tolist())})
     save_demos(test, args.out_test, attrs={**common, "part": "test", "index": json.dumps(i_test.tolist())})
-    _log(args, f"wrote {args.out_train} ({train.n_demos} demos) and {args.out_test} ({test.n_demos} demos)")
+    log_progress(args, f"wrote {args.out_train} ({train.n_demos} demos) and {args.out_test} ({test.n_demos} demos)")
     return 0
 
 
@@ -179,6 +118,7 @@ def _fmt(value, digits: int = 4) -> str:
 
 
 def add_compare_fits_parser(commands, parents) -> None:
+    """The ``psirl compare-fits`` command."""
     parser = commands.add_parser(
         "compare-fits",
         parents=parents,
@@ -230,11 +170,10 @@ def _world_for(args, trees):
 def _cmd_compare_fits(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from psirl.cli.options import _check_world_fits_result
     from psirl.heldout import representative_reward
-    from psirl.io import load_result
     from psirl.jsonsafe import jsonsafe
     from psirl.metrics import evaluate_reward
+    from psirl.results import load_result
 
     names = [str(p) for p in args.fits]
     if len(set(names)) != len(names):
@@ -244,7 +183,7 @@ def _cmd_compare_fits(args: argparse.Namespace) -> int:
     demos = load_heldout(args.demos, world, world_path)
     rows = []
     for path, tree in zip(args.fits, trees, strict=True):
-        _check_world_fits_result(world, tree, world_path, path)
+        check_world_fits_result(world, tree, world_path, path)
         row = {
             "fit": str(path),
             "method": tree.attrs.get("method", "unknown"),
@@ -350,6 +289,7 @@ def components_list(text: str) -> tuple[int, ...]:
 
 
 def add_select_arguments(parser: argparse.ArgumentParser) -> None:
+    """The ``--select``, ``--heldout`` and ``--select-fraction`` options of ``psirl fit sirl`` / ``dsirl``."""
     add = parser.add_argument
     add(
         "--select",
@@ -402,12 +342,14 @@ def select_components(args, world, demos, fit_one):
         source = f"{heldout.n_demos} of the {demos.n_demos} given demos held out (index {json.dumps(i_test.tolist())})"
     rows, trees = [], []
     for k in ks:
-        _log(args, f"fitting K = {k} ...")
+        log_progress(args, f"fitting K = {k} ...")
         tree = fit_one(train, k)
         metrics = heldout_metrics_of(world, tree, heldout)
         rows.append({"components": k, **metrics, "converged": int(tree.attrs.get("converged", 0))})
         trees.append(tree)
-        _log(args, f"K = {k}: held-out lpd/step {_fmt(metrics['lpd_per_step'])} ± {_fmt(metrics['lpd_per_step_se'])}")
+        log_progress(
+            args, f"K = {k}: held-out lpd/step {_fmt(metrics['lpd_per_step'])} ± {_fmt(metrics['lpd_per_step_se'])}"
+        )
     best = int(np.argmax([r["lpd_per_step"] for r in rows]))
     columns = ["lpd_per_step", "lpd_per_step_se", "action_agreement", "action_agreement_se", "visitation_tv"]
     table = xr.Dataset(

@@ -1,69 +1,18 @@
-"""The commands for the user's own problem: world --gym, demos --from-episodes, split, evaluate --demos,
-compare-fits, fit sirl --components ... --select heldout (psirl.cli.outside)."""
+"""Held-out evaluation on the command line (psirl.cli.evaluation): split, evaluate --demos, compare-fits, fit
+sirl --components ... --select heldout. The FrozenLake world, its demos and fits: the ``lake`` fixture
+(conftest.py)."""
 
 import json
 
-import jax
 import numpy as np
 import pytest
 
-gym = pytest.importorskip("gymnasium")
+pytest.importorskip("gymnasium")
 
 from test_cli import run  # noqa: E402
 
-from psirl.cli import main  # noqa: E402
-from psirl.demos import noisy_policy, rollout  # noqa: E402
-from psirl.io import load_demos, load_result, load_world  # noqa: E402
-
-LAKE = ["--gym", "FrozenLake-v1", "--gym-kwargs", '{"map_name": "4x4", "is_slippery": true}']
-
-
-@pytest.fixture(scope="module")
-def lake(tmp_path_factory):
-    """A FrozenLake 4x4 world, recorded episodes from the real environment, a train / test split, and fits."""
-    d = tmp_path_factory.mktemp("outside")
-    assert main(["-q", "world", *LAKE, "--out", str(d / "lake.nc")]) == 0
-    world = load_world(d / "lake.nc")
-    env = gym.make("FrozenLake-v1", map_name="4x4", is_slippery=True)
-    demos = rollout(jax.random.key(0), env, noisy_policy(world.mdp, world.true_reward, epsilon=0.1), 24, 40)
-    lengths = np.asarray(demos.mask).sum(1)
-    episodes = [
-        {"states": np.asarray(demos.states)[i, :n].tolist(), "actions": np.asarray(demos.actions)[i, :n].tolist()}
-        for i, n in enumerate(lengths)
-    ]
-    (d / "episodes.json").write_text(json.dumps(episodes))
-    assert (
-        main(
-            [
-                "-q",
-                "demos",
-                str(d / "lake.nc"),
-                "--from-episodes",
-                str(d / "episodes.json"),
-                "--out",
-                str(d / "demos.nc"),
-            ]
-        )
-        == 0
-    )
-    split = ["-q", "split", str(d / "demos.nc"), "--test-fraction", "0.25", "--seed", "0"]
-    assert main([*split, "--out-train", str(d / "train.nc"), "--out-test", str(d / "test.nc")]) == 0
-    fits = {
-        "maxent": [],
-        "birl": ["--chains", "2", "--warmup", "60", "--draws", "60"],
-        "birl_beta3": ["--chains", "2", "--warmup", "60", "--draws", "60", "--beta", "3"],
-    }
-    for name, options in fits.items():
-        method = name.split("_")[0]
-        argv = ["-q", "fit", method, str(d / "lake.nc"), str(d / "train.nc"), "--out", str(d / f"{name}.nc"), *options]
-        assert main(argv) == 0, name
-    return d
-
-
-def test_world_from_gym(lake):
-    world = load_world(lake / "lake.nc")
-    assert world.mdp.n_states == 16 and world.settings["env_id"] == "FrozenLake-v1"
-    assert world.settings["reward_mapping"] == "arrival" and world.grid_size == 4
+from psirl.io import load_demos  # noqa: E402
+from psirl.results import load_result  # noqa: E402
 
 
 def test_episodes_split_round_trip(lake):
@@ -76,24 +25,6 @@ def test_episodes_split_round_trip(lake):
     np.testing.assert_array_equal(np.asarray(test.actions)[0, : test.lengths[0]], episodes[index[0]]["actions"])
 
 
-@pytest.mark.parametrize(
-    ("content", "message"),
-    [
-        ("[]", "no episodes"),
-        ("[[[0, 1], [0, 7]]]", "episode 0 step 1: action 7 is out of range"),
-        ("[[[0], []]]", "episode 0 is empty"),
-        ("[[[0, 15], [0, 0]]]", "cannot lead to state"),
-    ],
-)
-def test_bad_episodes_are_one_line_errors_and_write_nothing(lake, tmp_path, capsys, content, message):
-    path = tmp_path / "episodes.json"
-    path.write_text(content)
-    out = tmp_path / "demos.nc"
-    code, _, err = run(capsys, "demos", lake / "lake.nc", "--from-episodes", path, "--out", out)
-    assert code == 1 and message in err and err.count("\n") == 1
-    assert not out.exists()
-
-
 @pytest.mark.parametrize("fraction", ["0", "1", "-0.5", "1.5"])
 def test_split_fraction_outside_unit_interval(lake, tmp_path, capsys, fraction):
     a, b = tmp_path / "a.nc", tmp_path / "b.nc"
@@ -104,12 +35,6 @@ def test_split_fraction_outside_unit_interval(lake, tmp_path, capsys, fraction):
     assert not a.exists() and not b.exists()
 
 
-def test_env_without_tabular_model_is_refused(tmp_path, capsys):
-    code, _, err = run(capsys, "world", "--gym", "CartPole-v1", "--out", tmp_path / "w.nc")
-    assert code == 1 and "does not expose a tabular model" in err and err.count("\n") == 1
-    assert not (tmp_path / "w.nc").exists()
-
-
 def test_evaluate_with_heldout_demos(lake, capsys):
     code, out, _ = run(capsys, "evaluate", lake / "lake.nc", lake / "birl.nc", "--demos", lake / "test.nc", "--json")
     assert code == 0
@@ -117,18 +42,6 @@ def test_evaluate_with_heldout_demos(lake, capsys):
     assert metrics["evd_mean"] >= 0 and metrics["heldout_n_demos"] == 6 and metrics["heldout_n_draws"] == 120
     assert metrics["heldout_predictive"] == "boltzmann"
     assert -np.log(4) < metrics["heldout_lpd_per_step"] < 0  # better than the uniform policy
-
-
-def test_world_without_a_true_reward(lake, tmp_path, capsys):
-    bare = tmp_path / "bare.nc"
-    assert run(capsys, "world", *LAKE, "--gym-reward", "none", "--out", bare)[0] == 0
-    code, _, err = run(capsys, "evaluate", bare, lake / "maxent.nc")
-    assert code == 1 and "no true reward" in err
-    code, out, _ = run(capsys, "evaluate", bare, lake / "maxent.nc", "--demos", lake / "test.nc", "--json")
-    metrics = json.loads(out)
-    assert code == 0 and "evd_mean" not in metrics and "heldout_lpd_per_step" in metrics
-    code, _, err = run(capsys, "demos", bare, "--out", tmp_path / "d.nc")
-    assert code == 1 and "no true reward" in err
 
 
 def test_compare_fits_ranks_and_uses_az_compare_only_where_it_applies(lake, capsys):
