@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import time
+import warnings
 from typing import Any, NamedTuple
 
 import jax
@@ -218,18 +219,24 @@ def reward_model(name: str, n_features: int):
 
 
 def _fit_point(name: str, key, world, demos, budget: Budget) -> MethodFit:
-    from psirl.irl.maxent import PointFitConfig, fit_deep_maxent, fit_maxent
+    from psirl.irl.maxent import ConvergenceWarning, PointFitConfig, fit_deep_maxent, fit_maxent
     from psirl.irl.point_io import point_fit_datatree
 
     deep = name.startswith("deep")
-    if name.endswith("_long"):
+    if name.endswith("_long"):  # a fixed number of Adam steps, every trial the same
         lr = budget.deep_long_lr if deep else budget.long_lr
         config = PointFitConfig(
-            epochs=budget.long_epochs, optimizer="adam", learning_rate=lr, gradient_scale=budget.gradient_scale
+            epochs=budget.long_epochs,
+            optimizer="adam",
+            learning_rate=lr,
+            stop_at_grad_tol=False,
+            gradient_scale=budget.gradient_scale,
         )
     else:
-        config = PointFitConfig(gradient_scale=budget.gradient_scale)
-    result = (fit_deep_maxent if deep else fit_maxent)(key, world.mdp, world.features, demos, config=config)
+        config = PointFitConfig.paper(gradient_scale=budget.gradient_scale)
+    with warnings.catch_warnings():  # the rows record convergence; the report's diagnostics table shows it
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        result = (fit_deep_maxent if deep else fit_maxent)(key, world.mdp, world.features, demos, config=config)
     model = reward_model(name, world.features.shape[1])
     if model.name != result.reward_model:
         raise RuntimeError(f"{name} fitted a {result.reward_model} reward, expected {model.name}")

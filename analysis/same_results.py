@@ -81,7 +81,8 @@ def folder_differences(before, after) -> list[str]:
         if not twin.is_file():
             out.append(f"{rel}: missing in {after}")
         elif path.suffix == ".nc":
-            out += [f"{rel}:{d}" for d in tree_differences(xr.open_datatree(path), xr.open_datatree(twin))]
+            with xr.open_datatree(path) as a, xr.open_datatree(twin) as b:
+                out += [f"{rel}:{d}" for d in tree_differences(a, b)]
         else:
             out += [f"{rel}: {d}" for d in json_differences(json.loads(path.read_text()), json.loads(twin.read_text()))]
     return out

@@ -82,14 +82,34 @@ def test_same_seed_same_demos(files, tmp_path):
     assert not np.array_equal(a["states"].values, c["states"].values)  # the seed matters
 
 
+def test_maxent_trains_to_convergence_by_default(files, capsys):
+    out = files["dir"] / "maxent_converged.nc"
+    code, _, stderr = run(capsys, "fit", "maxent", files["world"], files["demos"], "--seed", 2, "--out", out)
+    assert code == 0, stderr
+    tree = load_result(out)
+    config, opt = json.loads(tree.attrs["config"]), tree["optimization"]
+    assert (config["epochs"], config["optimizer"], config["stop_at_grad_tol"]) == (2000, "adam", True)
+    steps = opt.sizes["epoch"]
+    if opt.attrs["converged"]:  # stopped at the first step under the tolerance
+        assert steps < 2000 and float(opt["grad_norm"][-1]) < config["grad_tol"] <= float(opt["grad_norm"][-2])
+        assert stderr == ""
+    else:
+        assert steps == 2000 and "not converged after 2000 steps" in stderr
+
+
 def test_round_trip_maxent(files, capsys):
     out = files["dir"] / "maxent.nc"
-    code, stdout, stderr = run(capsys, "fit", "maxent", files["world"], files["demos"], "--seed", 2, "--out", out)
+    args = ("fit", "maxent", files["world"], files["demos"], "--seed", 2, "--budget", "paper", "--out", out)
+    code, stdout, stderr = run(capsys, *args)
     assert code == 0, stderr
-    assert stdout == "" and stderr == ""  # stderr is not a terminal: no progress messages
+    # stderr is not a terminal: no progress messages, only the one line saying the paper's budget stopped short
+    assert stdout == "" and stderr.startswith("psirl: warning: maxent: not converged after 20 steps")
+    assert stderr.count("\n") == 1
     tree = load_result(out)
     assert tree.attrs["method"] == "maxent" and tree.attrs["seed"] == 2
-    assert json.loads(tree.attrs["config"])["epochs"] == 20
+    config = json.loads(tree.attrs["config"])
+    assert (config["epochs"], config["optimizer"], config["stop_at_grad_tol"]) == (20, "sgd", False)
+    assert tree["optimization"].attrs["converged"] == 0
     assert tree["rewards"]["reward"].shape == (1, 1, 25)
 
     metrics = evaluate_json(capsys, files["world"], out)

@@ -100,7 +100,7 @@ def test_maxent_falling_log_likelihood_is_flagged(paper):
         world.mdp,
         world.features,
         demos,
-        config=PointFitConfig(learning_rate=1.0, gradient_scale="sum"),
+        config=PointFitConfig.paper(learning_rate=1.0, gradient_scale="sum"),
     )
     ll = np.asarray(bad.log_likelihood)
     assert ll[-1] < ll[0]  # the planted failure: 20 steps of rate 1 on the summed gradient
@@ -137,7 +137,7 @@ def test_cli_records_the_scale_and_warns_on_a_falling_likelihood(cli_files, caps
     d, world, demos = cli_files
     for scale, lr in (("sum", "1"), ("mean", "0.01")):
         out = d / f"maxent_{scale}.nc"
-        argv = ["fit", "maxent", world, demos, "--lr", lr, "--gradient-scale", scale, "--out", out]
+        argv = ["fit", "maxent", world, demos, "--budget", "paper", "--lr", lr, "--gradient-scale", scale, "--out", out]
         assert main([str(a) for a in argv]) == 0
         err = capsys.readouterr().err
         tree = xr.open_datatree(out)

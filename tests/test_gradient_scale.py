@@ -75,7 +75,7 @@ def test_hand_computed_maxent_step_on_both_scales(two_states, scale):
     ``c * (log g_A + log g_B)`` with ``c = 1`` (sum) or ``1/2`` (mean)."""
     mdp, features, demos = two_states
     lr, c = 0.1, (1.0 if scale == "sum" else 0.5)
-    config = PointFitConfig(epochs=1, learning_rate=lr, gradient_scale=scale)
+    config = PointFitConfig.paper(epochs=1, learning_rate=lr, gradient_scale=scale)
     result = fit_point(jax.random.key(0), mdp, features, demos, FIXED_START, config=config)
     np.testing.assert_allclose(result.params, R0 + lr * c * (GRAD_A + GRAD_B), atol=1e-6)
     np.testing.assert_allclose(result.log_likelihood[0], c * (LOG_G_A + LOG_G_B), rtol=1e-6)
@@ -151,7 +151,7 @@ def test_point_fit_mean_is_sum_over_demo_count(paper, fit):
     world, demos = paper
     out = {}
     for scale in ("sum", "mean"):
-        config = PointFitConfig(epochs=1, learning_rate=0.01, gradient_scale=scale)
+        config = PointFitConfig.paper(epochs=1, learning_rate=0.01, gradient_scale=scale)
         out[scale] = fit(jax.random.key(3), world.mdp, world.features, demos, config=config)
     start, _ = rewards.flat(
         rewards.linear(world.features.shape[1])
@@ -184,9 +184,8 @@ def test_results_record_the_scale(two_states, scale):
     from psirl.irl.sirl_io import sirl_datatree
 
     mdp, features, demos = two_states
-    point = fit_point(
-        jax.random.key(0), mdp, features, demos, FIXED_START, config=PointFitConfig(epochs=2, gradient_scale=scale)
-    )
+    config = PointFitConfig.paper(epochs=2, gradient_scale=scale)
+    point = fit_point(jax.random.key(0), mdp, features, demos, FIXED_START, config=config)
     tree = point_fit_datatree(point, demos)
     assert json.loads(tree.attrs["config"])["gradient_scale"] == scale
     assert tree["optimization"]["log_likelihood"].attrs["scale"].startswith(f"{scale}:")

@@ -177,7 +177,9 @@ def test_point_fit_config_validation():
     ):
         with pytest.raises(ValueError):
             PointFitConfig(**bad)
-    assert PointFitConfig().epochs == 20 and PointFitConfig().optimizer == "sgd"  # the paper's budget
+    default, paper = PointFitConfig(), PointFitConfig.paper()
+    assert (default.optimizer, default.learning_rate, default.stop_at_grad_tol) == ("adam", 0.05, True)
+    assert (paper.epochs, paper.learning_rate, paper.optimizer, paper.stop_at_grad_tol) == (20, 0.01, "sgd", False)
 
 
 # ---------------------------------------------------------------------------------------------- I/O
@@ -209,6 +211,7 @@ def test_point_fit_datatree_round_trip(problem, maxent_fit, tmp_path):
             "optimizer": "sgd",
             "init_scale": 1.0,
             "grad_tol": 1e-3,
+            "stop_at_grad_tol": True,
             "gradient_scale": "mean",
         }
     )

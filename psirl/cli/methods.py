@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -25,11 +27,20 @@ class FitMethod(NamedTuple):
     evaluate: Callable[[Any, Any], dict] | None = None  # (World, DataTree) -> extra metrics
 
 
-def _add_point_fit_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of :class:`psirl.irl.maxent.PointFitConfig` (from its fields: defaults, help, choices)."""
-    from psirl.irl.maxent import PointFitConfig
+def _add_point_fit_arguments(parser: argparse.ArgumentParser, *, defaults=None) -> None:
+    """Options of :class:`psirl.irl.maxent.PointFitConfig` (from its fields: defaults, help, choices) and
+    ``--budget``: ``converge`` (the defaults) or ``paper`` (:meth:`PointFitConfig.paper`), the base that the
+    options given explicitly change."""
+    from psirl.irl.maxent import BUDGETS, PointFitConfig
 
-    add_arguments(parser, PointFitConfig)
+    parser.add_argument(
+        "--budget",
+        choices=BUDGETS,
+        default="converge",
+        help="converge: train until the gradient norm is below --grad-tol (default); paper: the paper's 20 plain "
+        "gradient steps of 0.01 (options set to other values than their defaults still apply)",
+    )
+    add_arguments(parser, PointFitConfig, defaults=defaults)
 
 
 def _add_hidden(parser: argparse.ArgumentParser, default: tuple[int, ...], what: str) -> None:
@@ -43,16 +54,38 @@ def _add_hidden(parser: argparse.ArgumentParser, default: tuple[int, ...], what:
 
 
 def _add_deep_maxent_arguments(parser: argparse.ArgumentParser) -> None:
+    from psirl.irl.maxent import DEEP_MAXENT_CONFIG
     from psirl.rewards import DEFAULT_HIDDEN
 
-    _add_point_fit_arguments(parser)
+    _add_point_fit_arguments(parser, defaults=DEEP_MAXENT_CONFIG)
     _add_hidden(parser, DEFAULT_HIDDEN, ", as DSIRL")
 
 
-def _point_fit_config(args: argparse.Namespace):
+def _point_fit_config(args: argparse.Namespace, *, default=None):
+    """The config of ``--budget`` (``default``: the converge budget's config) with the options given."""
     from psirl.irl.maxent import PointFitConfig
 
-    return from_args(PointFitConfig, args)
+    converge = default or PointFitConfig()
+    given = {f.name: getattr(args, f.name) for f in dataclasses.fields(PointFitConfig) if hasattr(args, f.name)}
+    if args.budget == "paper":  # the paper's values, except where an option asks for another than the default
+        paper = PointFitConfig.paper()
+        given = {k: (getattr(paper, k) if v == getattr(converge, k) else v) for k, v in given.items()}
+    return dataclasses.replace(converge, **given)
+
+
+def _fit_and_warn(fit, *args, **kwargs):
+    """``fit(*args, **kwargs)``, its :class:`~psirl.irl.maxent.ConvergenceWarning` printed as one line."""
+    from psirl.irl.maxent import ConvergenceWarning
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", ConvergenceWarning)
+        result = fit(*args, **kwargs)
+    for warning in caught:
+        if issubclass(warning.category, ConvergenceWarning):
+            print(f"psirl: warning: {warning.message}", file=sys.stderr)
+        else:
+            warnings.showwarning(warning.message, warning.category, warning.filename, warning.lineno)
+    return result
 
 
 def _run_maxent(args, world, demos):
@@ -61,22 +94,24 @@ def _run_maxent(args, world, demos):
     from psirl.irl.maxent import fit_maxent
     from psirl.irl.point_io import point_fit_datatree
 
-    result = fit_maxent(jax.random.key(args.seed), world.mdp, world.features, demos, config=_point_fit_config(args))
+    config = _point_fit_config(args)
+    result = _fit_and_warn(fit_maxent, jax.random.key(args.seed), world.mdp, world.features, demos, config=config)
     return point_fit_datatree(result, demos, seed=args.seed, mdp=world.mdp)
 
 
 def _run_deep_maxent(args, world, demos):
     import jax
 
-    from psirl.irl.maxent import fit_deep_maxent
+    from psirl.irl.maxent import DEEP_MAXENT_CONFIG, fit_deep_maxent
     from psirl.irl.point_io import point_fit_datatree
 
-    result = fit_deep_maxent(
+    result = _fit_and_warn(
+        fit_deep_maxent,
         jax.random.key(args.seed),
         world.mdp,
         world.features,
         demos,
-        config=_point_fit_config(args),
+        config=_point_fit_config(args, default=DEEP_MAXENT_CONFIG),
         hidden=args.hidden,
     )
     return point_fit_datatree(result, demos, seed=args.seed, mdp=world.mdp)

@@ -179,7 +179,11 @@ class Ascent:
         blocks fit it at once (at most one per CPU core, 8 in all; 1 on accelerators).
     workers : int, optional
         Overrides that count (:func:`share_ascent` copies it).
+    program : callable, optional
+        A compiled ascent to reuse (:func:`share_ascent` passes the shared one); built here by default.
 
+    Notes
+    -----
     An Ascent holds no threads: a caller that wants blocks to run concurrently passes a ``map_blocks``
     (e.g. :func:`block_map`'s) to each call.
     """

@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time
+import warnings
 from typing import Any, NamedTuple
 
 import jax
@@ -37,24 +38,36 @@ from psirl.likelihood import (
 )
 from psirl.mdp import Demos, TabularMDP, check_demos, check_features
 
-__all__ = ["PointFitConfig", "PointFitResult", "fit_point", "fit_maxent", "fit_deep_maxent"]
+__all__ = [
+    "PointFitConfig",
+    "DEEP_MAXENT_CONFIG",
+    "BUDGETS",
+    "ConvergenceWarning",
+    "PointFitResult",
+    "fit_point",
+    "fit_maxent",
+    "fit_deep_maxent",
+]
 
 
 @dataclasses.dataclass(frozen=True)
 class PointFitConfig:
     """Hyperparameters of a MaxEnt-style fit (recorded in the result's attrs).
 
-    The defaults are the paper's budget for its baselines (20 epochs, rate 0.01, plain gradient ascent);
-    ``grad_tol`` is the per-demo-step gradient norm below which the fit counts as converged (the norm of the
-    summed gradient over the number of demo steps, the same on either scale). ``gradient_scale``: ascend
-    ``(1/n) log g`` (``"mean"``, default) or ``log g`` (``"sum"``).
+    The defaults train to convergence: Adam at rate 0.05, stopping at the first step whose per-demo-step
+    gradient norm is below ``grad_tol`` (the norm of the summed gradient over the number of demo steps, the same
+    on either scale), at most ``epochs`` steps. A fit that stops at the cap unconverged says so
+    (:class:`ConvergenceWarning`, and ``converged=False`` in the result). :meth:`paper` is the paper's budget for
+    its baselines: 20 plain gradient steps of rate 0.01, which on the paper's world barely leave the random
+    start. ``gradient_scale``: ascend ``(1/n) log g`` (``"mean"``, default) or ``log g`` (``"sum"``).
     """
 
-    epochs: int = option(20, "gradient steps", minimum=1)
-    learning_rate: float = option(0.01, "learning rate", flag="--lr")
-    optimizer: str = option("sgd", "optimiser (sgd: plain gradient ascent, as in the paper)", choices=OPTIMIZER_NAMES)
+    epochs: int = option(2000, "the most gradient steps", minimum=1)
+    learning_rate: float = option(0.05, "learning rate", flag="--lr")
+    optimizer: str = option("adam", "optimiser (sgd: plain gradient ascent, as in the paper)", choices=OPTIMIZER_NAMES)
     init_scale: float = option(1.0, "scale of the random initial weights")
     grad_tol: float = option(1e-3, "per-demo-step gradient norm below which the fit counts as converged")
+    stop_at_grad_tol: bool = option(True, "stop at the first step whose gradient norm is below grad-tol")
     gradient_scale: str = option("mean", GRADIENT_SCALE_HELP, choices=GRADIENT_SCALES)
 
     def __post_init__(self):
@@ -68,6 +81,24 @@ class PointFitConfig:
             raise ValueError(f"init_scale must be > 0, got {self.init_scale}")
         check_gradient_scale(self.gradient_scale)
 
+    @classmethod
+    def paper(cls, **changes) -> PointFitConfig:
+        """The paper's budget for MaxEnt and Deep MaxEnt: 20 plain gradient steps of rate 0.01, no early stop
+        (``changes`` override fields, e.g. ``gradient_scale``)."""
+        return cls(**{"epochs": 20, "learning_rate": 0.01, "optimizer": "sgd", "stop_at_grad_tol": False, **changes})
+
+
+#: Deep MaxEnt's defaults: those of :class:`PointFitConfig` with Adam at rate 0.005 (0.05 is too large a step
+#: for the network's weights).
+DEEP_MAXENT_CONFIG = PointFitConfig(learning_rate=0.005)
+
+#: The fit budgets by name (``psirl fit maxent --budget``).
+BUDGETS = ("converge", "paper")
+
+
+class ConvergenceWarning(UserWarning):
+    """A MaxEnt-style fit stopped at its step cap with the gradient norm still above ``grad_tol``."""
+
 
 class PointFitResult(NamedTuple):
     """A point estimate: flat parameters, the reward they give, and the optimisation trace."""
@@ -75,8 +106,8 @@ class PointFitResult(NamedTuple):
     method: str
     params: jax.Array  # flat parameter vector [P]
     reward: jax.Array  # r[S]
-    log_likelihood: jax.Array  # [epochs], before each update, on config.gradient_scale
-    grad_norm: jax.Array  # [epochs], per demo step
+    log_likelihood: jax.Array  # [steps run], before each update, on config.gradient_scale
+    grad_norm: jax.Array  # [steps run], per demo step
     converged: bool
     config: dict
     reward_model: str
@@ -103,18 +134,29 @@ def fit_point(
     scale = demo_scale(ones, config.gradient_scale)[0]  # 1/n or 1
     params0, unravel = rewards.flat(model, key)
     t0 = time.perf_counter()
-    params, ll, gn = jax.block_until_ready(
-        _ascend(model, unravel, config, mdp, features, empirical, starts, params0, float(demos.mask.sum()), scale)
-    )
+    args = (mdp, features, empirical, starts, params0, float(demos.mask.sum()), scale)
+    if config.stop_at_grad_tol:
+        params, ll, gn, steps = jax.block_until_ready(_ascend_until_converged(model, unravel, config, *args))
+        ll, gn = ll[: int(steps)], gn[: int(steps)]
+    else:
+        params, ll, gn = jax.block_until_ready(_ascend(model, unravel, config, *args))
     wall = time.perf_counter() - t0
     reward = model.apply(unravel(params), features)
+    converged = bool(gn[-1] < config.grad_tol)
+    if not converged:
+        warnings.warn(
+            f"{method}: not converged after {len(gn)} steps (gradient norm per demo step {float(gn[-1]):.3g} > "
+            f"grad_tol {config.grad_tol:g}); raise --epochs, or see psirl diagnose",
+            ConvergenceWarning,
+            stacklevel=3,
+        )
     return PointFitResult(
         method=method,
         params=params,
         reward=reward,
         log_likelihood=ll,
         grad_norm=gn,
-        converged=bool(gn[-1] < config.grad_tol),
+        converged=converged,
         config=dataclasses.asdict(config),
         reward_model=model.name,
         wall_time=wall,
@@ -139,8 +181,36 @@ def _ascend(model, unravel, config, mdp, features, empirical, starts, params0, n
     return p, ll, gn
 
 
+@functools.partial(jax.jit, static_argnums=(0, 1, 2))
+def _ascend_until_converged(model, unravel, config, mdp, features, empirical, starts, params0, n_steps, scale):
+    """Optimiser steps on ``scale * log g`` until the gradient norm per demo step is below ``config.grad_tol``
+    (that step included) or ``config.epochs`` steps: ``(params, log_likelihood[epochs], grad_norm[epochs],
+    steps)``, the traces NaN past ``steps``."""
+    opt = make_optimizer(config.optimizer, config.learning_rate)
+
+    def reward_of(p):
+        return model.apply(unravel(p), features)[:, None]
+
+    def running(carry):
+        _, _, t, _, _, last = carry
+        return (t < config.epochs) & ~(last < config.grad_tol)
+
+    def epoch(carry):
+        p, opt_state, t, ll, gn, _ = carry
+        g, log_g = reward_gradient(reward_of, mdp, p, empirical, starts)
+        norm = jnp.linalg.norm(g) / n_steps
+        p, opt_state = ascent_step(opt, g, opt_state, p, scale=scale)
+        return p, opt_state, t + 1, ll.at[t].set(scale * log_g[0]), gn.at[t].set(norm), norm
+
+    nan = jnp.full((config.epochs,), jnp.nan, params0.dtype)
+    init = (params0, opt.init(params0), jnp.asarray(0), nan, nan, jnp.asarray(jnp.inf, params0.dtype))
+    p, _, steps, ll, gn, _ = jax.lax.while_loop(running, epoch, init)
+    return p, ll, gn, steps
+
+
 def fit_maxent(key, mdp, features, demos, *, config: PointFitConfig = PointFitConfig()) -> PointFitResult:
-    """MaxEnt IRL with a linear reward ``r = features @ w``, ``w ~ N(0, init_scale^2)`` at the start."""
+    """MaxEnt IRL with a linear reward ``r = features @ w``, ``w ~ N(0, init_scale^2)`` at the start; trained to
+    convergence by default (:class:`PointFitConfig`; the paper's budget: ``PointFitConfig.paper()``)."""
     n_features = jnp.shape(features)[1]
     model = rewards.linear(n_features, init_scale=config.init_scale)
     return fit_point(key, mdp, features, demos, model, config=config, method="maxent")
@@ -152,11 +222,13 @@ def fit_deep_maxent(
     features,
     demos,
     *,
-    config: PointFitConfig = PointFitConfig(),
+    config: PointFitConfig = DEEP_MAXENT_CONFIG,
     hidden=rewards.DEFAULT_HIDDEN,
     activation: Any = None,
 ) -> PointFitResult:
-    """Deep MaxEnt IRL: the reward is an MLP of the features (sigmoid hidden layers by default)."""
+    """Deep MaxEnt IRL: the reward is an MLP of the features (sigmoid hidden layers by default); Adam at rate
+    0.005 towards convergence by default (:data:`DEEP_MAXENT_CONFIG`; the paper's budget:
+    ``PointFitConfig.paper()``)."""
     n_features = jnp.shape(features)[1]
     model = rewards.mlp(
         n_features,

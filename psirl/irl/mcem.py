@@ -343,6 +343,8 @@ def build_step(
         How the first stage's sample blocks run (:meth:`Ascent.__call__`): the built-in ``map`` (one after
         another) by default; the driver passes a thread pool's (:func:`~psirl.irl.ascent.block_map`).
 
+    Notes
+    -----
     ``step`` reads no clock and does not wait for the device: the new state's and the info's numbers are JAX
     scalars. Every iteration's arrays have one size (:func:`capacity`), so the run compiles each function once;
     the state's ``N_t`` is read on the host only to choose how many sample blocks to run.
