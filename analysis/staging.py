@@ -19,6 +19,7 @@ import shutil
 import signal
 import sys
 import threading
+import time
 from pathlib import Path
 
 from psirl.analysis.tasks import TASKS_FOLDER
@@ -189,6 +190,74 @@ def with_staged_output(run):
     @functools.wraps(run)
     def staged_run(config, out, *args, resume: bool = False, **kwargs):
         with staged_output(out, resume=resume) as stage:
-            return run(config, stage, *args, **kwargs)
+            t0, reused = time.perf_counter(), _finished_tasks(stage)
+            result = run(config, stage, *args, **kwargs)
+            add_provenance(stage, wall_time=time.perf_counter() - t0, reused=reused)
+            return result
 
     return staged_run
+
+
+def machine() -> str:
+    """This machine in words: CPU cores, memory, JAX's backend and devices."""
+    import jax
+
+    memory = ""
+    try:
+        with open("/proc/meminfo") as f:
+            kib = int(next(line for line in f if line.startswith("MemTotal")).split()[1])
+        memory = f", {kib / 2**20:.0f} GiB memory"
+    except (OSError, StopIteration, ValueError):
+        pass
+    devices = jax.devices()
+    return f"{os.cpu_count()} CPU cores{memory}, JAX {jax.default_backend()} ({len(devices)} {devices[0].device_kind})"
+
+
+def source_commit() -> str:
+    """The git commit of the psirl source tree that runs (``+ local changes`` when it has uncommitted edits), or
+    ``"unknown"`` outside a git checkout."""
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    try:
+        commit = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, check=True, timeout=10
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            check=True,
+            timeout=10,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return commit + (" + local changes" if dirty else "")
+
+
+def add_provenance(folder, *, wall_time: float, reused: int = 0) -> None:
+    """Add a "Provenance" section to the report in ``folder`` (if it has one) and render it again: the command
+    line, the psirl version and commit, the machine and the wall time of the run (and how many finished tasks
+    a resumed run reused)."""
+    from psirl.files import psirl_version
+    from psirl.report import MANIFEST, load_manifest, save_manifest, write_report
+
+    folder = Path(folder)
+    if not (folder / MANIFEST).is_file():
+        return
+    manifest = load_manifest(folder)
+    command = " ".join(["psirl" if Path(sys.argv[0]).name == "psirl" else Path(sys.argv[0]).name, *sys.argv[1:]])
+    wall = f"{wall_time:.0f} s" + (f" (resumed: {reused} finished tasks reused)" if reused else "")
+    rows = [
+        ["command", f"`{command}`"],
+        ["psirl", f"{psirl_version()}, commit {source_commit()}"],
+        ["machine", machine()],
+        ["wall time", wall],
+    ]
+    blocks = [
+        *manifest["blocks"],
+        {"type": "heading", "text": "Provenance", "level": 2},
+        {"type": "table", "caption": "How this report was made", "columns": ["", ""], "rows": rows},
+    ]
+    save_manifest(folder, manifest.get("title", "psirl report"), blocks)
+    write_report(folder)

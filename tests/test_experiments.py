@@ -354,3 +354,13 @@ def test_same_results_finds_a_changed_bit_and_ignores_timings(tmp_path):
     (tmp_path / "b" / "eval.json").write_text(json.dumps({"lpd": 0.25, "time": 9}))
     found = folder_differences(tmp_path / "a", tmp_path / "b")
     assert len(found) == 2 and "fit.nc:/posterior/W: differs" in found[1] and "lpd: 0.5 -> 0.25" in found[0]
+
+
+def test_every_report_records_its_command_commit_machine_and_wall_time(tmp_path):
+    config = recovery.RecoveryConfig(setting=TINY, budget=TINY_BUDGET, methods=("maxent",), n_trials=1)
+    recovery.run(config, tmp_path / "run")
+    md = (tmp_path / "run" / "report.md").read_text()
+    section = md.split("## Provenance", 1)[1]
+    for text in ("command", "commit ", "CPU cores", "GiB memory", "JAX cpu", "wall time"):
+        assert text in section, text
+    assert "## Provenance" in (tmp_path / "run" / "report.html").read_text() or "Provenance" in md
