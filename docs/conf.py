@@ -26,7 +26,7 @@ extensions = [
 ]
 
 source_suffix = {".rst": "restructuredtext", ".md": "myst-nb"}
-exclude_patterns = ["_build", "report.png", "**/.ipynb_checkpoints"]
+exclude_patterns = ["_build", "report.png", "**/.ipynb_checkpoints", "results/**"]
 root_doc = "index"
 
 myst_enable_extensions = ["dollarmath", "colon_fence"]
