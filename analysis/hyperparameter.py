@@ -84,6 +84,12 @@ def _point_setting(config: HyperparameterConfig, sweep: str, value) -> tuple[Set
     return dataclasses.replace(config.setting, **{sweep: int(value)}), config.budget
 
 
+def _point_methods(config: HyperparameterConfig, sweep: str, point: int) -> list[str]:
+    """The methods fitted at one grid point: the swept ones, and the references except at eps points past the
+    first (the references do not use eps: once per trial there)."""
+    return list(config.methods) + (list(config.reference) if sweep != "eps" or point == 0 else [])
+
+
 def run_point(task: Task) -> list[dict]:
     """Fit the methods at one grid point of one sweep for one trial; returns their rows."""
     from psirl.demos import optimal_policy, sample_demos
@@ -104,11 +110,8 @@ def run_point(task: Task) -> list[dict]:
         n=setting.n_demos,
         length=setting.demo_length,
     )
-    names = list(config.methods)
-    if task.sweep != "eps" or task.point == 0:  # the references do not use eps: once per trial there
-        names += list(config.reference)
     rows = []
-    for name in names:
+    for name in _point_methods(config, task.sweep, task.point):
 
         def compute(name=name):
             key = trial_key(config.seed, task.trial, 10 + s, task.point, name)
@@ -146,8 +149,7 @@ def run(config: HyperparameterConfig, out, *, executor: Executor | None = None, 
         for p in range(len(getattr(config, sweep)))
         for t in range(config.n_trials)
     ]
-    per_point = len(config.methods)
-    total = sum(per_point + (len(config.reference) if task.sweep != "eps" or task.point == 0 else 0) for task in tasks)
+    total = sum(len(_point_methods(config, task.sweep, task.point)) for task in tasks)
     results = executor.map(run_point, tasks, on_done=driver.task_meter(say, store, total=total))
     rows = [r for res in results for r in res]
     stats = {}

@@ -22,7 +22,7 @@ import threading
 import time
 from pathlib import Path
 
-from psirl.analysis.tasks import TASKS_FOLDER
+from psirl.analysis.tasks import TASKS_FOLDER, finished_tasks
 from psirl.files import pid_alive
 
 #: What an experiment writes into its output folder (and so removes from it before a new run).
@@ -82,11 +82,6 @@ def _staging_folders(out: Path) -> list[tuple[Path, str, int]]:
     return sorted(found, key=lambda f: f[0].stat().st_mtime, reverse=True)
 
 
-def _finished_tasks(folder: Path) -> int:
-    tasks = folder / TASKS_FOLDER
-    return sum(1 for p in tasks.glob("*.json") if p.name != "run.json") if tasks.is_dir() else 0
-
-
 def _adopt_or_clear_staging(out: Path, stage: Path, *, resume: bool) -> None:
     """Remove the staging / trash folders of ``out`` left by runs that no longer run (or by an earlier run in
     this process); with ``resume``, first rename the newest interrupted staging folder with finished tasks to
@@ -97,11 +92,11 @@ def _adopt_or_clear_staging(out: Path, stage: Path, *, resume: bool) -> None:
         live = [
             (f, pid)
             for f, kind, pid in folders
-            if kind == "partial" and pid != mine and pid_alive(pid) and _finished_tasks(f)
+            if kind == "partial" and pid != mine and pid_alive(pid) and finished_tasks(f)
         ]
         if live:
             raise ValueError(f"cannot resume {out}: process {live[0][1]} is running it now ({live[0][0]})")
-        interrupted = [f for f, kind, pid in folders if kind == "partial" and _finished_tasks(f)]
+        interrupted = [f for f, kind, pid in folders if kind == "partial" and finished_tasks(f)]
         if interrupted:
             if interrupted[0] != stage:
                 if stage.exists():
@@ -111,9 +106,9 @@ def _adopt_or_clear_staging(out: Path, stage: Path, *, resume: bool) -> None:
     for folder, kind, pid in folders:
         if pid != mine and pid_alive(pid):
             continue
-        if not resume and kind == "partial" and _finished_tasks(folder):
+        if not resume and kind == "partial" and finished_tasks(folder):
             print(
-                f"note: discarding the {_finished_tasks(folder)} finished tasks of an interrupted run of {out} "
+                f"note: discarding the {finished_tasks(folder)} finished tasks of an interrupted run of {out} "
                 "(--resume reuses them)",
                 file=sys.stderr,
             )
@@ -143,7 +138,7 @@ def staged_output(out, *, resume: bool = False):
     try:
         yield stage
     except BaseException:
-        kept = _finished_tasks(stage)
+        kept = finished_tasks(stage)
         if kept:
             message = f"note: {kept} finished tasks kept in {stage}; run again with --resume to reuse them"
             print(message, file=sys.stderr)
@@ -190,7 +185,7 @@ def with_staged_output(run):
     @functools.wraps(run)
     def staged_run(config, out, *args, resume: bool = False, **kwargs):
         with staged_output(out, resume=resume) as stage:
-            t0, reused = time.perf_counter(), _finished_tasks(stage)
+            t0, reused = time.perf_counter(), finished_tasks(stage)
             result = run(config, stage, *args, **kwargs)
             add_provenance(stage, wall_time=time.perf_counter() - t0, reused=reused)
             return result
@@ -202,13 +197,10 @@ def machine() -> str:
     """This machine in words: CPU cores, memory, JAX's backend and devices."""
     import jax
 
-    memory = ""
-    try:
-        with open("/proc/meminfo") as f:
-            kib = int(next(line for line in f if line.startswith("MemTotal")).split()[1])
-        memory = f", {kib / 2**20:.0f} GiB memory"
-    except (OSError, StopIteration, ValueError):
-        pass
+    from psirl.memory import total_bytes
+
+    total = total_bytes()
+    memory = f", {total / 2**30:.0f} GiB memory" if total else ""
     devices = jax.devices()
     return f"{os.cpu_count()} CPU cores{memory}, JAX {jax.default_backend()} ({len(devices)} {devices[0].device_kind})"
 

@@ -25,8 +25,9 @@ from typing import Any
 import xarray as xr
 
 from psirl.files import ENGINE, atomic_write, digest, psirl_version
+from psirl.jsonsafe import jsonsafe
 
-__all__ = ["TASKS_FOLDER", "ResumeError", "TaskStore", "config_differences", "run_task"]
+__all__ = ["TASKS_FOLDER", "ResumeError", "TaskStore", "config_differences", "run_task", "finished_tasks"]
 
 #: The folder of finished tasks inside a run's staging folder.
 TASKS_FOLDER = "tasks"
@@ -40,15 +41,7 @@ class ResumeError(ValueError):
 
 def _plain(value: Any) -> Any:
     """``value`` as JSON data that keeps NaN and infinities (task files are psirl's own; Python reads them)."""
-    if isinstance(value, dict):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_plain(v) for v in value]
-    if hasattr(value, "tolist") and callable(value.tolist):
-        return _plain(value.tolist())
-    if isinstance(value, float):
-        return float(value)
-    return value
+    return jsonsafe(value, nonfinite_as_none=False)
 
 
 def _flat(value: Any, prefix: str = "") -> dict[str, Any]:
@@ -170,7 +163,7 @@ class TaskStore:
 
     def finished(self) -> int:
         """How many tasks of this run have finished."""
-        return sum(1 for p in self.folder.glob("*.json") if p.name != "run.json")
+        return finished_tasks(self.folder.parent)
 
 
 def run_task(store: TaskStore | None, key: str, compute) -> dict:
@@ -179,3 +172,9 @@ def run_task(store: TaskStore | None, key: str, compute) -> dict:
         return store.run(key, compute)
     payload, trees = compute()
     return {**payload, "trees": trees}
+
+
+def finished_tasks(stage) -> int:
+    """How many finished tasks the staging folder ``stage`` holds (0 without a ``tasks/`` folder)."""
+    tasks = Path(stage) / TASKS_FOLDER
+    return sum(1 for p in tasks.glob("*.json") if p.name != "run.json") if tasks.is_dir() else 0

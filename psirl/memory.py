@@ -22,6 +22,7 @@ __all__ = [
     "CACHE_BLOCK_STATES",
     "cache_block",
     "available_bytes",
+    "total_bytes",
     "default_budget",
     "parse_bytes",
     "format_bytes",
@@ -66,15 +67,34 @@ _UNITS = {"": 1, "b": 1, "k": 2**10, "kb": 10**3, "kib": 2**10, "m": 2**20, "mb"
 _UNITS.update({"g": 2**30, "gb": 10**9, "gib": 2**30, "t": 2**40, "tb": 10**12, "tib": 2**40})
 
 
-def available_bytes() -> int:
-    """Memory available to new allocations now (``MemAvailable``; else free physical pages; else 4 GiB)."""
+def _meminfo_bytes(field: str) -> int | None:
+    """Field ``field`` of ``/proc/meminfo`` in bytes, or ``None`` where there is none."""
     try:
         with open("/proc/meminfo") as f:
             for line in f:
-                if line.startswith("MemAvailable:"):
+                if line.startswith(f"{field}:"):
                     return int(line.split()[1]) * 1024
     except (OSError, ValueError, IndexError):
         pass
+    return None
+
+
+def total_bytes() -> int | None:
+    """The machine's physical memory (``MemTotal``; else the physical pages), or ``None`` where unknown."""
+    total = _meminfo_bytes("MemTotal")
+    if total is not None:
+        return total
+    try:
+        return int(os.sysconf("SC_PHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+    except (AttributeError, OSError, ValueError):
+        return None
+
+
+def available_bytes() -> int:
+    """Memory available to new allocations now (``MemAvailable``; else free physical pages; else 4 GiB)."""
+    available = _meminfo_bytes("MemAvailable")
+    if available is not None:
+        return available
     try:
         return int(os.sysconf("SC_AVPHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
     except (AttributeError, OSError, ValueError):

@@ -363,4 +363,4 @@ def test_every_report_records_its_command_commit_machine_and_wall_time(tmp_path)
     section = md.split("## Provenance", 1)[1]
     for text in ("command", "commit ", "CPU cores", "GiB memory", "JAX cpu", "wall time"):
         assert text in section, text
-    assert "## Provenance" in (tmp_path / "run" / "report.html").read_text() or "Provenance" in md
+    assert "Provenance" in (tmp_path / "run" / "report.html").read_text()

@@ -108,6 +108,7 @@ def test_every_executor_resumes(tmp_path, uninterrupted, monkeypatch, executor):
     _interrupt_after(monkeypatch, out, 2)
     recovery.run(CONFIG, out, resume=True, executor=InProcess() if executor == "inprocess" else ProcessPool(2))
     assert _summary(out) == uninterrupted
+    assert "(resumed: 2 finished tasks reused)" in (out / "report.md").read_text()
 
 
 def test_ray_resumes(tmp_path, uninterrupted, monkeypatch):
@@ -122,6 +123,7 @@ def test_ray_resumes(tmp_path, uninterrupted, monkeypatch):
     finally:
         ray.shutdown()
     assert _summary(out) == uninterrupted
+    assert "(resumed: 3 finished tasks reused)" in (out / "report.md").read_text()
 
 
 def test_resume_under_another_config_is_refused_and_keeps_the_tasks(tmp_path, monkeypatch):

@@ -133,15 +133,6 @@ def _divergence(state: MCEMState, info: MCEMInfo, config: SIRLConfig) -> str | N
     )
 
 
-class IterationRecord(NamedTuple):
-    """One MCEM iteration as the driver records it: the kernel's :class:`MCEMInfo` on the host (Python
-    numbers) and the driver's own clock readings."""
-
-    info: dict
-    wall_time: float  # seconds of the whole iteration
-    first_stage_time: float  # seconds in the m-step ascent (part of wall_time)
-
-
 def _timed(map_blocks):
     """``map_blocks`` that also records how long its last call took (the first stage's blocks; each block
     waits for its result, so the map's time is the first stage's)."""
@@ -299,16 +290,16 @@ def _fit(key, stage, *, config, evd_fn, progress, state, callback, checkpoint, i
             t0, timed.seconds = time.perf_counter(), 0.0
             previous = state
             state, info = _on_host(*step(state))
-            record = IterationRecord(info._asdict(), time.perf_counter() - t0, timed.seconds)
+            wall = time.perf_counter() - t0
             trouble = _divergence(state, info, config)
             if trouble is not None:  # stop at the first non-finite mixture; the checkpoint keeps the last good one
                 raise DivergenceError(trouble, iteration=state.iteration, info=info, state=previous, history=rows)
-            row = {**record.info, "wall_time": record.wall_time, "first_stage_time": record.first_stage_time}
+            row = {**info._asdict(), "wall_time": wall, "first_stage_time": timed.seconds}
             row["evd_mixture_mean"] = float(evd_fn(mixture_mean(state.mixture))) if evd_fn is not None else np.nan
             row["stable_count"] = state.stable_count
             rows.append(row)
             extra = f"  EVD={row['evd_mixture_mean']:.4g}" if evd_fn is not None else ""
-            show(state.iteration, info, extra, record.wall_time)
+            show(state.iteration, info, extra, wall)
             if checkpoint is not None:
                 save_checkpoint(checkpoint, state, rows, config_dict, fingerprint=run_id)
             if callback is not None:
