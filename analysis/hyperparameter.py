@@ -31,13 +31,17 @@ from psirl.analysis import driver
 from psirl.analysis.executor import Executor, InProcess
 from psirl.analysis.methods import METHOD_LABELS, Budget, Setting, fit_method, make_world, trial_key
 from psirl.analysis.staging import prepare_output, save_figure, with_staged_output, write_json
-from psirl.analysis.stats import summarise
-from psirl.analysis.tables import config_block, diagnostics_tables, fairness_text, format_mean_se
+from psirl.analysis.stats import paired_differences, summarise, trend
+from psirl.analysis.tables import config_block, diagnostics_tables, fairness_text, format_interval, format_mean_se
 from psirl.analysis.tasks import TaskStore, run_task
 from psirl.irl.mcem import SIRLConfig
 
 SWEEPS = ("n_demos", "demo_length", "eps")
 AXIS_LABELS = {"n_demos": "number of demonstrations", "demo_length": "demonstration length", "eps": "eps"}
+#: The paper's figure of each sweep.
+PAPER_FIGURES = {"n_demos": "Fig. 3", "demo_length": "Fig. 4", "eps": "Fig. 5"}
+#: The paired comparisons of the report: (method, baseline) at each grid point, world by world.
+PAIRS = (("sirl", "maxent"), ("sirl", "maxent_long"), ("dsirl", "deepmaxent"), ("dsirl", "deepmaxent_long"))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -164,16 +168,63 @@ def run(config: HyperparameterConfig, out, *, executor: Executor | None = None, 
                 groups = [(v, [r for r in sub if r["method"] == m and r["point"] == p]) for p, v in enumerate(grid)]
             keys = ("evd_mean", "evd_l2", "wall_time")
             stats[sweep][m] = [{"value": v, **summarise(g, keys=keys)[m]} for v, g in groups if g]
+    paired = {sweep: sweep_paired(rows, config, sweep) for sweep in config.sweeps}
+    trends = {sweep: sweep_trends(rows, config, sweep) for sweep in config.sweeps}
     figures = []
     for sweep in config.sweeps:
         rel = f"figures/sweep_{sweep}.png"
         save_figure(plot_sweep(stats[sweep], sweep, config), out / rel)
         figures.append((sweep, rel))
-    payload = {"experiment": "hyperparameter", "config": dataclasses.asdict(config), "rows": rows, "stats": stats}
+    payload = {
+        "experiment": "hyperparameter",
+        "config": dataclasses.asdict(config),
+        "rows": rows,
+        "stats": stats,
+        "paired": paired,
+        "trends": trends,
+    }
     write_json(out / "summary.json", payload)
-    save_manifest(out, "Hyperparameters (paper Figs. 3-5)", _report_blocks(config, stats, rows, figures))
+    save_manifest(
+        out, "Hyperparameters (paper Figs. 3-5)", _report_blocks(config, stats, rows, figures, paired, trends)
+    )
     write_report(out)
     return payload
+
+
+def _rows_at(rows: list[dict], config: HyperparameterConfig, sweep: str, method: str, point: int | None) -> list[dict]:
+    """The rows of ``method`` in ``sweep`` at grid ``point`` (every point with ``None``); a reference of the eps
+    sweep is fitted at point 0 only and stands for every point (same world, same demos)."""
+    once = sweep == "eps" and method in config.reference
+    return [
+        r
+        for r in rows
+        if r["sweep"] == sweep and r["method"] == method and (point is None or r["point"] == (0 if once else point))
+    ]
+
+
+def sweep_paired(rows: list[dict], config: HyperparameterConfig, sweep: str) -> dict:
+    """``{"METHOD-BASELINE": [per grid point: {"value", **paired difference}]}`` for each pair of :data:`PAIRS`
+    that ran (:func:`psirl.analysis.stats.paired_differences`, world by world; per-world differences dropped)."""
+    out = {}
+    for method, baseline in PAIRS:
+        points = []
+        for p, value in enumerate(getattr(config, sweep)):
+            sub = _rows_at(rows, config, sweep, method, p) + _rows_at(rows, config, sweep, baseline, p)
+            d = paired_differences(sub, baseline=baseline).get(method)
+            if d:
+                points.append({"value": value, **{k: v for k, v in d.items() if k != "differences"}})
+        if points:
+            out[f"{method}-{baseline}"] = points
+    return out
+
+
+def sweep_trends(rows: list[dict], config: HyperparameterConfig, sweep: str) -> dict:
+    """Per method that varies along ``sweep``, :func:`psirl.analysis.stats.trend` of EVD mean against the swept
+    value (``log2`` of the demo count or length; eps as it is): the paper's claim (Figs. 3-5) is that SIRL's and
+    DSIRL's EVD falls."""
+    methods = [m for m in (*config.methods, *config.reference) if not (sweep == "eps" and m in config.reference)]
+    found = {m: trend(_rows_at(rows, config, sweep, m, None), log_x=sweep != "eps") for m in methods}
+    return {m: t for m, t in found.items() if t}
 
 
 def plot_sweep(stats: dict, sweep: str, config: HyperparameterConfig):
@@ -201,12 +252,63 @@ def plot_sweep(stats: dict, sweep: str, config: HyperparameterConfig):
         ax.set_xticks(values, [f"{v:g}" for v in values])
     ax.set_xlabel(AXIS_LABELS[sweep])
     ax.set_ylabel("EVD mean (mean ± s.e. over trials)")
-    ax.set_title(f"EVD vs {AXIS_LABELS[sweep]} ({config.n_trials} trials)")
+    ax.set_title(f"EVD vs {AXIS_LABELS[sweep]}, paper {PAPER_FIGURES[sweep]} ({config.n_trials} trials)")
     ax.legend(fontsize=8)
     return fig
 
 
-def _report_blocks(config, stats, rows, figures) -> list[dict]:
+def _paired_block(config: HyperparameterConfig, sweep: str, paired: dict) -> list[dict]:
+    if not paired:
+        return []
+    pairs = list(paired)
+    rows = []
+    for value in getattr(config, sweep):
+        cells = [f"{value:g}"]
+        for pair in pairs:
+            d = next((q for q in paired[pair] if q["value"] == value), None)
+            cells.append(f"{format_mean_se(d, 3)} {format_interval(d, 3)} {d['wins']}/{d['n']}" if d else "–")
+        rows.append(cells)
+    labels = [f"{METHOD_LABELS[m]} − {METHOD_LABELS[b]}" for m, b in (p.split("-") for p in pairs)]
+    return [
+        {
+            "type": "table",
+            "caption": f"Paired differences in EVD mean at each {sweep} value, world by world: mean ± s.e., 95% "
+            "t-interval, wins / worlds (negative: the first method is better)",
+            "columns": [sweep, *labels],
+            "rows": rows,
+        }
+    ]
+
+
+def _trend_block(sweep: str, trends: dict) -> list[dict]:
+    if not trends:
+        return []
+    per = "per doubling" if sweep != "eps" else "per unit of eps"
+    rows = [
+        [
+            METHOD_LABELS[m],
+            format_mean_se(t["slope"], 4),
+            format_interval(t["slope"], 4),
+            f"{t['falls']}/{t['worlds']}",
+            f"{t['spearman_rho']:+.3f} (p = {t['spearman_p']:.2g})",
+        ]
+        for m, t in trends.items()
+    ]
+    return [
+        {
+            "type": "table",
+            "caption": f"Trend of EVD mean along {sweep} ({PAPER_FIGURES[sweep]}: the paper says it falls): the "
+            f"least-squares slope {per} fitted in each world (mean ± s.e. over worlds, 95% t-interval), the worlds "
+            "whose slope is negative, and Spearman's rho over every (value, EVD) pair",
+            "columns": ["method", f"slope {per}", "95% CI", "falling worlds", "Spearman rho"],
+            "rows": rows,
+        }
+    ]
+
+
+def _report_blocks(config, stats, rows, figures, paired=None, trends=None) -> list[dict]:
+    paired = paired if paired is not None else {s: sweep_paired(rows, config, s) for s in config.sweeps}
+    trends = trends if trends is not None else {s: sweep_trends(rows, config, s) for s in config.sweeps}
     blocks = [
         {
             "type": "text",
@@ -231,13 +333,19 @@ def _report_blocks(config, stats, rows, figures) -> list[dict]:
             table_rows.append(cells)
         blocks += [
             {"type": "heading", "text": f"EVD vs {AXIS_LABELS[sweep]}", "level": 2},
-            {"type": "figure", "path": rel, "caption": f"EVD mean against {AXIS_LABELS[sweep]}; bands: ±1 s.e."},
+            {
+                "type": "figure",
+                "path": rel,
+                "caption": f"EVD mean against {AXIS_LABELS[sweep]} (paper {PAPER_FIGURES[sweep]}); bands: ±1 s.e.",
+            },
             {
                 "type": "table",
                 "caption": f"EVD mean (mean ± s.e. over {config.n_trials} trials)",
                 "columns": [sweep, *[METHOD_LABELS[m] for m in methods]],
                 "rows": table_rows,
             },
+            *_paired_block(config, sweep, paired[sweep]),
+            *_trend_block(sweep, trends[sweep]),
         ]
     runtime = summarise(rows, keys=("wall_time",))
     blocks += [

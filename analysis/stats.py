@@ -3,6 +3,8 @@
 - :func:`mean_se`: mean, standard error and a 95% t-interval of some values.
 - :func:`summarise`: :func:`mean_se` of each metric per method (or any other grouping of the rows).
 - :func:`paired_differences`: per method, the world-by-world differences to a baseline method.
+- :func:`trend`: whether a metric falls or rises along a grid: the per-world least-squares slope (mean, s.e.,
+  95% interval over worlds) and Spearman's rank correlation over all (grid value, metric) pairs.
 """
 
 from __future__ import annotations
@@ -70,3 +72,36 @@ def paired_differences(rows: list[dict], *, baseline: str = PAIRED_BASELINE, met
             "differences": {str(k): float(d) for k, d in pairs},
         }
     return out
+
+
+def trend(rows: list[dict], *, x: str = "value", metric: str = "evd_mean", by: str = "trial", log_x: bool = False):
+    """Does ``metric`` fall along ``x``? Per world (rows grouped by ``by``), the least-squares slope of ``metric``
+    against ``x`` (``log2 x`` with ``log_x``): :func:`mean_se` of the slopes over worlds (a slope whose 95%
+    interval lies below zero falls), ``falls`` (worlds whose slope is negative) and Spearman's rho over every
+    (x, metric) pair with its two-sided p-value (``scipy.stats.spearmanr``). Worlds with fewer than two distinct
+    grid values give no slope; ``{}`` when no world has two."""
+    from scipy import stats
+
+    slopes = []
+    xs, ys = [], []
+    for world in dict.fromkeys(r[by] for r in rows):
+        sub = [r for r in rows if r[by] == world]
+        u = np.asarray([r[x] for r in sub], dtype=float)
+        v = np.asarray([r[metric] for r in sub], dtype=float)
+        if log_x:
+            u = np.log2(u)
+        xs += u.tolist()
+        ys += v.tolist()
+        if len(np.unique(u)) >= 2:
+            slopes.append(float(np.polyfit(u, v, 1)[0]))
+    if not slopes:
+        return {}
+    rho = stats.spearmanr(xs, ys)
+    return {
+        "slope": mean_se(slopes),
+        "falls": int(sum(s < 0 for s in slopes)),
+        "worlds": len(slopes),
+        "spearman_rho": float(rho.statistic),
+        "spearman_p": float(rho.pvalue),
+        "log_x": bool(log_x),
+    }

@@ -102,6 +102,27 @@ def test_paired_differences_hand_values():
     assert paired_differences([r for r in rows if r["method"] != "maxent"]) == {}  # no baseline, no pairs
 
 
+def test_trend_hand_values():
+    """Two worlds over x = 1, 2, 4 (log2 x = 0, 1, 2): world 0's EVDs 3, 2, 1 fall by 1 per doubling, world 1's
+    4, 4, 1 by 1.5 (least squares); Spearman's rho over the six pairs is scipy's."""
+    from scipy import stats
+
+    from psirl.analysis.stats import trend
+
+    ys = {0: [3.0, 2.0, 1.0], 1: [4.0, 4.0, 1.0]}
+    rows = [{"trial": t, "value": x, "evd_mean": y} for t in ys for x, y in zip((1, 2, 4), ys[t], strict=True)]
+    found = trend(rows, log_x=True)
+    assert found["slope"]["mean"] == pytest.approx(-1.25) and found["slope"]["n"] == 2
+    assert found["slope"]["se"] == pytest.approx(np.std([-1.0, -1.5], ddof=1) / math.sqrt(2))
+    assert found["falls"] == 2 and found["worlds"] == 2
+    rho = stats.spearmanr([0, 1, 2, 0, 1, 2], [3, 2, 1, 4, 4, 1]).statistic
+    assert found["spearman_rho"] == pytest.approx(rho)
+    # on the linear scale the slopes are those of EVD against x itself
+    linear = trend(rows)
+    assert linear["slope"]["mean"] == pytest.approx(np.mean([np.polyfit([1, 2, 4], ys[t], 1)[0] for t in ys]))
+    assert trend([{"trial": 0, "value": 1, "evd_mean": 1.0}]) == {}  # one grid value: no slope
+
+
 def test_gradient_scale_flag_reaches_the_budget():
     import argparse
 
@@ -197,7 +218,29 @@ def test_hyperparameter_tiny(tmp_path):
     # the demo-count sweep really changes the number of demos
     sizes = {r["value"] for r in payload["rows"] if r["sweep"] == "n_demos"}
     assert sizes == {4, 8}
-    _report_ok(tmp_path, "EVD vs number of demonstrations", "EVD vs eps", "MCEM convergence per method")
+    # paired per grid point (the eps references stand for every eps point) and a trend per swept method
+    for sweep in hyperparameter.SWEEPS:
+        points = payload["paired"][sweep]["sirl-maxent"]
+        assert [p["value"] for p in points] == list(getattr(config, sweep))
+        assert all(p["n"] == 2 for p in points)
+        assert payload["trends"][sweep]["sirl"]["worlds"] == 2
+    assert "maxent" not in payload["trends"]["eps"]  # fitted once: no trend along eps
+    sirl = {
+        (r["trial"], r["point"]): r["evd_mean"]
+        for r in payload["rows"]
+        if r["sweep"] == "eps" and r["method"] == "sirl"
+    }
+    base = {r["trial"]: r["evd_mean"] for r in payload["rows"] if r["sweep"] == "eps" and r["method"] == "maxent"}
+    last = payload["paired"]["eps"]["sirl-maxent"][-1]
+    assert last["mean"] == pytest.approx(np.mean([sirl[(t, 1)] - base[t] for t in (0, 1)]))
+    _report_ok(
+        tmp_path,
+        "EVD vs number of demonstrations",
+        "EVD vs eps",
+        "MCEM convergence per method",
+        "Paired differences",
+        "Trend of EVD mean",
+    )
 
 
 def test_transfer_tiny(tmp_path):
