@@ -8,11 +8,13 @@ against the true reward. Outputs under ``out``:
   result DataTree (psirl.results layout);
 - ``figures/recovery.png``: for the first trial, one row per method (true reward first): the reward, its
   optimal value and its optimal policy (arrows);
+- ``figures/budget_panel.png`` (with :attr:`RecoveryConfig.budget_panel`): the baselines' EVD against their
+  training budget beside SIRL's and DSIRL's (:mod:`psirl.analysis.budget_panel`);
 - ``summary.json``: the config, one row of metrics per fit, mean ± s.e. and 95% t-intervals per method;
 - ``report.json`` → ``report.md`` and ``report.html`` (:mod:`psirl.report`).
 
 ``python -m psirl.analysis.recovery`` runs :data:`QUICK`; ``--full`` runs :data:`FULL` (the paper's setting, 10
-worlds); ``psirl compare`` is this experiment.
+worlds, the budget panel); ``psirl compare`` is this experiment.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from psirl.analysis import driver
+from psirl.analysis import budget_panel, driver
 from psirl.analysis.executor import Executor, InProcess
 from psirl.analysis.methods import (
     ALL_METHODS,
@@ -55,19 +57,31 @@ from psirl.irl.birl import BIRLConfig
 
 @dataclasses.dataclass(frozen=True)
 class RecoveryConfig:
-    """The recovery experiment. Defaults (= :data:`FULL`): the paper's setting, every method, 10 worlds."""
+    """The recovery experiment. Defaults: the paper's setting, every method, 10 worlds, no budget panel.
+
+    ``budget_panel``: the baselines' budgets (gradient steps) of the budget panel
+    (:mod:`psirl.analysis.budget_panel`); empty: no panel."""
 
     setting: Setting = Setting()
     budget: Budget = Budget()
     methods: tuple[str, ...] = ALL_METHODS
     n_trials: int = 10
     seed: int = 0
+    budget_panel: tuple[int, ...] = ()
 
 
-#: The paper's scale.
-FULL = RecoveryConfig()
-#: A first look: 2 worlds, BIRL with 4 chains x 300 draws after 300 warm-up steps.
-QUICK = RecoveryConfig(n_trials=2, budget=Budget(birl=BIRLConfig(num_warmup=300, num_samples=300)))
+#: The budgets of the full run's panel (the paper's 20 steps first).
+PANEL_EPOCHS = (20, 50, 100, 200, 500)
+#: The paper's scale, with the budget panel.
+FULL = RecoveryConfig(budget_panel=PANEL_EPOCHS)
+#: A first look: 2 worlds, BIRL with 4 chains x 300 draws after 300 warm-up steps, a panel of three budgets.
+QUICK = RecoveryConfig(
+    n_trials=2, budget=Budget(birl=BIRLConfig(num_warmup=300, num_samples=300)), budget_panel=(20, 100, 500)
+)
+
+
+#: The budget panel's figure, under ``figures/``.
+PANEL_FIGURE = "budget_panel.png"
 
 
 class Task(NamedTuple):
@@ -112,10 +126,23 @@ def run_trial(task: Task) -> dict:
         reward = np.asarray(done["reward"])
         policy, value = policy_and_value(world.mdp, reward)
         maps.append({"label": METHOD_LABELS[name], "reward": reward, "value": value, "policy": policy})
+    panel = []
+    families = budget_panel.families_of(config.methods) if config.budget_panel else []
+    if families:
+
+        def compute_panel():
+            say(f"trial {task.trial} budget panel ({', '.join(families)}) ...")
+            fits = budget_panel.panel_fits(
+                config.seed, task.trial, world, demos, config.budget, config.budget_panel, families
+            )
+            return {"rows": fits}, {}
+
+        panel = run_task(task.store, f"trial{task.trial}-panel", compute_panel)["rows"]
     worker = {"trial": task.trial, "pid": os.getpid(), "host": socket.gethostname()}
     return {
         "trial": task.trial,
         "rows": rows,
+        "panel": panel,
         "trees": trees,
         "maps": maps,
         "world": world,
@@ -137,6 +164,8 @@ def run(config: RecoveryConfig, out, *, executor: Executor | None = None, progre
     for name in config.methods:
         if name not in METHOD_LABELS:
             raise ValueError(f"unknown method {name!r}; choose from {', '.join(ALL_METHODS)}")
+    if any(int(e) < 1 for e in config.budget_panel):
+        raise ValueError(f"budget_panel budgets must be >= 1 step, got {config.budget_panel}")
     out = prepare_output(out)
     executor = executor or InProcess()
     say = driver.progress_printer(progress, "recovery")
@@ -144,7 +173,8 @@ def run(config: RecoveryConfig, out, *, executor: Executor | None = None, progre
     store = TaskStore.open(out, experiment="recovery", config=config)
     verbose = progress and executor.name == "inprocess"
     tasks = [Task(config, t, verbose, samplers, store) for t in range(config.n_trials)]
-    meter = driver.task_meter(say, store, total=config.n_trials * len(config.methods))
+    panel_tasks = 1 if budget_panel.families_of(config.methods) and config.budget_panel else 0
+    meter = driver.task_meter(say, store, total=config.n_trials * (len(config.methods) + panel_tasks))
     results = executor.map(run_trial, tasks, on_done=meter)
 
     rows = []
@@ -162,6 +192,17 @@ def run(config: RecoveryConfig, out, *, executor: Executor | None = None, progre
     extra_keys = ("evd_mean_draws", "evd_l2_draws", "evd_mean_heaviest_component", "cov_diag_max", "cov_diag_mean")
     distributional = summarise([r for r in rows if r["method"] in DISTRIBUTIONAL], keys=extra_keys)
     paired = paired_differences(rows)
+    panel_rows = [r for res in results for r in res["panel"]]
+    panel = None
+    if panel_rows:
+        panel = {
+            "epochs": list(config.budget_panel),
+            "rows": panel_rows,
+            "stats": budget_panel.panel_stats(panel_rows),
+            "paired": budget_panel.panel_paired(panel_rows, rows),
+        }
+        figure = budget_panel.plot_panel(panel["stats"], summary, config.budget_panel)
+        save_figure(figure, out / "figures" / PANEL_FIGURE)
     payload = {
         "experiment": "recovery",
         "config": dataclasses.asdict(config),
@@ -169,11 +210,16 @@ def run(config: RecoveryConfig, out, *, executor: Executor | None = None, progre
         "summary": summary,
         "distributional": distributional,
         "paired": paired,
+        **({"budget_panel": panel} if panel else {}),
         # where each trial ran (the executor's worker processes); not a result: it differs between runs
         "execution": {"executor": executor.name, "driver_pid": os.getpid(), "trials": [r["worker"] for r in results]},
     }
     write_json(out / "summary.json", payload)
-    save_manifest(out, "Recovery (paper Fig. 1)", _report_blocks(config, summary, distributional, rows, paired))
+    blocks = _report_blocks(config, summary, distributional, rows, paired)
+    if panel:
+        at = next((i for i, b in enumerate(blocks) if b.get("text") == "Distributional methods"), len(blocks))
+        blocks[at:at] = budget_panel.panel_blocks(panel["stats"], panel["paired"], f"figures/{PANEL_FIGURE}")
+    save_manifest(out, "Recovery (paper Fig. 1)", blocks)
     write_report(out)
     return payload
 
@@ -267,8 +313,9 @@ def _report_blocks(
         {
             "type": "figure",
             "path": "figures/recovery.png",
-            "caption": "Trial 0: true and recovered rewards (rows), their optimal values and optimal policies. "
-            "Each panel has its own colour scale (IRL rewards are identified up to shift and scale).",
+            "caption": "Trial 0 (paper Fig. 1): true and recovered rewards (rows), their optimal values and optimal "
+            "policies. Each panel has its own colour scale (IRL rewards are identified up to shift and scale); one "
+            "world, so no error bars: the tables give the spread over worlds.",
         },
         {"type": "heading", "text": "Configuration", "level": 2},
         config_block(config),

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from typing import NamedTuple
 
 import jax
@@ -25,7 +26,8 @@ from psirl.analysis import driver
 from psirl.analysis.executor import Executor, InProcess
 from psirl.analysis.methods import METHOD_LABELS, Budget, Setting, fit_method, make_trial, trial_key
 from psirl.analysis.staging import prepare_output, save_figure, with_staged_output, write_json
-from psirl.analysis.tables import config_block, fairness_text
+from psirl.analysis.stats import mean_se, paired_differences
+from psirl.analysis.tables import config_block, fairness_text, format_interval, format_mean_se, table
 from psirl.analysis.tasks import TaskStore, run_task
 
 
@@ -42,12 +44,27 @@ class RobustnessConfig:
     min_distance: float | None = None
     distance_scale: float = 0.5
     max_draws: int = 10_000
-    n_trials: int = 3
+    n_trials: int = 10
     seed: int = 0
+    #: point estimates fitted on the same worlds, the baselines of the paired table
+    reference: tuple[str, ...] = ("maxent", "maxent_long")
 
 
 FULL = RobustnessConfig()
 QUICK = RobustnessConfig(n_trials=1, size=4, max_draws=2048)
+
+#: The trials whose solution sets are drawn as figures (the others are in the tables).
+FIGURE_TRIALS = 3
+#: The set's statistics summarised over worlds (claim C3: rewards of different patterns, all with small EVD).
+SET_STATISTICS = {
+    "member_evd_mean": "members' EVD, mean",
+    "member_evd_max": "members' EVD, max",
+    "evd_mixture_mean": "mixture mean's EVD",
+    "member_distance_mean": "pairwise ||W - W'||, mean",
+    "member_reward_corr_mean": "pairwise reward correlation, mean",
+    "member_reward_corr_min": "pairwise reward correlation, min",
+    "member_true_corr_mean": "members' correlation with the true reward, mean",
+}
 
 
 #: Draws used to set the data-driven thresholds.
@@ -75,7 +92,41 @@ def run_trial(task: Task) -> dict:
         rows.append(done["row"])
         trees[name], trees[f"{name}_solutions"] = done["trees"]["fit"], done["trees"]["solutions"]
         panels[name] = [(np.asarray(reward), label) for reward, label in done["panels"]]
-    return {"trial": task.trial, "rows": rows, "trees": trees, "panels": panels}
+    references = []
+    for name in config.reference:
+
+        def compute(name=name):
+            fit = fit_method(name, trial_key(config.seed, task.trial, name), world, demos, config.budget)
+            keys = ("evd_mean", "reward_correlation", "wall_time", "converged")
+            return {"row": {"trial": task.trial, "method": name, **{k: fit.row[k] for k in keys}}}, {}
+
+        references.append(run_task(task.store, f"trial{task.trial}-{name}", compute)["row"])
+    return {"trial": task.trial, "rows": rows, "references": references, "trees": trees, "panels": panels}
+
+
+def _pairwise_correlations(rewards: np.ndarray) -> list[float]:
+    """Pearson correlations of every pair of rows of ``rewards[member, s]``."""
+    corr = np.corrcoef(rewards)
+    return [float(corr[i, j]) for i in range(len(rewards)) for j in range(i)]
+
+
+def set_statistics(members: np.ndarray, member_rewards: np.ndarray, evds, true_reward) -> dict:
+    """The spread and quality of a solution set: its members' EVDs (mean, max), the mean pairwise distance of
+    their weights, their rewards' pairwise correlations (mean, min: low means different patterns) and their
+    correlations with the true reward. ``None`` where the set is too small for the statistic."""
+    n = len(members)
+    evds = np.asarray(evds, dtype=float)
+    distances = [float(np.linalg.norm(a - b)) for j, a in enumerate(members) for b in members[j + 1 :]]
+    corr = _pairwise_correlations(member_rewards) if n >= 2 else []
+    true = [float(np.corrcoef(r, true_reward)[0, 1]) for r in member_rewards]
+    return {
+        "member_evd_mean": float(evds.mean()) if n else None,
+        "member_evd_max": float(evds.max()) if n else None,
+        "member_distance_mean": float(np.mean(distances)) if distances else None,
+        "member_reward_corr_mean": float(np.mean(corr)) if corr else None,
+        "member_reward_corr_min": float(np.min(corr)) if corr else None,
+        "member_true_corr_mean": float(np.mean(true)) if true else None,
+    }
 
 
 def _solutions(task: Task, name: str, world, demos, evd_of):
@@ -121,6 +172,7 @@ def _solutions(task: Task, name: str, world, demos, evd_of):
         "member_evds": [float(e) for e in found.evds],
         "min_member_gap": min(gaps) if gaps else None,
         "evd_mixture_mean": fit.row["evd_mean"],
+        **set_statistics(np.asarray(found.members), member_rewards, found.evds, np.asarray(world.true_reward)),
     }
     panels = [
         (np.asarray(world.true_reward), "true reward"),
@@ -168,25 +220,114 @@ def run(config: RobustnessConfig, out, *, executor: Executor | None = None, prog
     tasks = [Task(config, t, progress and executor.name == "inprocess", store) for t in range(config.n_trials)]
     meter = driver.task_meter(say, store, total=len(tasks) * len(config.methods))
     results = executor.map(run_trial, tasks, on_done=meter)
-    rows, figures = [], []
+    rows, references, figures = [], [], []
     for res in results:
         t = res["trial"]
         for name, tree in res["trees"].items():
             save_result(tree, out / "fits" / f"trial{t}_{name}.nc")
-        for name, panels in res["panels"].items():
-            rel = f"figures/solutions_trial{t}_{name}.png"
-            save_figure(plot_reward_panels(panels, grid_size=config.setting.grid_size, ncols=4), out / rel)
-            figures.append((t, name, rel))
+        if t < FIGURE_TRIALS:
+            for name, panels in res["panels"].items():
+                rel = f"figures/solutions_trial{t}_{name}.png"
+                save_figure(plot_reward_panels(panels, grid_size=config.setting.grid_size, ncols=4), out / rel)
+                figures.append((t, name, rel))
         rows += res["rows"]
-    payload = {"experiment": "robustness", "config": dataclasses.asdict(config), "rows": rows}
+        references += res["references"]
+    sets = set_summary(rows, config.methods)
+    paired = set_paired(rows, references, config)
+    payload = {
+        "experiment": "robustness",
+        "config": dataclasses.asdict(config),
+        "rows": rows,
+        "references": references,
+        "sets": sets,
+        "paired": paired,
+    }
     write_json(out / "summary.json", payload)
-    save_manifest(out, "Robustness: the robust solution set (paper Fig. 2)", _report_blocks(config, rows, figures))
+    blocks = _report_blocks(config, rows, figures, sets, paired)
+    save_manifest(out, "Robustness: the robust solution set (paper Fig. 2)", blocks)
     write_report(out)
     return payload
 
 
-def _report_blocks(config, rows, figures) -> list[dict]:
-    table = [
+def set_summary(rows: list[dict], methods) -> dict:
+    """``{method: {statistic: mean_se over worlds}}`` of :data:`SET_STATISTICS`, over the worlds where the
+    statistic is defined (a set of one member has no pairwise statistic; a constant reward no correlation)."""
+    out = {}
+    for m in methods:
+        out[m] = {}
+        for k in SET_STATISTICS:
+            values = [r[k] for r in rows if r["method"] == m and r.get(k) is not None and math.isfinite(r[k])]
+            if values:
+                out[m][k] = mean_se(values)
+    return out
+
+
+#: The paired table's comparisons: a solution-set quantity of each mixture method against each point estimate.
+PAIRED_QUANTITIES = {
+    "evd_mixture_mean": "mixture mean",
+    "member_evd_mean": "members' mean",
+    "member_evd_max": "members' max",
+}
+
+
+def set_paired(rows: list[dict], references: list[dict], config: RobustnessConfig) -> dict:
+    """``{"METHOD:QUANTITY-BASELINE": paired difference}``: world by world, a quantity's EVD (the mixture mean's,
+    the members' mean or max) minus the baseline's EVD (:func:`psirl.analysis.stats.paired_differences`)."""
+    out = {}
+    for method in config.methods:
+        for quantity in PAIRED_QUANTITIES:
+            ours = [
+                {"trial": r["trial"], "method": "set", "evd_mean": r[quantity]}
+                for r in rows
+                if r["method"] == method and r.get(quantity) is not None
+            ]
+            for baseline in config.reference:
+                base = [r for r in references if r["method"] == baseline]
+                d = paired_differences(ours + base, baseline=baseline).get("set")
+                if d:
+                    out[f"{method}:{quantity}-{baseline}"] = {k: v for k, v in d.items() if k != "differences"}
+    return out
+
+
+def _summary_blocks(config, sets: dict, paired: dict) -> list[dict]:
+    n = config.n_trials
+    stat_rows = [
+        [label, *(format_mean_se(sets[m][k], 3) if k in sets[m] else "–" for m in config.methods)]
+        for k, label in SET_STATISTICS.items()
+    ]
+    paired_rows = []
+    for key, d in paired.items():
+        method, rest = key.split(":")
+        quantity, baseline = rest.split("-")
+        paired_rows.append(
+            [
+                f"{METHOD_LABELS[method].split(' (')[0]}: {PAIRED_QUANTITIES[quantity]}",
+                METHOD_LABELS[baseline],
+                format_mean_se(d, 4),
+                format_interval(d, 4),
+                f"{d['wins']}/{d['n']}",
+            ]
+        )
+    return [
+        {"type": "heading", "text": "The solution sets over worlds", "level": 2},
+        table(
+            f"The solution set's EVDs and spread, mean ± s.e. over {n} world(s) (correlations of the members' "
+            "rewards: low means rewards of different patterns, the paper's Fig. 2 claim)",
+            ["statistic", *(METHOD_LABELS[m].split(" (")[0] for m in config.methods)],
+            stat_rows,
+        ),
+        table(
+            "Paired differences in EVD mean against the point estimates fitted on the same worlds and demos: "
+            "mean ± s.e. of (set quantity − baseline), 95% t-interval, wins / worlds (negative: the set's EVD is "
+            "lower)",
+            ["set quantity", "baseline", "EVD difference", "95% CI", "wins / worlds"],
+            paired_rows,
+        ),
+    ]
+
+
+def _report_blocks(config, rows, figures, sets=None, paired=None) -> list[dict]:
+    table_rows = [
         [
             str(r["trial"]),
             METHOD_LABELS[r["method"]],
@@ -241,14 +382,16 @@ def _report_blocks(config, rows, figures) -> list[dict]:
                 "min gap",
                 "member EVDs",
             ],
-            "rows": table,
+            "rows": table_rows,
         },
+        *_summary_blocks(config, sets if sets is not None else {}, paired if paired is not None else {}),
         *[
             {
                 "type": "figure",
                 "path": rel,
-                "caption": f"Trial {t}, {METHOD_LABELS[name]}: the true reward, the mixture mean's reward and the "
-                "members of the solution set with their EVDs (each panel on its own colour scale).",
+                "caption": f"Trial {t}, {METHOD_LABELS[name]} (paper Fig. 2): the true reward, the mixture mean's "
+                "reward and the members of the solution set with their EVDs (each panel on its own colour scale; "
+                "one world, so no error bars: the tables above give the spread over worlds).",
             }
             for t, name, rel in figures
         ],

@@ -36,8 +36,15 @@ from psirl.analysis.methods import (
     trial_key,
 )
 from psirl.analysis.staging import prepare_output, save_figure, with_staged_output, write_json
-from psirl.analysis.stats import mean_se
-from psirl.analysis.tables import config_block, diagnostics_tables, fairness_text, format_interval, format_mean_se
+from psirl.analysis.stats import mean_se, paired_differences
+from psirl.analysis.tables import (
+    config_block,
+    diagnostics_tables,
+    fairness_text,
+    format_interval,
+    format_mean_se,
+    paired_table,
+)
 from psirl.analysis.tasks import TaskStore, run_task
 from psirl.irl.birl import BIRLConfig
 
@@ -195,9 +202,16 @@ def run(config: TransferConfig, out, *, executor: Executor | None = None, progre
         plot_reward_panels(results[0]["maps"], grid_size=config.setting.grid_size, ncols=4),
         out / "figures" / "transfer_rewards.png",
     )
-    payload = {"experiment": "transfer", "config": dataclasses.asdict(config), "rows": rows, "stats": stats}
+    paired = transfer_paired(rows)
+    payload = {
+        "experiment": "transfer",
+        "config": dataclasses.asdict(config),
+        "rows": rows,
+        "stats": stats,
+        "paired": paired,
+    }
     write_json(out / "summary.json", payload)
-    save_manifest(out, "Transfer to new layouts", _report_blocks(config, stats, rows))
+    save_manifest(out, "Transfer to new layouts", _report_blocks(config, stats, rows, paired))
     write_report(out)
     return payload
 
@@ -221,7 +235,28 @@ def plot_transfer(stats: dict, config: TransferConfig):
     return fig
 
 
-def _report_blocks(config: TransferConfig, stats: dict, rows: list[dict]) -> list[dict]:
+#: The baselines of the paired tables: MaxEnt at the paper's budget and in the long run.
+PAIRED_BASELINES = ("maxent", "maxent_long")
+
+
+def transfer_paired(rows: list[dict]) -> dict:
+    """``{baseline: {method: paired difference}}``: per trial, the method's EVD mean on the new worlds (averaged
+    over them) minus the baseline's, trial by trial (:func:`psirl.analysis.stats.paired_differences`)."""
+    means = [
+        {"trial": t, "method": m, "evd_mean": v}
+        for m, values in per_trial_means(rows, "evd_mean").items()
+        for t, v in zip(sorted({r["trial"] for r in rows if r["method"] == m}), values, strict=True)
+    ]
+    out = {}
+    for baseline in PAIRED_BASELINES:
+        found = paired_differences(means, baseline=baseline)
+        if found:
+            out[baseline] = {m: {k: v for k, v in d.items() if k != "differences"} for m, d in found.items()}
+    return out
+
+
+def _report_blocks(config: TransferConfig, stats: dict, rows: list[dict], paired: dict | None = None) -> list[dict]:
+    paired = paired if paired is not None else transfer_paired(rows)
     methods = [m for m in (*config.methods, CONSTANT) if m in stats["evd_mean"]]
     table = []
     for m in methods:
@@ -264,11 +299,24 @@ def _report_blocks(config: TransferConfig, stats: dict, rows: list[dict]) -> lis
             ],
             "rows": table,
         },
-        {"type": "figure", "path": "figures/transfer.png", "caption": "In-domain and transfer EVD per method."},
+        {"type": "heading", "text": "Paired comparisons", "level": 2},
+        {
+            "type": "text",
+            "text": "Each trial's new-world EVD (averaged over its new worlds) against the baseline's on the same "
+            "trial: the pairs remove the spread between training worlds.",
+        },
+        *[paired_table(paired[b], [m for m in methods if m != b], baseline=b) for b in PAIRED_BASELINES if b in paired],
+        {
+            "type": "figure",
+            "path": "figures/transfer.png",
+            "caption": "In-domain and transfer EVD per method (error bars: ±1 s.e. over trials). The paper has no "
+            "transfer figure: it claims transferability without testing it.",
+        },
         {
             "type": "figure",
             "path": "figures/transfer_rewards.png",
-            "caption": "Trial 0, new world 0: the true reward and each method's transferred reward.",
+            "caption": "Trial 0, new world 0: the true reward and each method's transferred reward (one world: no "
+            "error bars; no counterpart in the paper).",
         },
         {"type": "heading", "text": "Diagnostics of the training fits", "level": 2},
         *diagnostics_tables(fit_rows),

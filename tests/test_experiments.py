@@ -1,5 +1,6 @@
 """Every experiment driver end to end at a tiny size: each declared output exists and agrees with the rows."""
 
+import dataclasses
 import json
 import math
 
@@ -102,6 +103,37 @@ def test_paired_differences_hand_values():
     assert paired_differences([r for r in rows if r["method"] != "maxent"]) == {}  # no baseline, no pairs
 
 
+def test_recovery_budget_panel(tmp_path):
+    """The panel refits each baseline from its paper-budget start: its 20 plain steps of 0.01 are the paper-budget
+    row itself; every fit runs its budget (the converged default stops by itself); the paired differences are
+    SIRL's EVD minus the panel's, world by world."""
+    from psirl.analysis import budget_panel
+
+    config = recovery.RecoveryConfig(
+        setting=TINY, budget=TINY_BUDGET, methods=("maxent", "sirl"), n_trials=2, budget_panel=(5, 20)
+    )
+    payload = recovery.run(config, tmp_path)
+    panel = payload["budget_panel"]
+    rows = panel["rows"]
+    assert {r["family"] for r in rows} == {"maxent"}  # Deep MaxEnt did not run: no panel for it
+    assert len(rows) == 2 * (2 * 2 + 1)  # trials x (updates x budgets + converged)
+    main = {r["trial"]: r["evd_mean"] for r in payload["rows"] if r["method"] == "maxent"}
+    sirl = {r["trial"]: r["evd_mean"] for r in payload["rows"] if r["method"] == "sirl"}
+    for r in rows:
+        if r["epochs"] != budget_panel.CONVERGED:
+            assert r["steps"] == r["epochs"]
+        if (r["update"], r["epochs"]) == ("paper", 20):
+            assert r["evd_mean"] == pytest.approx(main[r["trial"]], rel=1e-6)
+    adam5 = {r["trial"]: r["evd_mean"] for r in rows if (r["update"], r["epochs"]) == ("adam", 5)}
+    point = next(p for p in panel["paired"]["maxent"]["adam"] if p["epochs"] == 5)
+    assert point["mean"] == pytest.approx(np.mean([sirl[t] - adam5[t] for t in (0, 1)]))
+    assert point["wins"] == sum(sirl[t] < adam5[t] for t in (0, 1))
+    assert (tmp_path / "figures" / recovery.PANEL_FIGURE).is_file()
+    _report_ok(tmp_path, "Budget panel", "converged default")
+    with pytest.raises(ValueError, match="budget_panel"):
+        recovery.run(dataclasses.replace(config, budget_panel=(0,)), tmp_path / "bad")
+
+
 def test_trend_hand_values():
     """Two worlds over x = 1, 2, 4 (log2 x = 0, 1, 2): world 0's EVDs 3, 2, 1 fall by 1 per doubling, world 1's
     4, 4, 1 by 1.5 (least squares); Spearman's rho over the six pairs is scipy's."""
@@ -184,10 +216,13 @@ def test_birl_trials_share_one_compiled_sampler():
 
 
 def test_robustness_tiny(tmp_path):
-    config = robustness.RobustnessConfig(setting=TINY, budget=TINY_BUDGET, n_trials=1, size=3, max_draws=512)
+    config = robustness.RobustnessConfig(setting=TINY, budget=TINY_BUDGET, n_trials=2, size=3, max_draws=512)
     payload = robustness.run(config, tmp_path)
-    assert [r["method"] for r in payload["rows"]] == ["sirl", "dsirl"]
+    assert [r["method"] for r in payload["rows"]] == ["sirl", "dsirl"] * 2
+    assert [r["method"] for r in payload["references"]] == ["maxent", "maxent_long"] * 2
     for row in payload["rows"]:
+        if row["trial"] == 1:
+            continue
         tree = xr.open_datatree(tmp_path / "fits" / f"trial0_{row['method']}_solutions.nc")
         members = tree["solutions"]["W"].values
         evds = tree["solutions"]["evd"].values
@@ -198,7 +233,22 @@ def test_robustness_tiny(tmp_path):
                 assert np.linalg.norm(members[i] - members[j]) > row["min_distance"]
         assert row["n_members"] + row["n_rejected_separation"] <= row["n_below_threshold"] <= row["n_drawn"]
         assert (tmp_path / "figures" / f"solutions_trial0_{row['method']}.png").is_file()
-    _report_ok(tmp_path, "Acceptance statistics", "member EVDs")
+        # the set's statistics, recomputed from the stored members
+        rewards = tree["solutions"]["reward"].values
+        assert row["member_evd_max"] == pytest.approx(evds.max())
+        if len(members) >= 2:
+            corr = np.corrcoef(rewards)
+            pairs = [corr[i, j] for i in range(len(members)) for j in range(i)]
+            assert row["member_reward_corr_min"] == pytest.approx(min(pairs))
+            gaps = [np.linalg.norm(members[i] - members[j]) for i in range(len(members)) for j in range(i)]
+            assert row["member_distance_mean"] == pytest.approx(np.mean(gaps))
+    # paired: the members' mean EVD minus MaxEnt's, world by world
+    sirl = {r["trial"]: r["member_evd_mean"] for r in payload["rows"] if r["method"] == "sirl"}
+    base = {r["trial"]: r["evd_mean"] for r in payload["references"] if r["method"] == "maxent"}
+    d = payload["paired"]["sirl:member_evd_mean-maxent"]
+    assert d["mean"] == pytest.approx(np.mean([sirl[t] - base[t] for t in (0, 1)])) and d["n"] == 2
+    assert payload["sets"]["sirl"]["member_evd_max"]["n"] == 2
+    _report_ok(tmp_path, "Acceptance statistics", "member EVDs", "The solution sets over worlds", "Paired differences")
 
 
 def test_hyperparameter_tiny(tmp_path):
@@ -258,7 +308,12 @@ def test_transfer_tiny(tmp_path):
     train = xr.open_dataset(tmp_path / "worlds" / "train0.nc")
     test = xr.open_dataset(tmp_path / "worlds" / "test0_0.nc")
     assert not np.array_equal(train["features"].values, test["features"].values)
-    _report_ok(tmp_path, "new layouts", "constant reward (reference)")
+    # paired trial by trial on the per-trial means
+    base = [np.mean([r["evd_mean"] for r in rows if r["method"] == "maxent" and r["trial"] == t]) for t in (0, 1)]
+    diff = payload["paired"]["maxent"]["sirl"]
+    assert diff["mean"] == pytest.approx(np.mean(np.subtract(per_trial, base))) and diff["n"] == 2
+    assert "maxent_long" not in payload["paired"]  # not run: no table against it
+    _report_ok(tmp_path, "new layouts", "constant reward (reference)", "Paired differences")
 
 
 def _tiny_sweep():
