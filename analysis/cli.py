@@ -17,6 +17,7 @@ EXPERIMENTS = {
     "hyperparameter": "psirl.analysis.hyperparameter",
     "transfer": "psirl.analysis.transfer",
     "gym": "psirl.analysis.gym",
+    "restarts": "psirl.analysis.restarts",
 }
 
 
@@ -53,7 +54,7 @@ def register_experiment(commands, parents) -> None:
     commands.add_parser(
         "experiment",
         parents=parents,
-        help="run one experiment (recovery, robustness, hyperparameter, transfer, gym) and write its report",
+        help="run one experiment (recovery, robustness, hyperparameter, transfer, gym, restarts) and write its report",
         description="Run one of the paper's experiments (or the transfer experiment); quick by default.",
         populate=populate,
     )
