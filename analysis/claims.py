@@ -1,0 +1,287 @@
+"""The claims table: each claim of the paper, what the full-scale runs measured, and a verdict by a stated rule.
+
+``python -m psirl.analysis.claims [RESULTS]`` reads the committed full-scale summaries under ``RESULTS``
+(default ``docs/results``: ``recovery/``, ``recovery_sum/``, ``robustness/``, ``hyperparameter/``,
+``restarts/``) and writes ``RESULTS/README.md``. Every figure in the table is computed here from those
+``summary.json`` files, never typed in; a claim whose experiment has not run says so.
+
+Verdict rules (a paired difference is "our method minus the other", so negative favours ours):
+
+- a paired EVD difference **holds** when its 95% t-interval lies below zero, **does not hold** when it lies
+  above zero, and is **no difference** when it contains zero;
+- a trend **holds** when the 95% interval of the per-world slope lies below zero;
+- a bound holds when the largest value over worlds is within the paper's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from psirl.analysis.stats import mean_se, paired_differences
+
+#: The paper's Fig. 1 EVDs and covariance bounds (claims C1, C2).
+PAPER_FIG1 = "MaxEnt 48.9, Deep MaxEnt 31.1, SIRL 33.7, DSIRL 11.3"
+PAPER_COV = {"sirl": 5.53, "dsirl": 1.36}
+#: The command that reproduces each experiment's folder.
+COMMANDS = {
+    "recovery": "psirl compare --full --trials 20 --executor process --workers 2",
+    "recovery_sum": "psirl compare --full --trials 20 --gradient-scale sum "
+    "--methods maxent,maxent_long,deepmaxent,deepmaxent_long,sirl,dsirl --executor process --workers 2",
+    "robustness": "psirl experiment robustness --full --executor process --workers 2",
+    "hyperparameter": "psirl experiment hyperparameter --full --executor process --workers 2",
+    "restarts": "psirl experiment restarts --full --executor process --workers 2",
+}
+
+
+def _load(results: Path, name: str) -> dict | None:
+    path = results / name / "summary.json"
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def _ci(d: dict, digits: int = 3) -> str:
+    return f"{d['mean']:+.{digits}f} ± {d['se']:.{digits}f} [{d['lo']:+.{digits}f}, {d['hi']:+.{digits}f}]"
+
+
+def _pair(d: dict, digits: int = 3) -> str:
+    return f"{_ci(d, digits)}, {d['wins']}/{d['n']}"
+
+
+def pair_verdict(d: dict) -> str:
+    """The rule for a paired difference (see the module docstring)."""
+    if d["hi"] < 0:
+        return "holds"
+    if d["lo"] > 0:
+        return "does not hold (the other method is better)"
+    return "no difference (the interval contains 0)"
+
+
+def _missing(name: str) -> str:
+    return f"not run at full scale yet (`{COMMANDS[name]}`)"
+
+
+def claim_c1(results: Path) -> list[str]:
+    lines = []
+    for name, scale in (("recovery", "mean"), ("recovery_sum", "sum")):
+        s = _load(results, name)
+        if s is None:
+            lines.append(f"{scale} scale: {_missing(name)}")
+            continue
+        for ours, base in (
+            ("sirl", "maxent"),
+            ("sirl", "maxent_long"),
+            ("dsirl", "deepmaxent"),
+            ("dsirl", "deepmaxent_long"),
+        ):
+            d = paired_differences(s["rows"], baseline=base).get(ours)
+            if d:
+                lines.append(f"{scale} scale, {ours.upper()} − {base}: {_pair(d)} → **{pair_verdict(d)}**")
+        panel = s.get("budget_panel")
+        if panel:
+            for family, ours in (("maxent", "sirl"), ("deepmaxent", "dsirl")):
+                for p in panel["paired"].get(family, {}).get("default", []):
+                    lines.append(
+                        f"{scale} scale, {ours.upper()} − {family} (converged default): {_pair(p)} → "
+                        f"**{pair_verdict(p)}**"
+                    )
+                paper_update = {p["epochs"]: p for p in panel["paired"].get(family, {}).get("paper", [])}
+                flips = [e for e, p in sorted(paper_update.items()) if p["hi"] >= 0]
+                if paper_update:
+                    lines.append(
+                        f"{scale} scale, budget panel ({family}, the paper's update): "
+                        + (
+                            f"{ours.upper()} stops winning at {flips[0]} steps"
+                            if flips
+                            else f"{ours.upper()} wins at every budget up to {max(paper_update)} steps"
+                        )
+                    )
+    return lines
+
+
+def claim_c2(results: Path) -> list[str]:
+    s = _load(results, "recovery")
+    if s is None:
+        return [_missing("recovery")]
+    lines = []
+    for m in ("sirl", "dsirl"):
+        values = [r["cov_diag_max"] for r in s["rows"] if r["method"] == m]
+        if not values:
+            continue
+        d = mean_se(values)
+        verdict = "holds" if max(values) <= PAPER_COV[m] else "does not hold as stated (larger than the paper's)"
+        lines.append(
+            f"{m.upper()}: largest diagonal entry {d['mean']:.2f} ± {d['se']:.2f} [{d['lo']:.2f}, {d['hi']:.2f}], "
+            f"max over {d['n']} worlds {max(values):.2f} (paper ≤ {PAPER_COV[m]}) → **{verdict}**"
+        )
+    return lines
+
+
+def claim_c3(results: Path) -> list[str]:
+    s = _load(results, "robustness")
+    if s is None or "sets" not in s:
+        return [_missing("robustness")]
+    lines = []
+    for m, stats in s["sets"].items():
+        corr = stats.get("member_reward_corr_mean")
+        if corr:
+            lines.append(
+                f"{m.upper()}: members' pairwise reward correlation {corr['mean']:.3f} ± {corr['se']:.3f}, "
+                f"weight distance {stats['member_distance_mean']['mean']:.3f}, members' EVD mean "
+                f"{stats['member_evd_mean']['mean']:.3f}, max {stats['member_evd_max']['mean']:.3f}"
+            )
+        for base in ("maxent", "maxent_long"):
+            d = s["paired"].get(f"{m}:member_evd_max-{base}")
+            if d:
+                lines.append(f"{m.upper()} members' max EVD − {base}: {_pair(d)} → **{pair_verdict(d)}**")
+    return lines
+
+
+def claim_c4(results: Path) -> list[str]:
+    s = _load(results, "hyperparameter")
+    if s is None or "trends" not in s:
+        return [_missing("hyperparameter")]
+    lines = []
+    for sweep, per in s["trends"].items():
+        for m in ("sirl", "dsirl"):
+            t = per.get(m)
+            if not t:
+                continue
+            verdict = (
+                "holds"
+                if t["slope"]["hi"] < 0
+                else ("does not hold (rises)" if t["slope"]["lo"] > 0 else "no trend (the interval contains 0)")
+            )
+            unit = "per doubling" if t["log_x"] else "per unit"
+            lines.append(
+                f"{sweep}, {m.upper()}: slope {unit} {_ci(t['slope'], 4)}, falls in {t['falls']}/{t['worlds']} "
+                f"worlds, Spearman ρ {t['spearman_rho']:+.2f} → **{verdict}**"
+            )
+    return lines
+
+
+def claim_c5(results: Path) -> list[str]:
+    s = _load(results, "hyperparameter")
+    if s is None or "paired" not in s:
+        return [_missing("hyperparameter")]
+    lines = []
+    for pair, points in s["paired"].get("n_demos", {}).items():
+        for p in points:
+            if p["value"] < 200:
+                ours, base = pair.split("-")
+                lines.append(f"{p['value']} demos, {ours.upper()} − {base}: {_pair(p)} → **{pair_verdict(p)}**")
+    return lines
+
+
+def claim_c6(results: Path) -> list[str]:
+    s = _load(results, "restarts")
+    if s is None:
+        return [_missing("restarts")]
+    m = s["summary"]["maxent"]
+    lines = [
+        f"MaxEnt from {s['config']['maxent_starts']} starts: log-likelihood range {m['ll_range']['mean']:.2e} ± "
+        f"{m['ll_range']['se']:.1e}, weight spread {m['w_max_distance_rel']['mean']:.3f} (relative), EVD range "
+        f"{m['evd_range']['mean']:.4f}; {s['summary']['maxent_converged']}/{s['summary']['maxent_fits']} fits "
+        "converged"
+    ]
+    dsirl_wall = s["summary"]["dsirl"]["wall_time"]["mean"]
+    best = s["summary"]["best_of"]
+    r_equal = min(best, key=lambda r: abs(best[r]["wall_time"]["mean"] / dsirl_wall - 1.0))
+    for r in (min(best, key=int), r_equal):
+        d = best[r]["dsirl_minus"]
+        ratio = best[r]["wall_time"]["mean"] / dsirl_wall
+        lines.append(
+            f"DSIRL − Deep MaxEnt best of {r} (wall-time ratio {ratio:.2f}): {_pair(d)} → **{pair_verdict(d)}**"
+        )
+    return lines
+
+
+#: One row per claim: (id, the paper's words and figure, measure function, experiments).
+CLAIMS = (
+    (
+        "C1",
+        f"SIRL's and DSIRL's EVD below MaxEnt's and Deep MaxEnt's (Fig. 1: {PAPER_FIG1})",
+        claim_c1,
+        ("recovery", "recovery_sum"),
+    ),
+    (
+        "C2",
+        "The mixture's covariances stay bounded (up to 5.53 SIRL, 1.36 DSIRL per coordinate)",
+        claim_c2,
+        ("recovery",),
+    ),
+    (
+        "C3",
+        "The robust solution set holds rewards of different patterns, all with small EVD (Fig. 2)",
+        claim_c3,
+        ("robustness",),
+    ),
+    (
+        "C4",
+        "SIRL's and DSIRL's EVD falls as the number of demos, their length and eps grow (Figs. 3-5)",
+        claim_c4,
+        ("hyperparameter",),
+    ),
+    (
+        "C5",
+        "Fewer than 200 demos already give small EVDs, against the baselines at the same counts (Fig. 3)",
+        claim_c5,
+        ("hyperparameter",),
+    ),
+    ("C6", "The Monte Carlo mechanism helps by escaping local minima", claim_c6, ("restarts",)),
+)
+
+
+def overall_verdict(lines: list[str]) -> str:
+    """A claim's verdict from its measurements' verdicts (``"LABEL: ... → **VERDICT**"``): holds when all hold,
+    does not hold when none does, otherwise "holds only for" the ones that hold; "not measured" without any."""
+    judged = [(line.split(":")[0], line.rsplit("**", 2)[-2]) for line in lines if "→ **" in line]
+    if not judged:
+        return "not measured yet"
+    holding = [label for label, verdict in judged if verdict == "holds"]
+    if len(holding) == len(judged):
+        return "holds"
+    if not holding:
+        return "does not hold"
+    return "holds only for " + "; ".join(holding)
+
+
+def claims_markdown(results: Path) -> str:
+    """The claims table as Markdown (one row per claim; the measurements as lines within their cell)."""
+    rows = []
+    for cid, words, measure, names in CLAIMS:
+        found = measure(results) or ["no rows"]
+        commands = "<br>".join(f"`{COMMANDS[n]}`" for n in names)
+        rows.append(f"| {cid} | {words} | {'<br>'.join(found)} | **{overall_verdict(found)}** | {commands} |")
+    return "\n".join(
+        [
+            "# Does SIRL do what the paper says?",
+            "",
+            "Generated by `python -m psirl.analysis.claims` from the full-scale `summary.json` files in this folder "
+            "(2 CPU cores; each report ends with its command, commit, machine and wall time). EVD is `EVD mean`; "
+            "values are mean ± s.e. over worlds [95% t-interval], then wins / worlds for paired differences "
+            "(ours − theirs: negative favours SIRL / DSIRL).",
+            "",
+            "Verdict rules: a paired difference holds when its 95% interval lies below 0 and is no difference when "
+            "it contains 0; a trend holds when the interval of the per-world slope lies below 0; a bound holds when "
+            "the largest value over worlds is within the paper's.",
+            "",
+            "| claim | the paper | what we measure at full scale | verdict | reproduce |",
+            "|---|---|---|---|---|",
+            *rows,
+            "",
+        ]
+    )
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("results", nargs="?", type=Path, default=Path("docs/results"))
+    args = parser.parse_args(argv)
+    (args.results / "README.md").write_text(claims_markdown(args.results))
+    print(f"wrote {args.results / 'README.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
