@@ -246,6 +246,47 @@ def overall_verdict(lines: list[str]) -> str:
     return "holds only for " + "; ".join(holding)
 
 
+#: The experiments' folders under the results folder, in the order they are listed, with what they are.
+EXPERIMENTS = {
+    "recovery": "recovery (paper Fig. 1), 20 worlds, with the budget panel",
+    "recovery_sum": "recovery on the sum scale, 20 worlds (no BIRL: it has no gradient scale)",
+    "robustness": "robustness (paper Fig. 2), 10 worlds",
+    "hyperparameter": "hyperparameter sweeps (paper Figs. 3-5), 3 sweeps x 7 points x 10 worlds",
+    "transfer": "transfer (5 worlds x 5 new layouts)",
+    "gym": "gym: FrozenLake 8x8 and Taxi, 200 demos, 3 trials",
+    "restarts": "restarts (claim C6), 20 worlds",
+    "intentions": "several experts (K = 1, 2, 3 true intents)",
+    "levine": "the GPIRL paper's benchmark (levine objectworld)",
+}
+
+
+def provenance(report: Path) -> dict:
+    """The ``| key | value |`` rows of a report's Provenance section (command, psirl, machine, wall time)."""
+    rows, inside = {}, False
+    for line in report.read_text().splitlines():
+        if line.startswith("## "):
+            inside = line.strip() == "## Provenance"
+        elif inside and line.startswith("| ") and not line.startswith("|  |"):
+            cells = [c.strip() for c in line.strip().strip("|").split("|")]
+            if len(cells) == 2:
+                rows[cells[0]] = cells[1]
+    return rows
+
+
+def experiments_markdown(results: Path) -> str:
+    """The committed experiments: folder, what it is, the command that made it and its wall time, read from
+    each report's Provenance section."""
+    lines = ["| experiment | folder | command | wall time (2 CPU cores) |", "|---|---|---|---|"]
+    for name, what in EXPERIMENTS.items():
+        report = results / name / "report.md"
+        if not report.is_file():
+            continue
+        p = provenance(report)
+        command = p.get("command", "–").strip("`").split(" --out ")[0]  # the output folder was a local one
+        lines.append(f"| {what} | [`{name}/`]({name}/report.md) | `{command}` | {p.get('wall time', '–')} |")
+    return "\n".join(lines)
+
+
 def claims_markdown(results: Path) -> str:
     """The claims table as Markdown (one row per claim; the measurements as lines within their cell)."""
     rows = []
@@ -269,6 +310,13 @@ def claims_markdown(results: Path) -> str:
             "| claim | the paper | what we measure at full scale | verdict | reproduce |",
             "|---|---|---|---|---|",
             *rows,
+            "",
+            "## The runs",
+            "",
+            "Each folder holds `report.md`, `report.html`, `summary.json` and the figures (the netCDF fits are "
+            "left out); the command, commit, machine and wall time are at the end of each report.",
+            "",
+            experiments_markdown(results),
             "",
         ]
     )

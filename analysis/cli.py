@@ -18,6 +18,7 @@ EXPERIMENTS = {
     "transfer": "psirl.analysis.transfer",
     "gym": "psirl.analysis.gym",
     "restarts": "psirl.analysis.restarts",
+    "intentions": "psirl.analysis.intentions",
 }
 
 
@@ -54,7 +55,8 @@ def register_experiment(commands, parents) -> None:
     commands.add_parser(
         "experiment",
         parents=parents,
-        help="run one experiment (recovery, robustness, hyperparameter, transfer, gym, restarts) and write its report",
+        help="run one experiment (recovery, robustness, hyperparameter, transfer, gym, restarts, intentions) "
+        "and write its report",
         description="Run one of the paper's experiments (or the transfer experiment); quick by default.",
         populate=populate,
     )

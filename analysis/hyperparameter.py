@@ -7,7 +7,8 @@ Each sweep varies one quantity, the others stay at the paper's setting (20 demos
 - ``eps`` (SIRL/DSIRL's subset portion) in {0.65, 0.70, ..., 0.95} (Fig. 5).
 
 SIRL and DSIRL run at every grid point; MaxEnt and Deep MaxEnt, at the paper's budget and in a long run, are
-the reference lines (they do not use eps, so in the eps sweep they are fitted once per trial and drawn flat).
+the reference lines (they do not use eps, so in the eps sweep they are fitted once per trial and drawn flat);
+``--add-reference gpirl`` (:attr:`HyperparameterConfig.reference`) adds GPIRL, or another method, to them.
 Trial ``t`` uses the same world at every grid point (common random numbers: the curves differ by the swept
 quantity, not by the world); the demos are drawn anew per grid point of the demo-count and length sweeps and
 shared by the eps points. EVD is ``EVD mean`` (Levine's); mean ±
@@ -29,7 +30,15 @@ import numpy as np
 
 from psirl.analysis import driver
 from psirl.analysis.executor import Executor, InProcess
-from psirl.analysis.methods import METHOD_LABELS, Budget, Setting, fit_method, make_world, trial_key
+from psirl.analysis.methods import (
+    METHOD_LABELS,
+    SELECTABLE_METHODS,
+    Budget,
+    Setting,
+    fit_method,
+    make_world,
+    trial_key,
+)
 from psirl.analysis.staging import prepare_output, save_figure, with_staged_output, write_json
 from psirl.analysis.stats import paired_differences, summarise, trend
 from psirl.analysis.tables import config_block, diagnostics_tables, fairness_text, format_interval, format_mean_se
@@ -138,6 +147,11 @@ def run(config: HyperparameterConfig, out, *, executor: Executor | None = None, 
 
     if config.n_trials < 1:
         raise ValueError(f"n_trials must be >= 1, got {config.n_trials}")
+    for name in (*config.methods, *config.reference):
+        if name not in METHOD_LABELS:
+            raise ValueError(f"unknown method {name!r}; choose from {', '.join(SELECTABLE_METHODS)}")
+    if len(set(config.methods + config.reference)) != len(config.methods) + len(config.reference):
+        raise ValueError(f"a method is listed twice in methods {config.methods} and reference {config.reference}")
     for sweep in config.sweeps:
         if sweep not in SWEEPS:
             raise ValueError(f"unknown sweep {sweep!r}; choose from {', '.join(SWEEPS)}")
@@ -368,10 +382,26 @@ def _report_blocks(config, stats, rows, figures, paired=None, trends=None) -> li
 
 def _add_sweeps_option(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sweeps", default=None, help=f"comma-separated subset of {','.join(SWEEPS)}")
+    parser.add_argument(
+        "--add-reference",
+        default=None,
+        help="comma-separated methods added to the reference lines (maxent, deepmaxent, maxent_long, "
+        f"deepmaxent_long), e.g. gpirl; from {','.join(m for m in SELECTABLE_METHODS if m not in FULL.reference)}",
+    )
 
 
 def _apply_sweeps_option(args, config: HyperparameterConfig) -> HyperparameterConfig:
-    return dataclasses.replace(config, sweeps=driver.split_commas(args.sweeps)) if args.sweeps else config
+    if args.sweeps:
+        config = dataclasses.replace(config, sweeps=driver.split_commas(args.sweeps))
+    if getattr(args, "add_reference", None):
+        extra = tuple(m for m in driver.split_commas(args.add_reference) if m not in config.reference)
+        for name in extra:
+            if name not in METHOD_LABELS:
+                raise ValueError(
+                    f"unknown method {name!r} in --add-reference; choose from {', '.join(SELECTABLE_METHODS)}"
+                )
+        config = dataclasses.replace(config, reference=config.reference + extra)
+    return config
 
 
 #: The command line: ``python -m psirl.analysis.hyperparameter`` and ``psirl experiment hyperparameter``.

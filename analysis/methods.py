@@ -3,9 +3,13 @@
 - :class:`Setting`: the world and the demonstrations (defaults: the paper's, design.md section 10).
 - :class:`Budget`: how long each method runs. Baselines have two budgets, the paper's (``maxent``,
   ``deepmaxent``: 20 epochs of plain gradient ascent at rate 0.01) and a long run towards convergence
-  (``maxent_long``, ``deepmaxent_long``: Adam); SIRL and DSIRL run every paper default to the MCEM rule or
-  ``Budget.sirl.max_iterations``; BIRL samples by NUTS (``Budget.birl``).
+  (``maxent_long``, ``deepmaxent_long``: Adam); on request also the library's converging defaults
+  (``maxent_converged``, ``deepmaxent_converged``: Adam, stop at ``grad_tol``); SIRL and DSIRL run every
+  paper default to the MCEM rule or ``Budget.sirl.max_iterations``; BIRL samples by NUTS (``Budget.birl``).
 - :class:`BIRLSamplers`: a run's compiled BIRL programs, one per config and shapes.
+- GPIRL (Levine et al. 2011) runs with :class:`psirl.irl.gpirl.GPIRLConfig`'s defaults (or the config an
+  experiment passes), on request only (:data:`ON_REQUEST`); its reward moves to new features through its
+  kernel (:meth:`MethodFit.reward_on`).
 - :func:`fit_method`: one method on one world; returns a :class:`MethodFit` with the result DataTree, the
   headline reward, functions that map *new* features to rewards (for transfer) and a row of metrics.
 - :func:`trial_key`: seeds derive from the config, the trial's position and the method's name, never from
@@ -33,11 +37,22 @@ METHOD_LABELS = {
     "maxent_long": "MaxEnt (long run)",
     "deepmaxent": "Deep MaxEnt (paper budget)",
     "deepmaxent_long": "Deep MaxEnt (long run)",
+    "maxent_converged": "MaxEnt (converging default)",
+    "deepmaxent_converged": "Deep MaxEnt (converging default)",
     "sirl": "SIRL (mixture mean)",
     "dsirl": "DSIRL (mixture mean)",
     "birl": "BIRL (posterior mean)",
+    "gpirl": "GPIRL (GP mean)",
 }
-ALL_METHODS = tuple(METHOD_LABELS)
+#: Methods an experiment runs only when asked (``--methods ...,gpirl``): the default lists stay as they were,
+#: so the experiments' default results do not change. ``maxent_converged`` / ``deepmaxent_converged`` are the
+#: library's converging defaults (:class:`psirl.irl.maxent.PointFitConfig`, stop at ``grad_tol``), the
+#: baselines of the levine benchmark.
+ON_REQUEST = ("gpirl", "maxent_converged", "deepmaxent_converged")
+#: The methods the experiments run by default, in report order.
+ALL_METHODS = tuple(m for m in METHOD_LABELS if m not in ON_REQUEST)
+#: Every method an experiment's ``--methods`` accepts: the defaults, then those run on request.
+SELECTABLE_METHODS = (*ALL_METHODS, *ON_REQUEST)
 #: Methods whose result is a distribution over W (EVD over draws, covariance magnitudes).
 DISTRIBUTIONAL = ("sirl", "dsirl", "birl")
 
@@ -214,16 +229,20 @@ def reward_model(name: str, n_features: int):
     import psirl.models.dsirl as deep_sirl
     import psirl.models.sirl as linear_sirl
 
-    deep = name in ("deepmaxent", "deepmaxent_long", "dsirl")
+    deep = name in ("deepmaxent", "deepmaxent_long", "deepmaxent_converged", "dsirl")
     return (deep_sirl if deep else linear_sirl).reward_model(n_features)
 
 
 def _fit_point(name: str, key, world, demos, budget: Budget) -> MethodFit:
-    from psirl.irl.maxent import ConvergenceWarning, PointFitConfig, fit_deep_maxent, fit_maxent
+    from psirl.irl.maxent import DEEP_MAXENT_CONFIG, ConvergenceWarning, PointFitConfig, fit_deep_maxent, fit_maxent
     from psirl.irl.point_io import point_fit_datatree
 
     deep = name.startswith("deep")
-    if name.endswith("_long"):  # a fixed number of Adam steps, every trial the same
+    if name.endswith("_converged"):  # the library's converging default: stop at grad_tol, at most its cap
+        config = dataclasses.replace(
+            DEEP_MAXENT_CONFIG if deep else PointFitConfig(), gradient_scale=budget.gradient_scale
+        )
+    elif name.endswith("_long"):  # a fixed number of Adam steps, every trial the same
         lr = budget.deep_long_lr if deep else budget.long_lr
         config = PointFitConfig(
             epochs=budget.long_epochs,
@@ -330,6 +349,28 @@ def _fit_birl(key, world, demos, budget: Budget, progress: bool = False, sampler
     return fit._replace(reward=fit.reward_on(world.features))
 
 
+def _fit_gpirl(key, world, demos, config=None) -> MethodFit:
+    """GPIRL with ``config`` (default: :class:`psirl.irl.gpirl.GPIRLConfig`'s defaults); the reward model is the
+    GP mean over the fit's inducing points, so :meth:`MethodFit.reward_on` gives ``K_{new,u} K_uu^{-1} u`` on a
+    new world's features."""
+    from psirl.irl.gpirl import GPIRLConfig, fit_gpirl, flatten_params, gp_reward_model
+    from psirl.irl.gpirl_io import gpirl_datatree
+
+    config = GPIRLConfig() if config is None else config
+    result = fit_gpirl(key, world.mdp, world.features, demos, config=config)
+    tree = gpirl_datatree(result, demos, mdp=world.mdp)
+    model = gp_reward_model(result.inducing_features, noise=config.noise, jitter=config.jitter)
+    opt = tree["optimization"]
+    row = {
+        "converged": bool(result.converged),
+        "restarts_agreeing": int(opt.attrs["restarts_agreeing"]),
+        "objective_spread": float(opt.attrs["objective_spread"]),
+        "n_inducing": int(len(result.inducing)),
+    }
+    params = np.asarray(flatten_params(result.params))
+    return MethodFit(tree, np.asarray(result.reward), model, params, None, None, row)
+
+
 def fit_method(
     name: str,
     key: jax.Array,
@@ -339,8 +380,9 @@ def fit_method(
     *,
     progress: bool = False,
     samplers: BIRLSamplers | None = None,
+    gpirl=None,
 ) -> MethodFit:
-    """Fit method ``name`` (one of :data:`ALL_METHODS`) and evaluate it on ``world``'s true reward.
+    """Fit method ``name`` (one of :data:`METHOD_LABELS`) and evaluate it on ``world``'s true reward.
 
     The row holds :func:`psirl.metrics.evaluate_reward` of the headline reward (mixture mean for SIRL/DSIRL,
     posterior mean for BIRL), ``wall_time`` (seconds, compilation included), ``converged``, and for
@@ -349,18 +391,21 @@ def fit_method(
     ``progress``, long methods report as they go on stderr (SIRL/DSIRL: a line per MCEM iteration; BIRL:
     its sampling progress). ``samplers`` (BIRL only): the run's :class:`BIRLSamplers`, so that BIRL fits of
     one config on worlds of one shape compile once; without it each BIRL fit compiles its own (same draws).
+    ``gpirl`` (GPIRL only): its :class:`psirl.irl.gpirl.GPIRLConfig` (default: the library's defaults).
     """
     from psirl.checks import check
     from psirl.metrics import evaluate_reward, evd_function, evd_of_rewards
 
     if name not in METHOD_LABELS:
-        raise ValueError(f"unknown method {name!r}; choose from {', '.join(ALL_METHODS)}")
+        raise ValueError(f"unknown method {name!r}; choose from {', '.join(METHOD_LABELS)}")
     evd_of = evd_function(world.mdp, world.true_reward)  # V* once per fit, shared by every EVD below
     t0 = time.perf_counter()
     if name in ("sirl", "dsirl"):
         fit = _fit_mcem(name, key, world, demos, budget, evd_of, progress)
     elif name == "birl":
         fit = _fit_birl(key, world, demos, budget, progress, samplers)
+    elif name == "gpirl":
+        fit = _fit_gpirl(key, world, demos, gpirl)
     else:
         fit = _fit_point(name, key, world, demos, budget)
     wall = time.perf_counter() - t0

@@ -32,6 +32,7 @@ from psirl.analysis.methods import (
     ALL_METHODS,
     DISTRIBUTIONAL,
     METHOD_LABELS,
+    SELECTABLE_METHODS,
     BIRLSamplers,
     Budget,
     Setting,
@@ -163,7 +164,7 @@ def run(config: RecoveryConfig, out, *, executor: Executor | None = None, progre
         raise ValueError(f"n_trials must be >= 1, got {config.n_trials}")
     for name in config.methods:
         if name not in METHOD_LABELS:
-            raise ValueError(f"unknown method {name!r}; choose from {', '.join(ALL_METHODS)}")
+            raise ValueError(f"unknown method {name!r}; choose from {', '.join(SELECTABLE_METHODS)}")
     if any(int(e) < 1 for e in config.budget_panel):
         raise ValueError(f"budget_panel budgets must be >= 1 step, got {config.budget_panel}")
     out = prepare_output(out)
@@ -330,7 +331,7 @@ COMMAND = driver.ExperimentCommand(
     full=FULL,
     out="results/recovery",
     full_help="the paper's scale (10 worlds, full BIRL budget)",
-    methods=ALL_METHODS,
+    methods=SELECTABLE_METHODS,
 )
 
 

@@ -49,10 +49,15 @@ def config_block(config) -> dict:
     return {"type": "code", "text": json.dumps(dataclasses.asdict(config), indent=1)}
 
 
-def fairness_text(budget: Budget, methods=ALL_METHODS) -> list[str]:
-    """The fairness statement (for the methods run) and the EVD-aggregate statement every report carries."""
+#: The MaxEnt-family baselines, in report order.
+BASELINES = ("maxent", "maxent_long", "maxent_converged", "deepmaxent", "deepmaxent_long", "deepmaxent_converged")
+
+
+def fairness_text(budget: Budget, methods=ALL_METHODS, *, gpirl=None) -> list[str]:
+    """The fairness statement (for the methods run) and the EVD-aggregate statement every report carries.
+    ``gpirl``: the :class:`psirl.irl.gpirl.GPIRLConfig` GPIRL runs with (default: the library's defaults)."""
     parts = ["**Fairness.** Every method sees the same worlds and the same demonstrations."]
-    if any(m in methods for m in ("maxent", "maxent_long", "deepmaxent", "deepmaxent_long", "sirl", "dsirl")):
+    if any(m in methods for m in (*BASELINES, "sirl", "dsirl")):
         scale = (
             "the average per-demonstration log-likelihood (1/|O|) log g (gradient scale 'mean')"
             if budget.gradient_scale == "mean"
@@ -62,13 +67,25 @@ def fairness_text(budget: Budget, methods=ALL_METHODS) -> list[str]:
             f"Every gradient-based method (MaxEnt, Deep MaxEnt, the SIRL/DSIRL first stage) ascends {scale}, so "
             "a learning rate means the same step for each of them."
         )
-    baselines = [m for m in ("maxent", "maxent_long", "deepmaxent", "deepmaxent_long") if m in methods]
+    baselines = [m for m in BASELINES if m in methods]
     if baselines:
-        parts.append(
-            f"Baselines: {', '.join(METHOD_LABELS[m] for m in baselines)}. 'Paper budget' is the paper's 20 epochs "
-            "of plain gradient ascent at rate 0.01; 'long run' is a run towards convergence (Adam, "
-            f"{budget.long_epochs} epochs, rate {budget.long_lr} for MaxEnt, {budget.deep_long_lr} for Deep MaxEnt)."
-        )
+        text = f"Baselines: {', '.join(METHOD_LABELS[m] for m in baselines)}."
+        if any(m in methods for m in ("maxent", "maxent_long", "deepmaxent", "deepmaxent_long")):
+            text += (
+                " 'Paper budget' is the paper's 20 epochs of plain gradient ascent at rate 0.01; 'long run' is a run "
+                f"towards convergence (Adam, {budget.long_epochs} epochs, rate {budget.long_lr} for MaxEnt, "
+                f"{budget.deep_long_lr} for Deep MaxEnt)."
+            )
+        if any(m in methods for m in ("maxent_converged", "deepmaxent_converged")):
+            from psirl.irl.maxent import DEEP_MAXENT_CONFIG, PointFitConfig
+
+            fit, deep = PointFitConfig(), DEEP_MAXENT_CONFIG
+            text += (
+                f" 'Converging default' is the library's default fit (Adam, rate {fit.learning_rate} for MaxEnt, "
+                f"{deep.learning_rate} for Deep MaxEnt, stopping at the first step whose per-demo-step gradient norm "
+                f"is below {fit.grad_tol}, at most {fit.epochs} steps)."
+            )
+        parts.append(text)
         if budget.gradient_scale == "mean" and any(m in methods for m in ("maxent", "deepmaxent")):
             parts.append(
                 "On the mean scale the paper's budget (20 steps of 0.01 on the per-demonstration log-likelihood) "
@@ -93,10 +110,27 @@ def fairness_text(budget: Budget, methods=ALL_METHODS) -> list[str]:
             f"{budget.birl.inference.upper()} after {budget.birl.num_warmup} warm-up steps; its headline is the "
             "posterior-mean reward."
         )
+    if "gpirl" in methods:
+        from psirl.irl.gpirl import GPIRLConfig
+
+        g = GPIRLConfig() if gpirl is None else gpirl
+        parts.append(
+            f"GPIRL maximises its objective (the {g.likelihood} likelihood on the '{g.gradient_scale}' gradient "
+            f"scale, whatever the other methods' scale, plus the GP prior and hyperprior) by L-BFGS from "
+            f"{g.n_restarts} starts, each to a gradient norm below {g.grad_tol} or a relative change below "
+            f"{g.rel_tol}, at most {g.max_iterations} iterations, keeping the best; {g.n_inducing} inducing "
+            "points (more when the demos visit more distinct feature vectors); its headline is the GP-mean "
+            "reward, which moves to new features through its kernel."
+        )
     if any(m in methods for m in ("deepmaxent", "deepmaxent_long")):
         parts.append(
             "Deep MaxEnt's likelihood has no maximum for a flexible reward on stochastic dynamics, so its long "
             "run is a long run, not a converged one."
+        )
+    elif "deepmaxent_converged" in methods:
+        parts.append(
+            "Deep MaxEnt's likelihood has no maximum for a flexible reward on stochastic dynamics, so its "
+            "converging default usually ends at its step cap, not at a converged fit."
         )
     return [
         " ".join(parts),
@@ -174,12 +208,19 @@ def runtime_table(summary: dict, methods) -> dict:
 
 
 def diagnostics_tables(rows: list[dict], *, key: str = "trial", per_fit: bool = True) -> list[dict]:
-    """BIRL's R-hat / ESS / divergences and SIRL/DSIRL's MCEM convergence, one line per fit (``per_fit``)
-    or one line per method, plus the diagnostics' warning codes per method."""
+    """BIRL's R-hat / ESS / divergences (SVI: its ELBO), SIRL/DSIRL's MCEM convergence and GPIRL's L-BFGS
+    convergence and restart agreement, one line per fit (``per_fit``) or one line per method, plus the
+    diagnostics' warning codes per method."""
     blocks = []
-    birl = [r for r in rows if r["method"] == "birl"]
+    birl = [r for r in rows if r["method"] == "birl" and "rhat_max" in r]
     if birl:
         blocks.append(_birl_table(birl, key))
+    svi = [r for r in rows if r["method"] == "birl" and "elbo_converged" in r]
+    if svi:
+        blocks.append(_svi_table(svi, key) if per_fit else _svi_table_per_method(svi))
+    gpirl = [r for r in rows if r["method"] == "gpirl" and "restarts_agreeing" in r]
+    if gpirl:
+        blocks.append(_gpirl_table(gpirl, key) if per_fit else _gpirl_table_per_method(gpirl))
     mcem = [r for r in rows if "iterations" in r]
     if mcem:
         blocks.append(_mcem_table(mcem, key) if per_fit else _mcem_table_per_method(mcem))
@@ -205,6 +246,72 @@ def _birl_table(birl: list[dict], key: str) -> dict:
                 _number(r["acceptance_rate"]),
             ]
             for r in birl
+        ],
+    )
+
+
+def _svi_table(svi: list[dict], key: str) -> dict:
+    return table(
+        "BIRL SVI diagnostics (ELBO over its last window; restarts agreeing with the kept one)",
+        [key, "ELBO final", "relative change", "converged", "restarts agreeing"],
+        [
+            [
+                str(r[key]),
+                _number(r["elbo_final"], 1),
+                "–" if r["elbo_rel_change"] is None else f"{r['elbo_rel_change']:.3g}",
+                "yes" if r["elbo_converged"] else "no",
+                f"{r['restarts_agreeing']}/{r['restarts']}",
+            ]
+            for r in svi
+        ],
+    )
+
+
+def _svi_table_per_method(svi: list[dict]) -> dict:
+    return table(
+        "BIRL SVI diagnostics over all fits",
+        ["method", "ELBO converged / fits", "restarts agreeing (median)"],
+        [
+            [
+                METHOD_LABELS["birl"],
+                f"{sum(bool(r['elbo_converged']) for r in svi)}/{len(svi)}",
+                f"{np.median([r['restarts_agreeing'] for r in svi]):g}/{svi[0]['restarts']}",
+            ]
+        ],
+    )
+
+
+def _gpirl_table(gpirl: list[dict], key: str) -> dict:
+    return table(
+        "GPIRL L-BFGS diagnostics (converged: the kept start stopped on its gradient or relative-change rule; "
+        "restarts agreeing: final objectives within 1e-3 of the best)",
+        [key, "converged", "restarts agreeing", "objective spread", "inducing points"],
+        [
+            [
+                str(r[key]),
+                "yes" if r["converged"] else "no",
+                str(r["restarts_agreeing"]),
+                f"{r['objective_spread']:.3g}",
+                str(r["n_inducing"]),
+            ]
+            for r in gpirl
+        ],
+    )
+
+
+def _gpirl_table_per_method(gpirl: list[dict]) -> dict:
+    spread = np.asarray([r["objective_spread"] for r in gpirl], dtype=float)
+    return table(
+        "GPIRL L-BFGS diagnostics over all fits (restarts agreeing: final objectives within 1e-3 of the best)",
+        ["method", "converged / fits", "restarts agreeing (median)", "objective spread (median)", "inducing (max)"],
+        [
+            [
+                METHOD_LABELS["gpirl"],
+                f"{sum(bool(r['converged']) for r in gpirl)}/{len(gpirl)}",
+                f"{np.median([r['restarts_agreeing'] for r in gpirl]):g}",
+                f"{np.nanmedian(spread):.3g}" if np.isfinite(spread).any() else "–",
+                str(max(r["n_inducing"] for r in gpirl)),
+            ]
         ],
     )
 

@@ -27,6 +27,7 @@ from psirl.analysis.executor import Executor, InProcess
 from psirl.analysis.methods import (
     ALL_METHODS,
     METHOD_LABELS,
+    SELECTABLE_METHODS,
     BIRLSamplers,
     Budget,
     Setting,
@@ -147,6 +148,9 @@ def _transfer(task: Task, name: str, world, demos, tests, evd_ofs):
             "ess_tail_min",
             "divergences",
             "acceptance_rate",
+            "restarts_agreeing",
+            "objective_spread",
+            "n_inducing",
         ):
             if key in fit.row:
                 rows[-1][key] = fit.row[key]
@@ -175,6 +179,9 @@ def run(config: TransferConfig, out, *, executor: Executor | None = None, progre
 
     if config.n_trials < 1 or config.n_test < 1:
         raise ValueError("n_trials and n_test must be >= 1")
+    for name in config.methods:
+        if name not in METHOD_LABELS:
+            raise ValueError(f"unknown method {name!r}; choose from {', '.join(SELECTABLE_METHODS)}")
     out = prepare_output(out)
     executor = executor or InProcess()
     say = driver.progress_printer(progress, "transfer")
@@ -333,7 +340,7 @@ COMMAND = driver.ExperimentCommand(
     full=FULL,
     out="results/transfer",
     full_help="5 training worlds x 5 new layouts, full budgets",
-    methods=ALL_METHODS,
+    methods=SELECTABLE_METHODS,
 )
 
 

@@ -31,6 +31,11 @@ A list of :class:`Finding` s ``(code, message, threshold)``. Which checks run de
                                   :data:`psirl.irl.birl_svi.RESTART_AGREEMENT_NATS` of the best
   ``optimizer_not_converged``     ``optimization`` attrs ``converged=0``                           MaxEnt
   ``optimizer_diverging``         the log-likelihood trace ends below where it started             MaxEnt
+  ``lbfgs_not_converged``         the kept L-BFGS restart stopped at its iteration cap (or         GPIRL
+                                  non-finite), not on ``grad_tol`` / ``rel_tol``
+  ``restarts_disagree``           no other restart ended within                                    GPIRL
+                                  :data:`psirl.irl.gpirl.RESTART_AGREEMENT_RTOL` of the best
+                                  objective: the objective has several optima
   ``nonfinite_values``            NaN/inf in posterior, mixture or optimization arrays             all
   ==============================  ===============================================================  ==========
 
@@ -115,7 +120,6 @@ COND_MAX = 1e7
 #: ``reg_covar`` assumed when a result's config does not record one (SIRLConfig's default, design.md
 #: section 7).
 DEFAULT_REG_COVAR = 1e-6
-
 
 
 class Finding(NamedTuple):
@@ -392,6 +396,8 @@ def _check_optimization(tree: xr.DataTree, config: dict) -> list[Finding]:
     opt = result_group(tree, "optimization")
     if opt is None:
         return []
+    if "objective" in opt.data_vars:  # GPIRL's L-BFGS restarts
+        return _check_lbfgs(opt, config)
     out = []
     ll = np.asarray(opt["log_likelihood"].values, dtype=float) if "log_likelihood" in opt.data_vars else np.zeros(0)
     if ll.size >= 2 and np.isfinite(ll[0]) and not ll[-1] >= ll[0] - 1e-4 * abs(ll[0]) - 1e-6:
@@ -418,12 +424,44 @@ def _check_optimization(tree: xr.DataTree, config: dict) -> list[Finding]:
     ]
 
 
+def _check_lbfgs(opt: xr.Dataset, config: dict) -> list[Finding]:
+    """``lbfgs_not_converged`` and ``restarts_disagree`` of a GPIRL fit (the thresholds are in its attrs)."""
+    out = []
+    best = int(opt.attrs.get("best_restart", 0))
+    if not int(opt.attrs.get("converged", 1)):
+        grad = float(opt["grad_norm"].values[best][int(opt["n_iterations"].values[best]) - 1])
+        out.append(
+            Finding(
+                "lbfgs_not_converged",
+                f"the kept L-BFGS restart stopped after {int(opt['n_iterations'].values[best])} iterates with "
+                f"gradient norm {_fmt(grad)} (grad_tol={_fmt(config.get('grad_tol'))}, rel_tol="
+                f"{_fmt(config.get('rel_tol'))}): raise max_iterations",
+                config.get("grad_tol"),
+            )
+        )
+    n_restarts = int(opt.sizes.get("restart", 1))
+    agreeing = int(opt.attrs.get("restarts_agreeing", n_restarts))
+    if n_restarts > 1 and agreeing < 2:
+        out.append(
+            Finding(
+                "restarts_disagree",
+                f"no other of {n_restarts} restarts ended within {opt.attrs.get('agreement_rtol')} (relative) of the "
+                f"best objective (spread of the final objectives {_fmt(opt.attrs.get('objective_spread'))}): the "
+                "objective has several optima; more restarts may find a better one",
+                opt.attrs.get("agreement_rtol"),
+            )
+        )
+    return out
+
+
 def _check_finite(tree: xr.DataTree) -> list[Finding]:
     bad = []
     for group in ("posterior", "mixture", "optimization"):
         ds = result_group(tree, group)
         if ds is None:
             continue
+        if group == "optimization" and "objective" in ds.data_vars:  # GPIRL: traces are NaN past their ends
+            ds = ds[["final_objective"]].isel(restart=[int(ds.attrs.get("best_restart", 0))])
         for name, da in ds.data_vars.items():
             if np.issubdtype(da.dtype, np.number) and not np.all(np.isfinite(da.values)):
                 bad.append(f"{group}/{name} ({int(np.sum(~np.isfinite(da.values)))} of {da.size})")

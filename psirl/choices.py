@@ -11,13 +11,20 @@ the one source of its choices, re-exported where the library documents it.
   ``psirl demos --expert``).
 - :data:`GYM_REWARDS`: how a gymnasium environment's rewards become a true reward
   (:func:`psirl.envs.gymnasium.from_env`, ``psirl world --gym-reward``).
+- :data:`INTENT_KINDS`: how a world's further true rewards are made (:func:`psirl.intents.with_intents`,
+  ``psirl world --intent-kind``).
 - :data:`GRADIENT_SCALES`: the likelihood scales the fits ascend (:data:`psirl.likelihood.GRADIENT_SCALES`,
   ``--gradient-scale`` of ``psirl fit``, ``psirl compare`` and ``psirl experiment``).
 """
 
 from __future__ import annotations
 
-__all__ = ["OBJECTWORLD_PRESETS", "OBJECTWORLD_FEATURES", "EXPERTS", "GYM_REWARDS", "GRADIENT_SCALES"]
+__all__ = ["OBJECTWORLD_PRESETS", "OBJECTWORLD_FEATURES", "EXPERTS", "GYM_REWARDS", "GRADIENT_SCALES", "INTENT_KINDS"]
+
+#: How the intents of a world with several true rewards are made (design.md section 4, "Several intents"):
+#: ``"rule"``, objectworld's rule with the colour roles permuted or re-weighted; ``"linear"``, linear rewards in
+#: the features.
+INTENT_KINDS = ("rule", "linear")
 
 #: ``"mean"`` (default) ascends ``(1/|O|) log g(O | W)``, ``"sum"`` ascends ``log g(O | W)`` (design.md section 6).
 GRADIENT_SCALES = ("mean", "sum")

@@ -6,7 +6,8 @@ optimal policy. Demonstrations are sampled through the MDP's own dynamics (:func
 recorded episodes (:func:`from_episodes`, :func:`load_episodes`, imitation's trajectories
 :func:`from_trajectories`, a Minari dataset :func:`from_minari`: :mod:`psirl.episodes`), or recorded by
 stepping a real gymnasium environment (:func:`rollout`, or :func:`to_minari` into a Minari dataset);
-:func:`split_demos` makes a train / held-out split.
+:func:`split_demos` makes a train / held-out split. Demos from several experts (one per intent of a world
+with several true rewards, :mod:`psirl.intents`): :func:`sample_intent_demos`.
 """
 
 from __future__ import annotations
@@ -33,6 +34,8 @@ __all__ = [
     "noisy_policy",
     "expert_policy",
     "sample_demos",
+    "sample_intent_demos",
+    "intent_policies",
     "from_episodes",
     "load_episodes",
     "from_trajectories",
@@ -94,6 +97,60 @@ def sample_demos(key: jax.Array, mdp: TabularMDP, policy: jax.Array, *, n: int, 
     _check_distribution(start, "start_dist")
     states, actions = _sample(key, mdp, policy, start, int(n), int(length))
     return Demos(states, actions, jnp.ones(states.shape, dtype=bool))
+
+
+def intent_policies(mdp: TabularMDP, true_rewards, expert: str = "optimal", **kwargs) -> jax.Array:
+    """``pi[intent, s, a]``: the expert policy (:func:`expert_policy`) of each true reward ``true_rewards[K, S]``."""
+    return jnp.stack([expert_policy(mdp, jnp.asarray(r), expert, **kwargs) for r in np.asarray(true_rewards)])
+
+
+def sample_intent_demos(
+    key: jax.Array, mdp: TabularMDP, policies, weights, *, n: int, length: int, start_dist=None
+) -> tuple[Demos, np.ndarray]:
+    """``n`` demonstrations from several experts: each demo's intent ``k ~ Categorical(weights)``, then the demo
+    from ``policies[k, s, a]`` through the dynamics (as :func:`sample_demos`).
+
+    Returns ``(demos, intent[demo])`` (int32). The key is split once, into the intents' draw and the demos'
+    draws. ``weights`` must be a distribution over the ``K = policies.shape[0]`` intents
+    (:func:`psirl.intents.check_intent_weights`). A one-expert sample is :func:`sample_demos`, which draws no
+    intents.
+    """
+    from psirl.intents import check_intent_weights
+
+    if int(n) < 1 or int(length) < 1:
+        raise ValueError(f"need n >= 1 demos of length >= 1, got n={n}, length={length}")
+    policies = jnp.asarray(policies)
+    if policies.ndim != 3 or policies.shape[1:] != (mdp.n_states, mdp.n_actions):
+        raise ValueError(f"policies must have shape [K, {mdp.n_states}, {mdp.n_actions}], got {policies.shape}")
+    w = check_intent_weights(weights, policies.shape[0])
+    start = mdp.init_dist if start_dist is None else jnp.asarray(start_dist)
+    if start.shape != (mdp.n_states,):
+        raise ValueError(f"start_dist must have shape [{mdp.n_states}], got {start.shape}")
+    _check_distribution(policies, "policy rows")
+    _check_distribution(start, "start_dist")
+    k_intent, k_demos = jax.random.split(key)
+    log_w = jnp.log(jnp.asarray(w, dtype=policies.dtype))
+    intent = jax.random.categorical(k_intent, log_w, shape=(int(n),)).astype(jnp.int32)
+    states, actions = _sample_mixed(k_demos, mdp, policies, intent, start, int(n), int(length))
+    return Demos(states, actions, jnp.ones(states.shape, dtype=bool)), np.asarray(intent)
+
+
+@jax.jit(static_argnums=(5, 6))
+def _sample_mixed(key, mdp, policies, intent, start, n, length):
+    """:func:`_sample` with demo ``i`` acting by ``policies[intent[i]]``."""
+    k_start, k_steps = jax.random.split(key)
+    s0 = jax.random.categorical(k_start, jnp.log(start), shape=(n,)).astype(mdp.successors.dtype)
+    log_pi = jnp.log(policies)
+    log_p = jnp.log(mdp.probs)
+
+    def step(s, k):
+        ka, kt = jax.random.split(k)
+        a = jax.random.categorical(ka, log_pi[intent, s])
+        j = jax.random.categorical(kt, log_p[s, a])
+        return mdp.successors[s, a, j], (s, a)
+
+    _, (states, actions) = jax.lax.scan(step, s0, jax.random.split(k_steps, length))
+    return states.T.astype(jnp.int32), actions.T.astype(jnp.int32)
 
 
 def _check_distribution(p, what: str) -> None:

@@ -26,6 +26,8 @@ __all__ = [
     "demos_dataset",
     "save_demos",
     "load_demos",
+    "check_intent_labels",
+    "load_demo_intents",
 ]
 
 
@@ -34,7 +36,8 @@ __all__ = [
 
 def save_world(world: World, path) -> Path:
     """Save a world: ``features[state, feature]``, ``true_reward[state]``, ``successors`` / ``probs``
-    ``[state, action, successor]``, ``init_dist[state]``, ``objects[object, field]`` and the settings."""
+    ``[state, action, successor]``, ``init_dist[state]``, ``objects[object, field]`` and the settings; a world with
+    several intents also ``true_rewards[intent, state]`` (a one-intent world's file has no such variable)."""
     ds = xr.Dataset(
         {
             "features": (("state", "feature"), np.asarray(world.features)),
@@ -53,6 +56,8 @@ def save_world(world: World, path) -> Path:
             "psirl_version": psirl_version(),
         },
     )
+    if world.true_rewards is not None:
+        ds["true_rewards"] = (("intent", "state"), np.asarray(world.true_rewards))
     return atomic_write(path, lambda tmp: ds.to_netcdf(tmp, engine=ENGINE))
 
 
@@ -85,6 +90,7 @@ def load_world(path) -> World:
             grid_size=grid_size,
             objects=objects.astype(np.int32),
             settings=settings,
+            true_rewards=jnp.asarray(ds["true_rewards"].values) if "true_rewards" in ds else None,
         )
         return check_world(world)
     except KeyError as err:
@@ -107,9 +113,12 @@ def demos_dataset(demos: Demos) -> xr.Dataset:
     )
 
 
-def save_demos(demos: Demos, path, *, attrs: dict | None = None) -> Path:
-    """Save demos (:func:`demos_dataset`) with ``kind``, ``psirl_version`` and ``attrs`` as root attrs."""
+def save_demos(demos: Demos, path, *, attrs: dict | None = None, intent=None) -> Path:
+    """Save demos (:func:`demos_dataset`) with ``kind``, ``psirl_version`` and ``attrs`` as root attrs;
+    ``intent[demo]`` (int32), the intent each demo was drawn from (:mod:`psirl.intents`), when given."""
     ds = demos_dataset(demos)
+    if intent is not None:
+        ds["intent"] = (("demo",), check_intent_labels(intent, demos.n_demos))
     ds.attrs.update({"kind": "psirl.demos", "psirl_version": psirl_version(), **(attrs or {})})
     return atomic_write(path, lambda tmp: ds.to_netcdf(tmp, engine=ENGINE))
 
@@ -135,3 +144,28 @@ def load_demos(path, *, world: World | None = None) -> Demos:
     except ValueError as err:
         raise ValueError(f"demos file {path}: {err}") from None
     return demos
+
+
+def check_intent_labels(intent, n_demos: int) -> np.ndarray:
+    """``intent[demo]`` as int32, one non-negative integer per demo (``ValueError`` naming what is wrong)."""
+    labels = np.asarray(intent)
+    if labels.shape != (int(n_demos),):
+        raise ValueError(f"intent must have one entry per demo, shape ({n_demos},), got {labels.shape}")
+    if labels.size and (not np.all(np.isfinite(labels)) or not np.array_equal(labels, np.round(labels))):
+        raise ValueError("intent labels must be integers")
+    if labels.size and labels.min() < 0:
+        raise ValueError(f"intent labels must be >= 0, got {int(labels.min())}")
+    return labels.astype(np.int32)
+
+
+def load_demo_intents(path) -> np.ndarray | None:
+    """The ``intent[demo]`` of a demos file (int32), or ``None`` when its demos carry no intent (one expert).
+
+    Fits never read it; evaluation does (:func:`psirl.metrics.clustering_agreement`)."""
+    ds = open_dataset(path, "demos")
+    if "intent" not in ds:
+        return None
+    try:
+        return check_intent_labels(ds["intent"].values, int(ds.sizes["demo"]))
+    except ValueError as err:
+        raise ValueError(f"demos file {path}: {err}") from None

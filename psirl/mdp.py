@@ -108,6 +108,9 @@ class World(NamedTuple):
         Rows ``(x, y, inner_colour, outer_colour)``; empty for worlds without objects.
     settings : dict
         The builder's settings (preset, wind, feature kind, ...), recorded in saved files.
+    true_rewards : float[K, S], optional
+        ``true_rewards[intent, s]``: the true rewards of a world with several experts (intents,
+        :mod:`psirl.intents`), ``true_rewards[0] == true_reward``; ``None`` for a world with one true reward.
     """
 
     mdp: TabularMDP
@@ -116,6 +119,7 @@ class World(NamedTuple):
     grid_size: int
     objects: Any
     settings: dict
+    true_rewards: Any = None
 
 
 def _check_discount(discount: float) -> float:
@@ -338,7 +342,8 @@ GRID_ENVS = ("objectworld", "gridworld")
 
 def check_world(world: World) -> World:
     """Validate a :class:`World` as a whole: ``features[S, D]`` finite with ``D >= 1``, ``true_reward[S]``
-    finite, ``objects[n, 4]`` integer; for grid worlds (``settings["env"]`` in :data:`GRID_ENVS`)
+    finite, ``true_rewards[K, S]`` (when present) finite with intent 0 equal to ``true_reward``, ``objects[n, 4]``
+    integer; for grid worlds (``settings["env"]`` in :data:`GRID_ENVS`)
     ``grid_size ** 2 == S`` and every object on a distinct cell of the grid with colours in
     ``[0, n_colours)``; ``settings["grid_size"]`` (when present) equal to ``grid_size``. Returns the world.
     """
@@ -349,6 +354,14 @@ def check_world(world: World) -> World:
         raise ValueError(f"true_reward must have shape ({n_states},), got {reward.shape}")
     if not np.all(np.isfinite(reward)):
         raise ValueError(f"true_reward contains NaN or inf ({int((~np.isfinite(reward)).sum())} states)")
+    if world.true_rewards is not None:
+        intents = np.asarray(world.true_rewards)
+        if intents.ndim != 2 or intents.shape[0] < 1 or intents.shape[1] != n_states:
+            raise ValueError(f"true_rewards must have shape [n_intents >= 1, {n_states}], got {intents.shape}")
+        if not np.all(np.isfinite(intents)):
+            raise ValueError("true_rewards contains NaN or inf")
+        if not np.array_equal(intents[0], reward):
+            raise ValueError("true_rewards[0] (intent 0) must equal true_reward")
     settings = world.settings if isinstance(world.settings, dict) else {}
     grid = world.grid_size
     if isinstance(grid, bool) or not isinstance(grid, int | np.integer) or grid < 0:

@@ -33,6 +33,11 @@ __all__ = [
     "reward_correlation",
     "misprediction",
     "evaluate_reward",
+    "MatchedEVD",
+    "matched_evd",
+    "adjusted_rand_index",
+    "normalized_mutual_information",
+    "clustering_agreement",
 ]
 
 
@@ -226,3 +231,156 @@ def draws_summary(values) -> dict:
     summary = {"mean": float(values.mean())}
     summary.update({f"q{round(100 * q):02d}": float(np.quantile(values, q)) for q in SUMMARY_QUANTILES})
     return summary
+
+
+# ------------------------------------------------------------------------------------- several intents
+
+
+class MatchedEVD(NamedTuple):
+    """Components matched to intents (:func:`matched_evd`).
+
+    Attributes
+    ----------
+    evd : float64[K_true]
+        ``evd[intent]``: the EVD (mean over states) of the intent's component under the intent's true reward.
+    assignment : int[K_true]
+        ``assignment[intent]``: the component matched to the intent.
+    shared : bool[K_true]
+        Whether the intent shares its component with another intent (only when there are fewer components than
+        intents).
+    cost : float64[K_true, K]
+        ``cost[intent, component]``: every component's EVD under every intent's reward.
+    """
+
+    evd: np.ndarray
+    assignment: np.ndarray
+    shared: np.ndarray
+    cost: np.ndarray
+
+    @property
+    def mean(self) -> float:
+        """The mean over intents of the matched EVDs."""
+        return float(np.mean(self.evd))
+
+
+def matched_evd(mdp: TabularMDP, true_rewards, component_rewards, *, aggregate: str = "mean") -> MatchedEVD:
+    """EVD of each intent under the component matched to it (design.md section 9, "Several intents").
+
+    ``cost[i, k] = EVD_i(component k)`` (``aggregate``: ``"mean"``, ``"sum"`` or ``"l2"`` of :class:`EVD`) for the
+    true rewards ``true_rewards[intent, S]`` and ``component_rewards[component, S]``; components are assigned to
+    intents one to one by minimum total cost (the Hungarian algorithm, ``scipy.optimize.linear_sum_assignment``).
+    With fewer components than intents, every component is assigned once and each intent left over takes its
+    cheapest component (``shared``). Relabelling the components permutes ``assignment`` and nothing else.
+
+    Raises
+    ------
+    ValueError
+        If ``true_rewards`` holds fewer than two intents (a one-intent world: use :func:`evd`), or the shapes do not
+        match the MDP.
+    """
+    from scipy.optimize import linear_sum_assignment
+
+    truth = np.asarray(true_rewards)
+    comps = np.asarray(component_rewards)
+    if truth.ndim != 2 or truth.shape[0] < 2:
+        raise ValueError(
+            f"matched EVD needs a world with several intents (true_rewards[intent, state], K >= 2), got shape "
+            f"{truth.shape}: for a world with one true reward use psirl.metrics.evd"
+        )
+    for name, r in (("true_rewards", truth), ("component_rewards", comps)):
+        if r.ndim != 2 or r.shape[1] != mdp.n_states or r.shape[0] < 1:
+            raise ValueError(f"{name} must have shape [K >= 1, {mdp.n_states}], got {r.shape}")
+        if not np.all(np.isfinite(r)):
+            raise ValueError(f"{name} contains NaN or inf")
+    field = {"mean": 0, "sum": 1, "l2": 2}.get(aggregate)
+    if field is None:
+        raise ValueError(f"aggregate must be 'mean', 'sum' or 'l2', got {aggregate!r}")
+    cost = np.stack(
+        [np.asarray(evd_function(mdp, jnp.asarray(t))(jnp.asarray(comps.T))[field], dtype=np.float64) for t in truth]
+    )
+    rows, cols = linear_sum_assignment(cost)
+    assignment = np.full(truth.shape[0], -1, dtype=np.int64)
+    assignment[rows] = cols
+    shared = assignment < 0
+    assignment[shared] = np.argmin(cost[shared], axis=1)
+    return MatchedEVD(cost[np.arange(truth.shape[0]), assignment], assignment, shared, cost)
+
+
+def _contingency(labels_true, labels_pred) -> np.ndarray:
+    a = np.asarray(labels_true).reshape(-1)
+    b = np.asarray(labels_pred).reshape(-1)
+    if a.shape != b.shape:
+        raise ValueError(f"label arrays differ in length: {a.size} and {b.size}")
+    if a.size == 0:
+        raise ValueError("no labels to compare")
+    _, ia = np.unique(a, return_inverse=True)
+    _, ib = np.unique(b, return_inverse=True)
+    table = np.zeros((ia.max() + 1, ib.max() + 1))
+    np.add.at(table, (ia, ib), 1.0)
+    return table
+
+
+def adjusted_rand_index(labels_true, labels_pred) -> float:
+    """Adjusted Rand index (Hubert & Arabie 1985) of two labellings: 1 for the same partition, about 0 for
+    independent ones, invariant to renaming the labels; 1.0 when both put everything in one cluster (or every
+    item in its own), as scikit-learn's ``adjusted_rand_score``."""
+    table = _contingency(labels_true, labels_pred)
+    n = table.sum()
+
+    def pairs(x):
+        return float(np.sum(x * (x - 1.0)) / 2.0)
+
+    index = pairs(table)
+    rows, cols = pairs(table.sum(axis=1)), pairs(table.sum(axis=0))
+    total = n * (n - 1.0) / 2.0
+    expected = rows * cols / total if total > 0 else 0.0
+    top = 0.5 * (rows + cols)
+    if top == expected:  # both partitions trivial (one cluster, or singletons): identical
+        return 1.0
+    return float((index - expected) / (top - expected))
+
+
+def normalized_mutual_information(labels_true, labels_pred) -> float:
+    """Normalised mutual information ``I(U; V) / ((H(U) + H(V)) / 2)`` (natural logs; the arithmetic
+    normalisation, scikit-learn's default): 1 for the same partition, 0 for independent ones, invariant to
+    renaming the labels; 1.0 when both labellings have one cluster, 0.0 when only one of them has."""
+    table = _contingency(labels_true, labels_pred)
+    n = table.sum()
+    pu, pv = table.sum(axis=1) / n, table.sum(axis=0) / n
+    if len(pu) == len(pv) == 1:
+        return 1.0
+    if len(pu) == 1 or len(pv) == 1:
+        return 0.0
+    p = table / n
+    nz = p > 0
+    mi = float(np.sum(p[nz] * np.log(p[nz] / np.outer(pu, pv)[nz])))
+    hu, hv = float(-np.sum(pu * np.log(pu))), float(-np.sum(pv * np.log(pv)))
+    return float(max(mi, 0.0) / (0.5 * (hu + hv)))
+
+
+def clustering_agreement(intent, responsibilities) -> dict:
+    """How well each demo's most responsible component matches its true intent: ``{"nmi", "ari", "n_demos"}``.
+
+    ``intent[demo]`` (the demos' true intents, from a demos file of several experts) and
+    ``responsibilities[demo, component]``; each demo is labelled by its argmax component.
+
+    Raises
+    ------
+    ValueError
+        Without intents (demos from one expert carry none), or when the lengths differ.
+    """
+    if intent is None:
+        raise ValueError(
+            "clustering agreement needs the demos' true intents (intent[demo]): these demos come from one expert; "
+            "draw them from a world with several intents (psirl demos --intent-weights)"
+        )
+    labels = np.asarray(intent).reshape(-1)
+    resp = np.asarray(responsibilities)
+    if resp.ndim != 2 or resp.shape[0] != labels.size:
+        raise ValueError(f"responsibilities must be [{labels.size} demos, K], got shape {resp.shape}")
+    predicted = np.argmax(resp, axis=1)
+    return {
+        "nmi": normalized_mutual_information(labels, predicted),
+        "ari": adjusted_rand_index(labels, predicted),
+        "n_demos": int(labels.size),
+    }

@@ -141,8 +141,11 @@ def plot_mcem(tree: xr.DataTree, path=None) -> Figure:
 
 
 def plot_optimization(tree: xr.DataTree, path=None) -> Figure:
-    """A point fit's log-likelihood and gradient norm (per demo step, log scale) per epoch."""
+    """A point fit's log-likelihood and gradient norm (per demo step, log scale) per epoch; for GPIRL the
+    objective and its gradient norm per L-BFGS iteration, one line per restart (the kept one solid)."""
     opt = _group(tree, "optimization")
+    if "objective" in opt.data_vars:
+        return _plot_lbfgs(tree, opt, path)
     epochs = np.arange(1, opt.sizes["epoch"] + 1)
     fig = Figure(figsize=(10, 3.8), layout="constrained")
     ax_ll, ax_g = fig.subplots(1, 2)
@@ -158,6 +161,24 @@ def plot_optimization(tree: xr.DataTree, path=None) -> Figure:
     ax_g.set_ylabel("gradient norm per demo step")
     state = "converged" if int(opt.attrs.get("converged", 0)) else "not converged"
     fig.suptitle(f"{tree.attrs.get('method', '')}: optimisation, {state}")
+    return _save(fig, path)
+
+
+def _plot_lbfgs(tree: xr.DataTree, opt, path) -> Figure:
+    fig = Figure(figsize=(10, 3.8), layout="constrained")
+    ax_j, ax_g = fig.subplots(1, 2)
+    best = int(opt.attrs.get("best_restart", 0))
+    for r in range(opt.sizes["restart"]):
+        style = {"linestyle": "-" if r == best else ":", "label": f"restart {r}" + (" (kept)" if r == best else "")}
+        ax_j.plot(opt["objective"].values[r], **style)
+        ax_g.semilogy(opt["grad_norm"].values[r], **style)
+    ax_j.set_xlabel("L-BFGS iteration")
+    ax_j.set_ylabel("objective J")
+    ax_j.legend(loc="best", fontsize="small")
+    ax_g.set_xlabel("L-BFGS iteration")
+    ax_g.set_ylabel("gradient norm")
+    state = "converged" if int(opt.attrs.get("converged", 0)) else "not converged"
+    fig.suptitle(f"{tree.attrs.get('method', '')}: L-BFGS, {state}")
     return _save(fig, path)
 
 

@@ -17,7 +17,8 @@ Layout (design.md section 11), readable by ArviZ 1.x:
   (JSON), ``seed``, ``psirl_version``.
 
 The builders live beside their methods: :func:`psirl.irl.point_io.point_fit_datatree` (MaxEnt, Deep MaxEnt),
-:func:`psirl.irl.sirl_io.sirl_datatree` (SIRL, DSIRL), :func:`psirl.irl.birl_io.birl_datatree` (BIRL).
+:func:`psirl.irl.sirl_io.sirl_datatree` (SIRL, DSIRL), :func:`psirl.irl.birl_io.birl_datatree` (BIRL),
+:func:`psirl.irl.gpirl_io.gpirl_datatree` (GPIRL, whose ``inducing`` group carries its reward to new features).
 :func:`load_result` validates a file as a whole (:func:`check_result`), with errors that name it.
 """
 
@@ -139,6 +140,8 @@ RESULT_GROUPS = {
     "sirl": ("mixture", "mcem"),
     "dsirl": ("mixture", "mcem"),
     "birl": ("sample_stats",),
+    "emirl": ("components", "responsibilities"),
+    "gpirl": ("optimization", "inducing"),
 }
 
 
@@ -201,6 +204,7 @@ def check_result(tree: xr.DataTree) -> xr.DataTree:
 
 #: The sample dimensions of every result group with draws.
 SAMPLE_DIMS = ("chain", "draw")
+
 
 def result_config(tree: xr.DataTree) -> dict:
     """The settings a result was fitted with (its ``config`` attribute, JSON), or ``{}`` when absent or unreadable."""

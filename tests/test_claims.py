@@ -37,3 +37,14 @@ def test_table_from_a_recovery_summary(tmp_path):
     assert "mean scale, SIRL − maxent: -1.500 ± 0.500" in md and "0/2" not in md and "2/2" in md
     assert "max over 2 worlds 9.00 (paper ≤ 5.53) → **does not hold as stated" in md
     assert md.count("not run at full scale yet") == 5  # the sum scale, C3, C4, C5, C6
+
+
+def test_experiments_table_reads_the_provenance(tmp_path):
+    (tmp_path / "robustness").mkdir()
+    (tmp_path / "robustness" / "report.md").write_text(
+        "# R\n\n## Provenance\n\n*How*\n\n|  |  |\n|---|---|\n| command | `psirl experiment robustness --full "
+        "--out /tmp/x` |\n| wall time | 109 s |\n\n## After\n\n| command | not this |\n"
+    )
+    assert claims.provenance(tmp_path / "robustness" / "report.md")["wall time"] == "109 s"
+    table = claims.experiments_markdown(tmp_path)
+    assert "`psirl experiment robustness --full` | 109 s |" in table and "not this" not in table

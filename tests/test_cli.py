@@ -315,7 +315,7 @@ BAD_INPUTS = {
         "temperature must be > 0",
     ),
     "unknown fit method": (
-        ["fit", "gpirl", "{world}", "{demos}", "--out", "{dir}/x.nc"],
+        ["fit", "airl", "{world}", "{demos}", "--out", "{dir}/x.nc"],
         2,
         "invalid choice",
     ),

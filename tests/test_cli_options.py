@@ -78,6 +78,19 @@ def test_sirl_options_are_the_config_fields():
     )
 
 
+def test_sirl_long_first_stage_budget():
+    """``--budget long`` is SIRLConfig.long_first_stage(); an option given explicitly still applies."""
+    from psirl.cli.methods import _sirl_config
+    from psirl.irl.mcem import LONG_FIRST_STAGE
+    from psirl.irl.sirl import SIRLConfig
+
+    assert _sirl_config(_fit_args("sirl", "--budget", "long")) == SIRLConfig.long_first_stage()
+    assert SIRLConfig.long_first_stage().m_steps == LONG_FIRST_STAGE["m_steps"] == 100
+    got = _sirl_config(_fit_args("sirl", "--budget", "long", "--m-steps", "40", "--components", "2"))
+    assert got == SIRLConfig(n_components=2, m_steps=40, learning_rate=LONG_FIRST_STAGE["learning_rate"])
+    assert _sirl_config(_fit_args("sirl", "--budget", "paper")) == SIRLConfig()
+
+
 def test_dsirl_defaults_come_from_the_model():
     import psirl.models.dsirl as dsirl
     from psirl.cli.methods import _sirl_config

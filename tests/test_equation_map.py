@@ -25,6 +25,7 @@ CALLERS = {
     "soft_policy": {"psirl.planning", "psirl.likelihood"},
     "optimal_q": {"psirl.planning", "psirl.likelihood"},
     "maxent_reward_gradient": {"psirl.irl.first_stage"},
+    "maxent_log_g": {"psirl.irl.first_stage", "psirl.irl.gpirl"},
     "demo_log_likelihoods": {"psirl.likelihood", "psirl.heldout"},
     "boltzmann_log_likelihoods": {"psirl.heldout"},
     "boltzmann_logits": {"psirl.likelihood", "psirl.models.birl"},

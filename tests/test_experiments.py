@@ -57,7 +57,7 @@ def test_recovery_tiny(tmp_path):
     tree = xr.open_datatree(tmp_path / "fits" / "trial0_birl.nc")
     assert tree.attrs["method"] == "birl" and "posterior" in tree.children
     md = _report_ok(tmp_path, "Fairness", "48.9", "R-hat max", "MCEM convergence", "Wall time", "95% CI")
-    for label in METHOD_LABELS.values():
+    for label in (METHOD_LABELS[m] for m in ALL_METHODS):
         assert f"| {label} |" in md
     saved = json.loads((tmp_path / "summary.json").read_text())
     assert saved["config"]["setting"]["grid_size"] == 5 and len(saved["rows"]) == 14

@@ -18,6 +18,8 @@ One module per family of benchmarks:
 - :mod:`~psirl.analysis.benchmark.fits`: whole MaxEnt / Deep MaxEnt and SIRL / DSIRL fits (``maxent``,
   ``sirl``), and a SIRL fit against the NumPy MaxEnt (``--numpy-maxent``);
 - :mod:`~psirl.analysis.benchmark.birl`: BIRL's samplers (``birl``);
+- :mod:`~psirl.analysis.benchmark.gpirl`: a GPIRL fit at 32x32 with 64 demos, and its objective's cost
+  against MaxEnt's gradient (``gpirl``);
 - :mod:`~psirl.analysis.benchmark.startup`: the command line's start-up time (``cli``);
 - :mod:`~psirl.analysis.benchmark.ladder`: the scale ladder (``--scale``);
 - :mod:`~psirl.analysis.benchmark.timing`: what they share (timing a call, peak memory, the paper's world).

@@ -11,6 +11,7 @@ import psirl.analysis.benchmark as package
 from psirl.analysis.benchmark.birl import bench_birl
 from psirl.analysis.benchmark.first_stage import bench_first_stage
 from psirl.analysis.benchmark.fits import bench_maxent, bench_numpy_maxent, bench_sirl
+from psirl.analysis.benchmark.gpirl import bench_gpirl
 from psirl.analysis.benchmark.ladder import bench_scale, measure_ladder_row
 from psirl.analysis.benchmark.planning import bench_planning
 from psirl.analysis.benchmark.startup import bench_cli
@@ -23,6 +24,7 @@ BENCHES = {
     "maxent": bench_maxent,
     "sirl": bench_sirl,
     "birl": bench_birl,
+    "gpirl": bench_gpirl,
     "cli": bench_cli,
 }
 

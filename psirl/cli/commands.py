@@ -16,6 +16,8 @@ __all__ = [
     "NONFINITE_HINTS",
     "DIVERGENCE_CODES",
     "evaluate_result",
+    "intent_metrics",
+    "heldout_responsibilities",
     "cmd_world",
     "cmd_demos",
     "cmd_fit",
@@ -58,7 +60,7 @@ def cmd_world(args: argparse.Namespace) -> int:
         from psirl.cli.user_worlds import world_from_gym
         from psirl.io import save_world
 
-        world = world_from_gym(args)
+        world = _with_intents(args, world_from_gym(args))
         save_world(world, args.out)
         mapping = world.settings["reward_mapping"]
         log_progress(args, f"wrote {args.out}: {args.gym}, {world.mdp.n_states} states, reward mapping {mapping}")
@@ -86,6 +88,7 @@ def cmd_world(args: argparse.Namespace) -> int:
         n_objects = 25 if args.n_objects is None else args.n_objects
         world = objectworld(jax.random.key(args.seed), n_objects=n_objects, **options)
         world.settings["seed"] = args.seed
+    world = _with_intents(args, world)
     import numpy as np
 
     if np.ptp(np.asarray(world.true_reward)) == 0:
@@ -97,6 +100,20 @@ def cmd_world(args: argparse.Namespace) -> int:
     save_world(world, args.out)
     log_progress(args, f"wrote {args.out}: {args.grid_size}x{args.grid_size} objectworld, {len(world.objects)} objects")
     return 0
+
+
+def _with_intents(args: argparse.Namespace, world):
+    """``world`` with ``--intents`` true rewards (:func:`psirl.intents.with_intents`); one rule intent: itself."""
+    intents = getattr(args, "intents", 1)
+    kind = getattr(args, "intent_kind", "rule")
+    if intents == 1 and kind == "rule":
+        return world
+    import jax
+
+    from psirl.intents import INTENT_STREAM, with_intents
+
+    key = jax.random.fold_in(jax.random.key(args.seed), INTENT_STREAM)  # the world's own draws are unchanged
+    return with_intents(key, world, intents, kind=kind)
 
 
 def cmd_demos(args: argparse.Namespace) -> int:
@@ -132,16 +149,35 @@ def cmd_demos(args: argparse.Namespace) -> int:
             "roll out a policy in the environment (psirl.demos.rollout)"
         )
     options = {k: v for k, v in (("temperature", args.temperature), ("epsilon", args.epsilon)) if v is not None}
-    policy = expert_policy(world.mdp, world.true_reward, args.expert, **options)
-    demos = sample_demos(jax.random.key(args.seed), world.mdp, policy, n=args.n, length=args.length)
     attrs = {
         "seed": args.seed,
         "expert": args.expert,
         "expert_options": json.dumps(options),
         "world_file": str(args.world),
     }
-    save_demos(demos, args.out, attrs=attrs)
-    log_progress(args, f"wrote {args.out}: {args.n} demos of {args.length} steps ({args.expert} expert)")
+    from psirl.intents import check_intent_weights, intent_rewards, n_intents
+
+    k = n_intents(world)
+    weights = getattr(args, "intent_weights", None)
+    if weights is not None:
+        weights = check_intent_weights(weights, k)
+    if k == 1:  # one expert: the demos of psirl without intents, to the bit (no intent is drawn or stored)
+        policy = expert_policy(world.mdp, world.true_reward, args.expert, **options)
+        demos = sample_demos(jax.random.key(args.seed), world.mdp, policy, n=args.n, length=args.length)
+        save_demos(demos, args.out, attrs=attrs)
+        log_progress(args, f"wrote {args.out}: {args.n} demos of {args.length} steps ({args.expert} expert)")
+        return 0
+    from psirl.demos import intent_policies, sample_intent_demos
+
+    weights = [1.0 / k] * k if weights is None else weights
+    policies = intent_policies(world.mdp, intent_rewards(world), args.expert, **options)
+    demos, intent = sample_intent_demos(
+        jax.random.key(args.seed), world.mdp, policies, weights, n=args.n, length=args.length
+    )
+    attrs["intent_weights"] = json.dumps([float(w) for w in weights])
+    save_demos(demos, args.out, attrs=attrs, intent=intent)
+    counts = ", ".join(f"{int((intent == i).sum())} of intent {i}" for i in range(k))
+    log_progress(args, f"wrote {args.out}: {args.n} demos of {args.length} steps ({args.expert} experts: {counts})")
     return 0
 
 
@@ -167,6 +203,7 @@ NONFINITE_HINTS = {
     "sirl": "the MCEM mixture diverged: try a smaller --init-scale or --lr",
     "dsirl": "the MCEM mixture diverged: try a smaller --init-scale or --lr",
     "birl": "the sampler diverged: try a smaller --prior-scale or --step-size",
+    "gpirl": "L-BFGS diverged: try a larger --jitter or a smaller --beta-init",
 }
 
 
@@ -223,6 +260,8 @@ def evaluate_result(world, tree) -> dict:
     draws = reward_draws(tree)
     if "mixture" in tree.children:  # SIRL / DSIRL: the paper's headline is the mixture mean's reward
         reward = tree["mixture"]["mean_reward"].values
+    elif "components" in tree.children:  # EM-MLIRL: the weighted mean of its components' rewards
+        reward = tree["components"]["mean_reward"].values
     else:
         reward = draws.mean(("chain", "draw")).values
     if reward.shape != (world.mdp.n_states,):
@@ -239,27 +278,101 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from psirl.cli.evaluation import heldout_metrics_of, load_heldout
     from psirl.cli.user_worlds import has_true_reward
     from psirl.io import load_world
+    from psirl.irl.gpirl_io import result_on_world
     from psirl.results import load_result
 
     world = load_world(args.world)
-    tree = load_result(args.result)
+    tree = result_on_world(load_result(args.result), world)  # GPIRL: its reward on this world's features
     check_world_fits_result(world, tree, args.world, args.result)
     if not has_true_reward(world) and args.demos is None:
         raise ValueError(
             f"world {args.world} has no true reward (no EVD): give --demos HELDOUT.nc for held-out metrics"
         )
     metrics = evaluate_result(world, tree) if has_true_reward(world) else {}
+    metrics.update(intent_metrics(world, tree))
+    table = None
     if args.demos is not None:
-        held = heldout_metrics_of(world, tree, load_heldout(args.demos, world, args.world))
+        heldout = load_heldout(args.demos, world, args.world)
+        held = heldout_metrics_of(world, tree, heldout)
         metrics.update({f"heldout_{k}": v for k, v in held.items()})
+        table = heldout_responsibilities(world, tree, heldout, args.demos)
+        if table is not None:
+            metrics.update({f"heldout_{k}": v for k, v in table.items() if k != "rows"})
     if args.json:
+        if table is not None:
+            metrics["heldout_responsibilities"] = table["rows"]
         print(json.dumps(jsonsafe(metrics), allow_nan=False))
     else:
         width = max(map(len, metrics))
         for key, value in metrics.items():
             text = f"{value:.6g}" if isinstance(value, float) else str(value)
             print(f"{key:<{width}}  {text}")
+        if table is not None:
+            _print_responsibilities(table)
     return 0
+
+
+def _component_rewards(tree):
+    """``r[component, state]`` of a result: its mixture's or components' rewards, else its headline reward alone."""
+    from psirl.heldout import representative_reward
+
+    for group in ("mixture", "components"):
+        if group in tree.children and "component_reward" in tree[group].data_vars:
+            return tree[group]["component_reward"].values
+    return representative_reward(tree)[None]
+
+
+def intent_metrics(world, tree) -> dict:
+    """Matched EVD of a result in a world with several intents (:func:`psirl.metrics.matched_evd`: each intent's
+    EVD under the component assigned to it; a one-reward result's reward serves every intent); ``{}`` in a world
+    with one intent."""
+    from psirl.intents import n_intents, require_intents
+    from psirl.metrics import matched_evd
+
+    if n_intents(world) < 2:
+        return {}
+    matched = matched_evd(world.mdp, require_intents(world, "matched EVD"), _component_rewards(tree))
+    return {
+        "matched_evd_mean": matched.mean,
+        "matched_evd": [float(v) for v in matched.evd],
+        "matched_component": [int(v) for v in matched.assignment],
+    }
+
+
+def heldout_responsibilities(world, tree, demos, demos_path) -> dict | None:
+    """Which component explains each held-out demo: ``p(component | demo)`` of a result with components (SIRL /
+    DSIRL over their stored component draws, EM-MLIRL at its rewards; :func:`psirl.responsibilities.
+    tree_responsibilities`), with NMI and ARI against the demos' intents when their file has them. ``None`` for
+    a result without components."""
+    if not any(g in tree.children for g in ("mixture", "components")):
+        return None
+    from psirl.io import load_demo_intents
+    from psirl.metrics import clustering_agreement
+    from psirl.responsibilities import HEADLINE, tree_responsibilities
+
+    reward_of = None
+    if "mixture" in tree.children:
+        reward_of = first_stage_from_tree(world, tree).reward
+    resp = tree_responsibilities(world.mdp, tree, demos, reward_of)
+    headline = resp.over_draws if HEADLINE == "over_draws" else resp.at_means
+    intent = load_demo_intents(demos_path)
+    out = {"rows": headline.tolist(), "intent": None if intent is None else intent.tolist()}
+    out["responsibility_reading"] = "over draws" if resp.n_draws > 1 else "at the components"
+    if intent is not None:
+        agreement = clustering_agreement(intent, headline)
+        out.update(nmi=agreement["nmi"], ari=agreement["ari"])
+    return out
+
+
+def _print_responsibilities(table: dict) -> None:
+    rows, intent = table["rows"], table["intent"]
+    k = len(rows[0]) if rows else 0
+    print(f"held-out responsibilities p(component | demo), {table['responsibility_reading']}:")
+    print("  ".join(["demo", *(["intent"] if intent is not None else []), *(f"k={j}" for j in range(k)), "best"]))
+    for i, row in enumerate(rows):
+        cells = [f"{i:<4d}", *([f"{intent[i]:<6d}"] if intent is not None else [])]
+        cells += [f"{p:.3f}".ljust(len(f"k={j}")) for j, p in enumerate(row)]
+        print("  ".join([*cells, str(max(range(k), key=row.__getitem__))]))
 
 
 def cmd_solutions(args: argparse.Namespace) -> int:

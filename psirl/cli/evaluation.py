@@ -70,13 +70,24 @@ def _cmd_split(args: argparse.Namespace) -> int:
     import jax
 
     from psirl.demos import split_demos
-    from psirl.io import load_demos, save_demos
+    from psirl.io import load_demo_intents, load_demos, save_demos
 
     demos = load_demos(args.demos)
+    intent = load_demo_intents(args.demos)  # demos from several experts keep their intents in both parts
     train, test, i_train, i_test = split_demos(jax.random.key(args.seed), demos, args.test_fraction)
     common = {"seed": args.seed, "test_fraction": args.test_fraction, "source": str(args.demos)}
-    save_demos(train, args.out_train, attrs={**common, "part": "train", "index": json.dumps(i_train.tolist())})
-    save_demos(test, args.out_test, attrs={**common, "part": "test", "index": json.dumps(i_test.tolist())})
+    save_demos(
+        train,
+        args.out_train,
+        attrs={**common, "part": "train", "index": json.dumps(i_train.tolist())},
+        intent=None if intent is None else intent[i_train],
+    )
+    save_demos(
+        test,
+        args.out_test,
+        attrs={**common, "part": "test", "index": json.dumps(i_test.tolist())},
+        intent=None if intent is None else intent[i_test],
+    )
     log_progress(args, f"wrote {args.out_train} ({train.n_demos} demos) and {args.out_test} ({test.n_demos} demos)")
     return 0
 
@@ -171,6 +182,7 @@ def _cmd_compare_fits(args: argparse.Namespace) -> int:
     import numpy as np
 
     from psirl.heldout import representative_reward
+    from psirl.irl.gpirl_io import result_on_world
     from psirl.jsonsafe import jsonsafe
     from psirl.metrics import evaluate_reward
     from psirl.results import load_result
@@ -183,6 +195,7 @@ def _cmd_compare_fits(args: argparse.Namespace) -> int:
     demos = load_heldout(args.demos, world, world_path)
     rows = []
     for path, tree in zip(args.fits, trees, strict=True):
+        tree = result_on_world(tree, world)  # GPIRL: its reward on this world's features
         check_world_fits_result(world, tree, world_path, path)
         row = {
             "fit": str(path),

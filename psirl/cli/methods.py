@@ -120,9 +120,18 @@ def _run_deep_maxent(args, world, demos):
 def _add_sirl_arguments(parser: argparse.ArgumentParser, *, defaults=None) -> None:
     """Every :class:`psirl.irl.sirl.SIRLConfig` field (defaults: the config's, design.md section 7 / the paper);
     ``--components`` takes several K for ``--select``."""
+    from psirl.irl.mcem import SIRL_BUDGETS
     from psirl.irl.sirl import SIRLConfig
 
     config = SIRLConfig() if defaults is None else defaults
+    parser.add_argument(
+        "--budget",
+        choices=SIRL_BUDGETS,
+        default="paper",
+        help="first-stage budget: paper (m = 20 steps of 0.01 per sample, default) or long (m = 100 steps of "
+        "0.05, which converges on the paper's world; docs/design.md section 7); --m-steps / --lr set to other "
+        "values than their defaults still apply",
+    )
     parser.add_argument(
         "--components",
         type=components_list,
@@ -154,9 +163,15 @@ def _add_checkpoint(parser: argparse.ArgumentParser) -> None:
 
 
 def _sirl_config(args: argparse.Namespace):
+    from psirl.irl.mcem import LONG_FIRST_STAGE
     from psirl.irl.sirl import SIRLConfig
 
-    return from_args(SIRLConfig, args, n_components=args.components[0])
+    config = from_args(SIRLConfig, args, n_components=args.components[0])
+    if getattr(args, "budget", "paper") == "long":  # the long stage, except where an option asks otherwise
+        default = SIRLConfig()
+        long = {k: v for k, v in LONG_FIRST_STAGE.items() if getattr(config, k) == getattr(default, k)}
+        config = dataclasses.replace(config, **long)
+    return config
 
 
 def _run_mcem(args, world, demos, *, hidden=None):
@@ -286,6 +301,61 @@ def _evaluate_birl(world, tree) -> dict:
     return evaluate_tree(world.mdp, world.true_reward, tree)
 
 
+def _add_gpirl_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of :class:`psirl.irl.gpirl.GPIRLConfig` (from its fields: defaults, help, choices)."""
+    from psirl.irl.gpirl import GPIRLConfig
+
+    add_arguments(parser, GPIRLConfig)
+
+
+def _run_gpirl(args, world, demos):
+    import jax
+
+    from psirl.irl.gpirl import GPIRLConfig, fit_gpirl
+    from psirl.irl.gpirl_io import gpirl_datatree
+
+    result = fit_gpirl(jax.random.key(args.seed), world.mdp, world.features, demos, config=from_args(GPIRLConfig, args))
+    if not result.converged:
+        print(
+            f"psirl: warning: gpirl: the kept restart's L-BFGS stopped at --max-iterations {args.max_iterations} "
+            "without meeting --grad-tol or --rel-tol; see psirl diagnose",
+            file=sys.stderr,
+        )
+    return gpirl_datatree(result, demos, seed=args.seed, mdp=world.mdp)
+
+
+def _add_emirl_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of :class:`psirl.irl.emirl.EMIRLConfig` (from its fields; ``--components K``)."""
+    from psirl.irl.emirl import EMIRLConfig
+
+    add_arguments(parser, EMIRLConfig)
+
+
+def _run_emirl(args, world, demos):
+    import jax
+
+    from psirl.irl.emirl import EMIRLConfig, fit_emirl
+    from psirl.irl.emirl_io import emirl_datatree
+
+    config = from_args(EMIRLConfig, args)
+    result = _fit_and_warn(fit_emirl, jax.random.key(args.seed), world.mdp, world.features, demos, config=config)
+    return emirl_datatree(result, demos, seed=args.seed, mdp=world.mdp)
+
+
+def _evaluate_emirl(world, tree) -> dict:
+    """EVD of each component's reward (``evd_components``) and the components' weights of an EM-MLIRL result."""
+    import numpy as np
+
+    from psirl.metrics import evd_function
+
+    rewards = tree["components"]["component_reward"].values  # [component, state]
+    evd_of = evd_function(world.mdp, world.true_reward)
+    return {
+        "evd_components": [float(v) for v in np.asarray(evd_of(rewards.T)[0])],
+        "component_weights": [float(v) for v in tree["components"]["weights"].values],
+    }
+
+
 #: ``psirl fit`` methods by name; add an entry to add a method.
 FIT_METHODS: dict[str, FitMethod] = {
     "maxent": FitMethod("MaxEnt IRL (linear reward)", _add_point_fit_arguments, _run_maxent),
@@ -309,5 +379,16 @@ FIT_METHODS: dict[str, FitMethod] = {
         _add_birl_arguments,
         _run_birl,
         _evaluate_birl,
+    ),
+    "emirl": FitMethod(
+        "EM-MLIRL (Babes-Vroman et al. 2011: K linear rewards, one per intention, by EM)",
+        _add_emirl_arguments,
+        _run_emirl,
+        _evaluate_emirl,
+    ),
+    "gpirl": FitMethod(
+        "GPIRL (Levine et al. 2011: Gaussian-process reward over the features, L-BFGS with restarts)",
+        _add_gpirl_arguments,
+        _run_gpirl,
     ),
 }

@@ -12,6 +12,7 @@ __all__ = [
     "Parser",
     "int_at_least",
     "hidden_sizes",
+    "intent_weights",
     "add_seed",
     "add_out",
     "log_progress",
@@ -85,6 +86,18 @@ def hidden_sizes(text: str) -> tuple[int, ...]:
     if min(sizes) < 1:
         raise argparse.ArgumentTypeError(f"layer widths must be integers >= 1, got {text!r}")
     return sizes
+
+
+def intent_weights(text: str) -> tuple[float, ...]:
+    """``"0.5,0.5"`` -> ``(0.5, 0.5)``: comma-separated non-negative numbers (their sum is checked against the
+    world's intents by :func:`psirl.intents.check_intent_weights`)."""
+    try:
+        weights = tuple(float(part) for part in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers such as 0.5,0.5, got {text!r}") from None
+    if not all(w >= 0 and w != float("inf") for w in weights):
+        raise argparse.ArgumentTypeError(f"intent weights must be finite and non-negative, got {text!r}")
+    return weights
 
 
 def add_seed(parser: argparse.ArgumentParser) -> None:

@@ -8,7 +8,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from psirl import __version__
-from psirl.choices import EXPERTS, OBJECTWORLD_FEATURES, OBJECTWORLD_PRESETS
+from psirl.choices import EXPERTS, INTENT_KINDS, OBJECTWORLD_FEATURES, OBJECTWORLD_PRESETS
 from psirl.cli.commands import (
     FOUNDATION_METRICS,
     cmd_demos,
@@ -21,7 +21,7 @@ from psirl.cli.commands import (
 )
 from psirl.cli.evaluation import add_compare_fits_parser, add_split_parser
 from psirl.cli.methods import FIT_METHODS
-from psirl.cli.options import Parser, add_out, add_seed, int_at_least, one_line
+from psirl.cli.options import Parser, add_out, add_seed, int_at_least, intent_weights, one_line
 from psirl.cli.user_worlds import add_world_gym_arguments
 
 __all__ = ["COMMAND_GROUP", "build_parser"]
@@ -92,6 +92,21 @@ def build_parser() -> argparse.ArgumentParser:
         help='explicit layout: a JSON list of {"x": .., "y": .., "inner": .., "outer": ..} or of '
         "[x, y, inner, outer] (replaces the random objects)",
     )
+    world.add_argument(
+        "--intents",
+        type=int_at_least(1),
+        default=1,
+        metavar="K",
+        help="true rewards (intents) of the world, one per expert: intent 0 is the preset's rule (default: 1; "
+        "psirl.intents)",
+    )
+    world.add_argument(
+        "--intent-kind",
+        choices=INTENT_KINDS,
+        default="rule",
+        help="rule: objectworld's rule with the colour roles permuted or re-weighted; linear: K linear rewards in "
+        "the features (default: rule)",
+    )
     add_world_gym_arguments(world)
     add_seed(world)
     add_out(world, "world")
@@ -131,6 +146,14 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="DATASET_ID",
         help="a local Minari dataset (Discrete spaces; MINARI_DATASETS_PATH; never downloaded) instead of "
         "sampling (psirl.demos.from_minari; needs psirl[minari])",
+    )
+    demos.add_argument(
+        "--intent-weights",
+        type=intent_weights,
+        default=None,
+        metavar="P[,P...]",
+        help="probability of each intent of a world with several (summing to 1): each demo's intent is drawn, then "
+        "the demo from that intent's expert (default: uniform over the world's intents)",
     )
     add_seed(demos)
     add_out(demos, "demos")

@@ -231,6 +231,36 @@ def true_reward(objects: np.ndarray, grid_size: int, preset: str = "sirl") -> np
     return np.where(near[:, 0] & near[:, 1], cfg["reward_both"], first_only)
 
 
+def rule_reward(
+    objects: np.ndarray,
+    grid_size: int,
+    preset: str = "sirl",
+    *,
+    colours: tuple[int, int] = (0, 1),
+    reward_both: float | None = None,
+    reward_first: float | None = None,
+) -> np.ndarray:
+    """The preset's reward rule ``r[s]`` (float64) with other colour roles or region rewards (the intents of a
+    world with several experts, :mod:`psirl.intents`).
+
+    ``reward_both`` where a state is near an object of outer colour ``colours[0]`` *and* near one of outer colour
+    ``colours[1]``, ``reward_first`` where only the first holds, 0 otherwise; "near" is the preset's metric and
+    radii (the first colour takes the first radius). ``colours=(0, 1)`` with the preset's rewards (the ``None``
+    defaults) is :func:`true_reward`, to the bit.
+    """
+    cfg = _preset(preset)
+    first, second = (int(c) for c in colours)
+    if first == second or min(first, second) < 0:
+        raise ValueError(f"colours must be two distinct non-negative colours, got {colours!r}")
+    both = cfg["reward_both"] if reward_both is None else float(reward_both)
+    only = cfg["reward_first"] if reward_first is None else float(reward_first)
+    outer = nearest_distances(objects, grid_size, max(first, second) + 1, cfg["metric"])[:, 1][:, [first, second]]
+    radius = np.asarray(cfg["radius"])
+    near = outer < radius if cfg["strict"] else outer <= radius
+    first_only = np.where(near[:, 0], only, 0.0)
+    return np.where(near[:, 0] & near[:, 1], both, first_only)
+
+
 def _preset(preset: str) -> dict:
     if preset not in PRESETS:
         raise ValueError(f"unknown objectworld preset {preset!r}; valid presets are {sorted(PRESETS)}")

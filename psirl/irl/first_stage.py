@@ -49,6 +49,7 @@ __all__ = [
     "maxent_footprint",
     "maxent_functions",
     "reward_gradient",
+    "maxent_log_g",
     "StageData",
 ]
 
@@ -180,6 +181,36 @@ def reward_gradient(reward_of: Callable, mdp: TabularMDP, params, empirical, sta
     g_r, log_g = maxent_reward_gradient(mdp, r, empirical, starts, discount=discount)
     (g,) = pullback(g_r)
     return g, log_g
+
+
+def maxent_log_g(mdp: TabularMDP, reward, empirical, starts, *, discount: float = 1.0) -> jax.Array:
+    """Maxent-form ``log g[B]`` of rewards ``reward[S, B]`` as a function JAX can differentiate in ``reward``.
+
+    The value is :func:`psirl.likelihood.maxent_reward_gradient`'s ``log g`` (from the weighted counts
+    ``empirical[S, B]`` and ``starts[H, S, B]``) and its vector-Jacobian product is that function's analytic
+    ``d log g / d r`` (empirical minus expected visits), not a derivative through the backups: ``jax.grad`` of
+    ``maxent_log_g(mdp, reward_of(params), ...)`` is :func:`reward_gradient`'s pullback of the same gradient,
+    for optimisers that differentiate an objective themselves (GPIRL's L-BFGS line search,
+    :mod:`psirl.irl.gpirl`). Differentiable in ``reward`` only: the counts and the MDP get zero cotangents.
+    """
+    return _maxent_log_g(float(discount), mdp, reward, empirical, starts)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
+def _maxent_log_g(discount, mdp, reward, empirical, starts):
+    return maxent_reward_gradient(mdp, reward, empirical, starts, discount=discount)[1]
+
+
+def _maxent_log_g_forward(discount, mdp, reward, empirical, starts):
+    grad, log_g = maxent_reward_gradient(mdp, reward, empirical, starts, discount=discount)
+    return log_g, grad
+
+
+def _maxent_log_g_backward(discount, grad, cotangent):
+    return None, grad * cotangent[None, :], None, None
+
+
+_maxent_log_g.defvjp(_maxent_log_g_forward, _maxent_log_g_backward)
 
 
 def maxent_first_stage(

@@ -131,6 +131,20 @@ class SIRLConfig:
             if not ok:
                 raise ValueError(f"SIRLConfig: {message}")
 
+    @classmethod
+    def long_first_stage(cls, **changes) -> SIRLConfig:
+        """The paper's config with a longer first stage, :data:`LONG_FIRST_STAGE` (m = 100 steps of 0.05 per
+        sample instead of 20 of 0.01): on the paper's world the paper's stage leaves the mixture mean's gradient
+        norm 20-80 times MaxEnt's ``grad_tol``, the long one reaches a converged MaxEnt's log-likelihood
+        (``analysis/first_stage_check.py``; design.md section 7). ``changes`` override fields."""
+        return cls(**{**LONG_FIRST_STAGE, **changes})
+
+
+#: A first stage that converges on the paper's world (:meth:`SIRLConfig.long_first_stage`).
+LONG_FIRST_STAGE = {"m_steps": 100, "learning_rate": 0.05}
+#: SIRL's first-stage budgets by name (``psirl fit sirl --budget``): the paper's (default) and the long one.
+SIRL_BUDGETS = ("paper", "long")
+
 
 class MCEMState(NamedTuple):
     """The resumable state of the MCEM loop (it carries its own key).

@@ -24,12 +24,19 @@ from psirl.io import demos_dataset
 from psirl.irl.mcem import MCEMInfo, MCEMState, mixture_mean
 from psirl.mdp import Demos
 from psirl.mixture import GaussianMixture, log_prob
+from psirl.responsibilities import (
+    RESPONSIBILITY_STREAM,
+    component_draws,
+    mixture_responsibilities,
+    responsibilities_dataset,
+)
 from psirl.results import likelihood_scale, posterior_groups, result_root_attrs
 
 __all__ = [
     "COVARIANCE_DIMS",
     "EXTENDABLE",
     "sirl_datatree",
+    "attach_responsibilities",
     "checkpoint_lock",
     "save_checkpoint",
     "load_checkpoint",
@@ -52,7 +59,8 @@ def sirl_datatree(
     ``posterior``: draws of ``W`` from the final mixture (one chain); ``rewards``: their rewards;
     ``sample_stats``: each draw's mixture log density; ``mixture``: alpha, mu, Sigma, and the rewards of the
     mixture mean and of each component mean; ``mcem``: the per-iteration history; ``observed_data``: the demos;
-    ``log_likelihood`` (with ``mdp``): each demo's maxent-form log-likelihood under each draw.
+    ``log_likelihood`` (with ``mdp``): each demo's maxent-form log-likelihood under each draw;
+    ``responsibilities`` (with ``mdp``): :func:`attach_responsibilities`.
     """
     mix = result.mixture
     draws = np.asarray(result.draws)
@@ -89,7 +97,23 @@ def sirl_datatree(
             "observed_data": demos_dataset(demos),
         }
     )
-    return tree if mdp is None else attach_log_likelihood(tree, mdp)
+    if mdp is None:
+        return tree
+    return attach_responsibilities(attach_log_likelihood(tree, mdp), result, stage, demos, mdp)
+
+
+def attach_responsibilities(tree: xr.DataTree, result, stage, demos: Demos, mdp) -> xr.DataTree:
+    """Add the ``responsibilities`` group (:mod:`psirl.responsibilities`): ``responsibilities[demo, component]``
+    of the training demos, at the component means and over :data:`~psirl.responsibilities.RESPONSIBILITY_DRAWS`
+    draws of each component (drawn from the fit's final key), and those draws. A non-finite mixture gets none."""
+    mix = result.mixture
+    if not all(np.all(np.isfinite(np.asarray(leaf))) for leaf in mix):
+        return tree
+    key = jax.random.fold_in(result.state.key, RESPONSIBILITY_STREAM)
+    draws = component_draws(key, mix)
+    resp = mixture_responsibilities(mdp, mix, stage.reward, demos, draws)
+    tree["responsibilities"] = xr.DataTree(responsibilities_dataset(resp, draws=draws))
+    return tree
 
 
 # ------------------------------------------------------------------------------------------ checkpoints

@@ -1,0 +1,1085 @@
+"""Intentions experiment: demos from several experts; does each method recover every expert's reward?
+
+No counterpart in the paper, whose demos all come from one expert. Per world (the paper's setting: 10x10
+objectworld, 25 objects, 2 colours, continuous features) and per number of true intents ``K_true`` in
+:attr:`IntentionsConfig.intents`: the world gets ``K_true`` true rewards (:func:`psirl.intents.with_intents`; rule
+intents by default: intent 0 is the preset's rule, the others the rule with the colour roles permuted or
+re-weighted; ``intent_kind="linear"`` for linear ones), ``K_true x setting.n_demos`` optimal demos are drawn from
+the experts with equal intent weights (:func:`psirl.demos.sample_intent_demos`) and split into train and held-out
+parts (:func:`psirl.demos.split_demos`). Trial ``t`` uses the same layout for every ``K_true`` (its intents are
+the first ``K_true`` of the largest ``K``'s), so the curves differ by the number of experts, not by the world.
+
+Methods, each fitted on the train part (``METHODS``): SIRL with ``K = K_true`` and with the paper's ``K = 3``, each
+at the paper's eps (0.95) and at a small eps (:attr:`IntentionsConfig.small_eps`, 0.3); DSIRL (its defaults);
+EM-MLIRL with ``K = K_true`` (:mod:`psirl.irl.emirl`); MaxEnt with the library's converging default (one reward,
+the paired baseline); BIRL (one reward, its posterior mean).
+
+Why eps = 0.3: SIRL's first stage fits each Monte Carlo sample on a random subset of ``ceil(eps n)`` demos drawn
+without regard to intent. At eps 0.95 every subset is nearly the pooled demos (with 45 train demos of two
+intents, 43 per subset: each intent's share is 0.5 ± 0.02), so every first-stage ``W^m`` lands near the pooled
+solution and the second stage's EM has no spread between intents to find. At 0.3 (14 demos per subset) the share
+varies about seven times as much (0.5 ± 0.11) while each subset still holds several demos of each intent (the
+maxent form on one or two demos often has no maximum, design.md section 7). Smaller eps is the cheapest change
+within the paper's method that could let the mixture separate intents; SIRL's defaults are not changed.
+
+Metrics per fit (rows of ``summary.json``):
+
+- **matched EVD** (:func:`psirl.metrics.matched_evd`): each intent's EVD (mean over states) under the component
+  assigned to it by minimum total EVD (the Hungarian algorithm); the components are the component means' rewards
+  (SIRL, DSIRL: every component, whatever its weight), EM-MLIRL's K rewards, or the one reward of MaxEnt and BIRL
+  (then judged against every intent). With ``K_true = 1`` the same rule gives the component with the lowest EVD;
+  ``evd_headline`` is the EVD of the method's headline reward (mixture mean, posterior mean) beside it.
+- **NMI and ARI** (:func:`psirl.metrics.clustering_agreement`) of each demo's most responsible component against
+  its true intent, on the training demos (the ``responsibilities`` group of the fit: over draws for SIRL/DSIRL)
+  and on the held-out demos (:func:`psirl.responsibilities.tree_responsibilities`), for methods with components
+  and ``K_true >= 2``.
+- **held-out log predictive density per step** (:mod:`psirl.heldout`): each method's action predictive on the
+  held-out demos. For SIRL, DSIRL and BIRL it averages the demo's likelihood over the fit's reward draws; a SIRL
+  or DSIRL fit's draws come from its mixture, so this is the alpha-weighted mixture predictive
+  ``log sum_k alpha_k E_{W ~ N(mu_k, Sigma_k)} p(a | s, W)``, by Monte Carlo. For EM-MLIRL it is the exact
+  ``log sum_k alpha_k p(a | s, W_k)`` (:func:`emirl_log_predictive`; its result's draws are its K components,
+  equally weighted, so :func:`psirl.heldout.evaluate_heldout` would ignore alpha).
+- **K by held-out likelihood**: SIRL at the paper's eps (and EM-MLIRL) fitted with each K in
+  :attr:`IntentionsConfig.select_components` on the train part, the K with the largest held-out lpd per step kept
+  (the rule of ``psirl fit sirl --components 1,2,3,4 --select heldout --heldout test.nc``): how often is it
+  ``K_true``?
+
+Every (``K_true``, trial, fit) is a resumable task (:mod:`psirl.analysis.tasks`). Outputs under ``out``:
+``worlds/trial{t}_K{k}.nc`` (with ``true_rewards[intent, state]``), ``demos/trial{t}_K{k}_{train,test}.nc`` (with
+``intent[demo]``), ``figures/*.png``, ``summary.json``, ``report.*``; fits are not kept (a full run has over 600;
+their metrics and diagnostics are in the rows).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import time
+import warnings
+from typing import NamedTuple
+
+import numpy as np
+
+from psirl.analysis import driver
+from psirl.analysis.executor import Executor, InProcess
+from psirl.analysis.methods import METHOD_LABELS, BIRLSamplers, Budget, Setting, fit_method, make_world, trial_key
+from psirl.analysis.staging import prepare_output, save_figure, with_staged_output, write_json
+from psirl.analysis.stats import mean_se, paired_differences
+from psirl.analysis.tables import config_block, diagnostics_tables, fairness_text, format_interval, format_mean_se
+from psirl.analysis.tables import table as table_block
+from psirl.analysis.tasks import TaskStore, run_task
+from psirl.irl.birl import BIRLConfig
+from psirl.irl.emirl import EMIRLConfig
+from psirl.irl.mcem import SIRLConfig
+
+#: The methods (roles), in report order. ``sirl_*``: SIRL with K = K_true or the paper's K, at the paper's eps or
+#: the small one; at K_true = 3 the ``k3`` roles are the ``ktrue`` fits themselves.
+METHODS = (
+    "sirl_ktrue",
+    "sirl_k3",
+    "sirl_ktrue_small_eps",
+    "sirl_k3_small_eps",
+    "dsirl",
+    "emirl",
+    "maxent_default",
+    "birl",
+)
+#: The paired baseline: MaxEnt with the converging default, one reward.
+BASELINE = "maxent_default"
+#: Methods with components (responsibilities, NMI / ARI).
+WITH_COMPONENTS = ("sirl_ktrue", "sirl_k3", "sirl_ktrue_small_eps", "sirl_k3_small_eps", "dsirl", "emirl")
+#: Methods whose K can be chosen by held-out likelihood.
+SELECTABLE = ("sirl", "emirl")
+#: Attempts at a layout that has the largest K's intents (a layout with too few distinct rules is redrawn).
+WORLD_ATTEMPTS = 20
+
+
+@dataclasses.dataclass(frozen=True)
+class IntentionsConfig:
+    """The intentions experiment. Defaults (= :data:`FULL`): the paper's world, ``K_true`` in {1, 2, 3}, 30 optimal
+    demos of length 8 per intent (a quarter held out), 20 worlds.
+
+    ``setting.n_demos`` is the number of demos **per intent** (a world with K intents gets ``K x n_demos``);
+    ``budget`` is SIRL / DSIRL / BIRL's (:class:`psirl.analysis.methods.Budget`; its ``evd_draws`` only sets how
+    many draws :func:`psirl.analysis.methods.fit_method` scores against intent 0, which this experiment does not
+    report); ``emirl`` EM-MLIRL's config (its K is set per fit)."""
+
+    setting: Setting = Setting(n_demos=30, demo_length=8)
+    intents: tuple[int, ...] = (1, 2, 3)
+    intent_kind: str = "rule"
+    budget: Budget = Budget(evd_draws=10)
+    emirl: EMIRLConfig = EMIRLConfig()
+    methods: tuple[str, ...] = METHODS
+    paper_components: int = 3
+    small_eps: float = 0.3
+    select_components: tuple[int, ...] = (1, 2, 3, 4)
+    select_methods: tuple[str, ...] = SELECTABLE
+    test_fraction: float = 0.25
+    n_trials: int = 20
+    seed: int = 0
+
+
+FULL = IntentionsConfig()
+#: A first look in a few minutes on 2 cores: 2 worlds, K_true in {1, 2}, MCEM capped at 4 iterations (N_t up to
+#: 160), EM-MLIRL at 30 iterations, a short NUTS run, K chosen among 1, 2, 3.
+QUICK = IntentionsConfig(
+    intents=(1, 2),
+    budget=Budget(
+        sirl=SIRLConfig(max_iterations=4, n_max=160, n_draws=200),
+        birl=BIRLConfig(num_chains=2, num_warmup=150, num_samples=150),
+        evd_draws=10,
+    ),
+    emirl=EMIRLConfig(max_iterations=30),
+    select_components=(1, 2, 3),
+    n_trials=2,
+)
+
+
+def method_labels(config: IntentionsConfig) -> dict[str, str]:
+    """The report's label of each method (role)."""
+    paper, small, k = config.budget.sirl.eps, config.small_eps, config.paper_components
+    return {
+        "sirl_ktrue": f"SIRL, K = K_true, ε = {paper:g}",
+        "sirl_k3": f"SIRL, K = {k}, ε = {paper:g}",
+        "sirl_ktrue_small_eps": f"SIRL, K = K_true, ε = {small:g}",
+        "sirl_k3_small_eps": f"SIRL, K = {k}, ε = {small:g}",
+        "dsirl": "DSIRL (its defaults)",
+        "emirl": "EM-MLIRL, K = K_true",
+        "maxent_default": "MaxEnt (converging default)",
+        "birl": METHOD_LABELS["birl"],
+    }
+
+
+class Task(NamedTuple):
+    config: IntentionsConfig
+    trial: int
+    progress: bool
+    #: the run's BIRL samplers (one compiled program per config and shapes)
+    samplers: BIRLSamplers | None = None
+    #: where finished (K_true, trial, fit) tasks are kept (:mod:`psirl.analysis.tasks`)
+    store: TaskStore | None = None
+
+
+# ------------------------------------------------------------------------------------------- worlds
+
+
+def make_worlds(config: IntentionsConfig, trial: int) -> tuple[dict, int]:
+    """``({K: world with K intents}, attempt)``: one layout per trial (redrawn, up to :data:`WORLD_ATTEMPTS`
+    times, until it has ``max(intents)`` intents with different optimal policies), with the first K intents."""
+    from psirl.intents import INTENT_STREAM, with_intents
+
+    top = max(config.intents)
+    last = None
+    for attempt in range(WORLD_ATTEMPTS):
+        key = trial_key(config.seed, trial, "world", attempt)
+        base = make_world(key, config.setting)
+        intent_key = trial_key(config.seed, trial, "world", attempt, INTENT_STREAM)
+        try:
+            with_intents(intent_key, base, top, kind=config.intent_kind)
+        except ValueError as err:
+            last = err
+            continue
+        return {k: with_intents(intent_key, base, k, kind=config.intent_kind) for k in config.intents}, attempt
+    raise ValueError(f"trial {trial}: no layout with {top} intents in {WORLD_ATTEMPTS} attempts ({last})")
+
+
+def make_demos(config: IntentionsConfig, trial: int, k: int, world):
+    """``(train, test, train_intent, test_intent)``: ``k x setting.n_demos`` optimal demos from the ``k`` experts
+    (equal weights), split by :func:`psirl.demos.split_demos`."""
+    from psirl.demos import intent_policies, sample_intent_demos, split_demos
+    from psirl.intents import intent_rewards
+
+    policies = intent_policies(world.mdp, intent_rewards(world))
+    demos, intent = sample_intent_demos(
+        trial_key(config.seed, trial, "K", k, "demos"),
+        world.mdp,
+        policies,
+        [1.0 / k] * k,
+        n=k * config.setting.n_demos,
+        length=config.setting.demo_length,
+    )
+    train, test, i_train, i_test = split_demos(
+        trial_key(config.seed, trial, "K", k, "split"), demos, config.test_fraction
+    )
+    return train, test, intent[i_train], intent[i_test]
+
+
+# ------------------------------------------------------------------------------------------- metrics
+
+
+def matched(mdp, true_rewards, component_rewards) -> dict:
+    """Matched EVD (:func:`psirl.metrics.matched_evd`) as plain data; with one intent, the component with the
+    lowest EVD under it (what the assignment gives for one row)."""
+    from psirl.metrics import evd_function, matched_evd
+
+    truth, comps = np.asarray(true_rewards), np.asarray(component_rewards)
+    if truth.shape[0] >= 2:
+        m = matched_evd(mdp, truth, comps)
+        evds, assignment = m.evd, m.assignment
+    else:
+        import jax.numpy as jnp
+
+        cost = np.asarray(evd_function(mdp, jnp.asarray(truth[0]))(jnp.asarray(comps.T)).mean, dtype=np.float64)
+        assignment = np.array([int(np.argmin(cost))])
+        evds = cost[assignment]
+    return {
+        "matched_evd": [float(v) for v in evds],
+        "matched_evd_mean": float(np.mean(evds)),
+        "matched_component": [int(v) for v in assignment],
+    }
+
+
+def emirl_log_predictive(mdp, weights, component_rewards, demos) -> dict:
+    """``lpd_i = log sum_k alpha_k p(a^i | s^i, r_k)`` (the soft policy's action predictive of each component,
+    weighted by alpha): :func:`psirl.heldout.log_predictive_density` of ``log_lik + log(alpha_k K)``, whose mean
+    over the K components is the alpha-weighted sum."""
+    from psirl.heldout import action_log_likelihoods, log_predictive_density
+
+    ll = action_log_likelihoods(mdp, np.asarray(component_rewards), demos, likelihood="maxent")
+    w = np.asarray(weights, dtype=np.float64)
+    with np.errstate(divide="ignore"):
+        shifted = ll + np.log(w * len(w))[:, None]
+    lpd = log_predictive_density(shifted, demos.lengths)
+    return {"lpd_per_step": lpd["per_step"], "lpd_per_step_se": lpd["per_step_se"]}
+
+
+def _clustering(intent, resp, suffix: str) -> dict:
+    from psirl.metrics import clustering_agreement
+
+    agreement = clustering_agreement(intent, resp)
+    return {f"nmi{suffix}": agreement["nmi"], f"ari{suffix}": agreement["ari"]}
+
+
+def _warning_codes(tree) -> list[str]:
+    from psirl.checks import check
+
+    return sorted({w.code for w in check(tree)})
+
+
+class Data(NamedTuple):
+    """One (K_true, trial): the world, the train and held-out demos and their intents."""
+
+    k_true: int
+    trial: int
+    world: object
+    train: object
+    test: object
+    train_intent: np.ndarray
+    test_intent: np.ndarray
+
+
+def score_fit(data: Data, tree, components, weights, *, heldout: dict, resp_train=None, resp_test=None) -> dict:
+    """The metrics of one fit: matched EVD, headline EVD, held-out predictive, NMI / ARI (with components and
+    K_true >= 2), the components' weights and how many the training demos use."""
+    from psirl.heldout import representative_reward
+    from psirl.intents import intent_rewards
+    from psirl.metrics import evd
+
+    world = data.world
+    row = matched(world.mdp, intent_rewards(world), components)
+    headline = representative_reward(tree)
+    row["evd_headline"] = float(np.mean([float(evd(world.mdp, r, headline).mean) for r in intent_rewards(world)]))
+    row.update({k: heldout[k] for k in ("lpd_per_step", "lpd_per_step_se", "action_agreement", "visitation_tv")})
+    w = np.asarray(weights, dtype=np.float64)
+    row["weights"] = [float(v) for v in w]
+    row["n_components"] = int(len(w))
+    row["components_above_5pct"] = int(np.sum(w >= 0.05))
+    if resp_train is not None:
+        row["components_used"] = int(len(np.unique(np.argmax(resp_train, axis=1))))
+        if data.k_true >= 2:
+            row.update(_clustering(data.train_intent, resp_train, ""))
+            row.update(_clustering(data.test_intent, resp_test, "_heldout"))
+    return row
+
+
+# ------------------------------------------------------------------------------------------- fits
+
+#: fit_method's row entries scored against ``world.true_reward`` (intent 0 only): not reported here.
+_INTENT0_KEYS = ("evd_mean", "evd_sum", "evd_l2", "reward_correlation", "misprediction", "evd_mean_draws")
+
+
+def _mcem_fit(config: IntentionsConfig, data: Data, name: str, components: int, eps: float) -> dict:
+    """SIRL (``name="sirl"``) with ``components`` and ``eps``, or DSIRL with its defaults."""
+    from psirl.heldout import evaluate_heldout
+    from psirl.responsibilities import tree_responsibilities
+
+    budget = config.budget
+    if name == "sirl":
+        sirl = dataclasses.replace(budget.sirl, n_components=int(components), eps=float(eps))
+        budget = dataclasses.replace(budget, sirl=sirl)
+    key = trial_key(config.seed, data.trial, "K", data.k_true, name, components, f"eps={eps:g}")
+    fit = fit_method(name, key, data.world, data.train, budget)
+    tree = fit.tree
+    mix = tree["mixture"]
+
+    def reward_of(params):
+        return fit.rewards_of(np.asarray(params), data.world.features).T
+
+    resp_test = tree_responsibilities(data.world.mdp, tree, data.test, reward_of)
+    row = score_fit(
+        data,
+        tree,
+        mix["component_reward"].values,
+        mix["weights"].values,
+        heldout=evaluate_heldout(data.world.mdp, tree, data.test),
+        resp_train=tree["responsibilities"]["responsibilities"].values,
+        resp_test=resp_test.over_draws,
+    )
+    kept = {k: v for k, v in fit.row.items() if k not in _INTENT0_KEYS and not k.startswith("evd_")}
+    return {**kept, **row, "eps": float(eps)}
+
+
+def _emirl_fit(config: IntentionsConfig, data: Data, components: int) -> dict:
+    from psirl.heldout import evaluate_heldout
+    from psirl.irl.emirl import fit_emirl
+    from psirl.irl.emirl_io import emirl_datatree
+    from psirl.irl.maxent import ConvergenceWarning
+    from psirl.responsibilities import point_responsibilities
+
+    em = dataclasses.replace(config.emirl, n_components=int(components), gradient_scale=config.budget.gradient_scale)
+    key = trial_key(config.seed, data.trial, "K", data.k_true, "emirl", components)
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():  # convergence is recorded in the row
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        result = fit_emirl(key, data.world.mdp, data.world.features, data.train, config=em)
+    tree = emirl_datatree(result, data.train, mdp=data.world.mdp)
+    wall = time.perf_counter() - t0
+    heldout = {
+        **evaluate_heldout(data.world.mdp, tree, data.test),
+        **emirl_log_predictive(data.world.mdp, result.weights, result.rewards, data.test),
+    }
+    row = score_fit(
+        data,
+        tree,
+        result.rewards,
+        result.weights,
+        heldout=heldout,
+        resp_train=result.responsibilities,
+        resp_test=point_responsibilities(data.world.mdp, result.weights, result.rewards, data.test),
+    )
+    return {
+        "wall_time": wall,
+        "converged": bool(result.converged),
+        "em_iterations": int(len(result.history["max_change"])),
+        "warnings": _warning_codes(tree),
+        **row,
+    }
+
+
+def _maxent_fit(config: IntentionsConfig, data: Data) -> dict:
+    from psirl.heldout import evaluate_heldout
+    from psirl.irl.maxent import ConvergenceWarning, PointFitConfig, fit_maxent
+    from psirl.irl.point_io import point_fit_datatree
+
+    key = trial_key(config.seed, data.trial, "K", data.k_true, BASELINE)
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        result = fit_maxent(
+            key,
+            data.world.mdp,
+            data.world.features,
+            data.train,
+            config=PointFitConfig(gradient_scale=config.budget.gradient_scale),
+        )
+    tree = point_fit_datatree(result, data.train, mdp=data.world.mdp)
+    wall = time.perf_counter() - t0
+    row = score_fit(
+        data, tree, np.asarray(result.reward)[None], [1.0], heldout=evaluate_heldout(data.world.mdp, tree, data.test)
+    )
+    return {
+        "wall_time": wall,
+        "converged": bool(result.converged),
+        "steps": int(len(result.grad_norm)),
+        "warnings": _warning_codes(tree),
+        **row,
+    }
+
+
+def _birl_fit(config: IntentionsConfig, data: Data, samplers) -> dict:
+    from psirl.heldout import evaluate_heldout
+
+    key = trial_key(config.seed, data.trial, "K", data.k_true, "birl")
+    fit = fit_method("birl", key, data.world, data.train, config.budget, samplers=samplers)
+    row = score_fit(
+        data, fit.tree, fit.reward[None], [1.0], heldout=evaluate_heldout(data.world.mdp, fit.tree, data.test)
+    )
+    kept = {k: v for k, v in fit.row.items() if k not in _INTENT0_KEYS and not k.startswith("evd_")}
+    return {**kept, **row}
+
+
+def fits_of(config: IntentionsConfig, k_true: int) -> dict[str, tuple]:
+    """``{task name: (kind, components, eps)}``: the fits one (K_true, trial) needs (each once: the methods' and
+    the K selection's fits share tasks)."""
+    paper, small = config.budget.sirl.eps, config.small_eps
+    fits: dict[str, tuple] = {}
+
+    def sirl(c, eps):
+        fits[f"sirl-c{c}-eps{eps:g}"] = ("sirl", int(c), float(eps))
+
+    roles = {
+        "sirl_ktrue": (k_true, paper),
+        "sirl_k3": (config.paper_components, paper),
+        "sirl_ktrue_small_eps": (k_true, small),
+        "sirl_k3_small_eps": (config.paper_components, small),
+    }
+    for m in config.methods:
+        if m in roles:
+            sirl(*roles[m])
+        elif m == "emirl":
+            fits[f"emirl-c{k_true}"] = ("emirl", k_true, None)
+        else:
+            fits[m] = (m, None, None)
+    for m in config.select_methods:
+        for c in config.select_components:
+            if m == "sirl":
+                sirl(c, paper)
+            else:
+                fits[f"emirl-c{c}"] = ("emirl", int(c), None)
+    return fits
+
+
+def method_task(config: IntentionsConfig, k_true: int, method: str) -> str:
+    """The task name of a method's fit (:func:`fits_of`)."""
+    paper, small, k3 = config.budget.sirl.eps, config.small_eps, config.paper_components
+    names = {
+        "sirl_ktrue": f"sirl-c{k_true}-eps{paper:g}",
+        "sirl_k3": f"sirl-c{k3}-eps{paper:g}",
+        "sirl_ktrue_small_eps": f"sirl-c{k_true}-eps{small:g}",
+        "sirl_k3_small_eps": f"sirl-c{k3}-eps{small:g}",
+        "emirl": f"emirl-c{k_true}",
+    }
+    return names.get(method, method)
+
+
+def selection_task(config: IntentionsConfig, method: str, components: int) -> str:
+    """The task name of a K-selection candidate."""
+    return f"sirl-c{components}-eps{config.budget.sirl.eps:g}" if method == "sirl" else f"emirl-c{components}"
+
+
+def fit_one(task: Task, data: Data, name: str, kind: str, components, eps) -> tuple[dict, dict]:
+    """One (K_true, trial, fit) task: the fit of ``kind`` and its row (no trees are kept)."""
+    config = task.config
+    if kind in ("sirl", "dsirl"):
+        row = _mcem_fit(config, data, kind, components or 0, eps if eps is not None else config.budget.sirl.eps)
+    elif kind == "emirl":
+        row = _emirl_fit(config, data, components)
+    elif kind == BASELINE:
+        row = _maxent_fit(config, data)
+    elif kind == "birl":
+        row = _birl_fit(config, data, task.samplers)
+    else:
+        raise ValueError(f"unknown method {kind!r}; choose from {', '.join(METHODS)}")
+    k, t = data.k_true, data.trial
+    row = {"k_true": k, "trial": t, "fit": f"K={k} trial {t}", "task": name, **row}
+    driver.progress_printer(task.progress, "intentions")(
+        f"K_true={k} trial {t} {name:<16} matched EVD {row['matched_evd_mean']:.4f}  held-out "
+        f"lpd/step {row['lpd_per_step']:.4f} ({row['wall_time']:.1f}s)"
+    )
+    return {"row": row}, {}
+
+
+def run_trial(task: Task) -> dict:
+    """One world: for each K_true, its demos and every fit (each a resumable task)."""
+    config = task.config
+    worlds, attempt = make_worlds(config, task.trial)
+    out = {"trial": task.trial, "world_attempt": attempt, "worlds": {}, "demos": {}, "fits": {}}
+    for k in config.intents:
+        train, test, i_train, i_test = make_demos(config, task.trial, k, worlds[k])
+        data = Data(k, task.trial, worlds[k], train, test, i_train, i_test)
+        out["worlds"][k] = worlds[k]
+        out["demos"][k] = (train, test, i_train, i_test)
+        out["fits"][k] = {}
+        for name, (kind, c, eps) in fits_of(config, k).items():
+            compute = functools.partial(fit_one, task, data, name, kind, c, eps)
+            out["fits"][k][name] = run_task(task.store, f"K{k}-trial{task.trial}-{name}", compute)["row"]
+    return out
+
+
+# ------------------------------------------------------------------------------------------- summary
+
+
+def method_rows(config: IntentionsConfig, results: list[dict]) -> list[dict]:
+    """One row per (K_true, trial, method): the method's fit's row with ``method`` set to the role."""
+    rows = []
+    for res in results:
+        for k in config.intents:
+            for m in config.methods:
+                fit = res["fits"][k][method_task(config, k, m)]
+                rows.append({**fit, "method": m})
+    return rows
+
+
+def selection_rows(config: IntentionsConfig, results: list[dict]) -> list[dict]:
+    """Per (K_true, trial, selectable method): each candidate K's held-out lpd per step and the K kept (the
+    largest; the first of equal ones)."""
+    rows = []
+    for res in results:
+        for k in config.intents:
+            for m in config.select_methods:
+                lpd = [res["fits"][k][selection_task(config, m, c)]["lpd_per_step"] for c in config.select_components]
+                chosen = int(config.select_components[int(np.argmax(lpd))])
+                rows.append(
+                    {
+                        "k_true": k,
+                        "trial": res["trial"],
+                        "method": m,
+                        "candidates": list(config.select_components),
+                        "lpd_per_step": [float(v) for v in lpd],
+                        "chosen": chosen,
+                        "picked_k_true": chosen == k,
+                    }
+                )
+    return rows
+
+
+#: The metrics summarised per (K_true, method) and their report labels.
+METRICS = {
+    "matched_evd_mean": "matched EVD (mean over intents)",
+    "evd_headline": "EVD of the headline reward (mean over intents)",
+    "nmi": "NMI (train)",
+    "ari": "ARI (train)",
+    "nmi_heldout": "NMI (held-out)",
+    "ari_heldout": "ARI (held-out)",
+    "lpd_per_step": "held-out lpd / step",
+    "action_agreement": "held-out action agreement",
+    "wall_time": "wall s",
+}
+
+
+def summarise_rows(config: IntentionsConfig, rows: list[dict]) -> dict:
+    """``{K_true: {method: {metric: mean_se over worlds}}}`` (metrics a row lacks are skipped), with the per-intent
+    matched EVDs under ``matched_evd``."""
+    out: dict = {}
+    for k in config.intents:
+        out[k] = {}
+        for m in config.methods:
+            sub = [r for r in rows if r["k_true"] == k and r["method"] == m]
+            if not sub:
+                continue
+            stats = {key: mean_se([r[key] for r in sub]) for key in METRICS if all(r.get(key) is not None for r in sub)}
+            stats["matched_evd"] = [mean_se([r["matched_evd"][i] for r in sub]) for i in range(k)]
+            out[k][m] = stats
+    return out
+
+
+def paired(config: IntentionsConfig, rows: list[dict]) -> dict:
+    """``{K_true: {"matched_evd_mean": {...}, "lpd_per_step": {...}}}``: each method minus MaxEnt (converging
+    default), world by world (:func:`psirl.analysis.stats.paired_differences`). For the lpd, larger is better:
+    its ``wins`` count the worlds where the method's lpd is *higher*."""
+    out: dict = {}
+    for k in config.intents:
+        sub = [r for r in rows if r["k_true"] == k]
+        evd = paired_differences(sub, baseline=BASELINE, metric="matched_evd_mean")
+        loss = [{**r, "lpd_loss": -r["lpd_per_step"]} for r in sub]
+        lpd = {}
+        for m, d in paired_differences(loss, baseline=BASELINE, metric="lpd_loss").items():
+            lpd[m] = {
+                "mean": -d["mean"],
+                "se": d["se"],
+                "lo": -d["hi"],
+                "hi": -d["lo"],
+                "n": d["n"],
+                "wins": d["wins"],
+                "differences": {t: -v for t, v in d["differences"].items()},
+            }
+        out[k] = {"matched_evd_mean": evd, "lpd_per_step": lpd}
+    return out
+
+
+def selection_summary(config: IntentionsConfig, rows: list[dict]) -> dict:
+    """``{K_true: {method: {"picked": worlds where K_true was kept, "n", "chosen": {K: count},
+    "lpd": [mean_se per candidate]}}}``."""
+    out: dict = {}
+    for k in config.intents:
+        out[k] = {}
+        for m in config.select_methods:
+            sub = [r for r in rows if r["k_true"] == k and r["method"] == m]
+            if not sub:
+                continue
+            cands = list(config.select_components)
+            out[k][m] = {
+                "picked": int(sum(r["picked_k_true"] for r in sub)),
+                "n": len(sub),
+                "chosen": {c: int(sum(r["chosen"] == c for r in sub)) for c in cands},
+                "lpd": [mean_se([r["lpd_per_step"][i] for r in sub]) for i in range(len(cands))],
+            }
+    return out
+
+
+@with_staged_output
+def run(config: IntentionsConfig, out, *, executor: Executor | None = None, progress: bool = False) -> dict:
+    from psirl.io import save_demos, save_world
+    from psirl.report import save_manifest, write_report
+
+    check_config(config)
+    out = prepare_output(out)
+    executor = executor or InProcess()
+    say = driver.progress_printer(progress, "intentions")
+    store = TaskStore.open(out, experiment="intentions", config=config)
+    samplers = BIRLSamplers()
+    tasks = [
+        Task(config, t, progress and executor.name == "inprocess", samplers, store) for t in range(config.n_trials)
+    ]
+    total = config.n_trials * sum(len(fits_of(config, k)) for k in config.intents)
+    results = executor.map(run_trial, tasks, on_done=driver.task_meter(say, store, total=total))
+    for res in results:
+        t = res["trial"]
+        for k in config.intents:
+            save_world(res["worlds"][k], out / "worlds" / f"trial{t}_K{k}.nc")
+            train, test, i_train, i_test = res["demos"][k]
+            save_demos(train, out / "demos" / f"trial{t}_K{k}_train.nc", intent=i_train)
+            save_demos(test, out / "demos" / f"trial{t}_K{k}_test.nc", intent=i_test)
+    rows = method_rows(config, results)
+    selection = selection_rows(config, results)
+    summary = summarise_rows(config, rows)
+    pairs = paired(config, rows)
+    chosen = selection_summary(config, selection)
+    figures = {
+        "matched_evd": "figures/matched_evd.png",
+        "clustering": "figures/clustering.png",
+        "heldout": "figures/heldout_lpd.png",
+        "selection": "figures/k_selection.png",
+    }
+    save_figure(
+        plot_metric(config, summary, "matched_evd_mean", "matched EVD, mean over intents"), out / figures["matched_evd"]
+    )
+    save_figure(plot_clustering(config, summary), out / figures["clustering"])
+    save_figure(
+        plot_metric(config, summary, "lpd_per_step", "held-out log predictive density per step"),
+        out / figures["heldout"],
+    )
+    save_figure(plot_selection(config, chosen), out / figures["selection"])
+    payload = {
+        "experiment": "intentions",
+        "config": dataclasses.asdict(config),
+        "world_attempts": {str(res["trial"]): res["world_attempt"] for res in results},
+        "intents": {str(res["trial"]): intent_record(res["worlds"][max(config.intents)]) for res in results},
+        "rows": rows,
+        "selection": selection,
+        "summary": {str(k): v for k, v in summary.items()},
+        "paired": {str(k): v for k, v in pairs.items()},
+        "k_selection": {str(k): v for k, v in chosen.items()},
+        "all_fits": [r for res in results for k in config.intents for r in res["fits"][k].values()],
+    }
+    write_json(out / "summary.json", payload)
+    labelled = [
+        {**r, "method": r["method"] if r["method"] == "birl" else method_labels(config)[r["method"]]} for r in rows
+    ]
+    blocks = _report_blocks(config, rows, labelled, summary, pairs, chosen, figures, payload["intents"])
+    save_manifest(out, "Intentions: demos from several experts (no paper counterpart)", blocks)
+    write_report(out)
+    return payload
+
+
+def check_config(config: IntentionsConfig) -> None:
+    """``ValueError`` naming what is wrong with a config."""
+    from psirl.intents import INTENT_KINDS
+
+    if config.n_trials < 1:
+        raise ValueError(f"n_trials must be >= 1, got {config.n_trials}")
+    if not config.intents or min(config.intents) < 1 or len(set(config.intents)) != len(config.intents):
+        raise ValueError(f"intents must be distinct integers >= 1, got {config.intents}")
+    if config.intent_kind not in INTENT_KINDS:
+        raise ValueError(f"unknown intent kind {config.intent_kind!r}; choose from {', '.join(INTENT_KINDS)}")
+    unknown = [m for m in config.methods if m not in METHODS]
+    if unknown:
+        raise ValueError(f"unknown methods {unknown}; choose from {', '.join(METHODS)}")
+    if BASELINE not in config.methods:
+        raise ValueError(f"the methods must include the paired baseline {BASELINE!r}")
+    if [m for m in config.select_methods if m not in SELECTABLE]:
+        raise ValueError(f"select_methods must be among {', '.join(SELECTABLE)}, got {config.select_methods}")
+    if config.select_methods and (not config.select_components or min(config.select_components) < 1):
+        raise ValueError(f"select_components must be integers >= 1, got {config.select_components}")
+    if not 0 < config.small_eps <= 1:
+        raise ValueError(f"small_eps must be in (0, 1], got {config.small_eps}")
+
+
+# ------------------------------------------------------------------------------------------- figures
+
+_NO_PAPER = "no counterpart in the paper"
+
+
+def _errorbar(ax, x, stats, label, offset):
+    mean = [s["mean"] for s in stats]
+    se = [0.0 if math.isnan(s["se"]) else s["se"] for s in stats]
+    ax.errorbar(np.asarray(x, dtype=float) + offset, mean, yerr=se, fmt="-o", capsize=3, label=label)
+
+
+def plot_metric(config: IntentionsConfig, summary: dict, metric: str, ylabel: str, methods=None):
+    """``metric`` (mean ± 1 s.e. over worlds) against K_true, one line per method."""
+    from matplotlib.figure import Figure
+
+    labels = method_labels(config)
+    fig = Figure(figsize=(7.2, 4.4), layout="constrained")
+    ax = fig.subplots()
+    methods = [m for m in (methods or config.methods)]
+    for j, m in enumerate(methods):
+        ks = [k for k in config.intents if m in summary[k] and metric in summary[k][m]]
+        if ks:
+            offset = 0.04 * (j - (len(methods) - 1) / 2)
+            _errorbar(ax, ks, [summary[k][m][metric] for k in ks], labels[m], offset)
+    ax.set_xticks(list(config.intents))
+    ax.set_xlabel("true intents K_true (experts)")
+    ax.set_ylabel(f"{ylabel}\n(mean ± s.e. over worlds)")
+    ax.set_title(f"{ylabel} ({config.n_trials} worlds; {_NO_PAPER})", fontsize=10)
+    ax.legend(fontsize=7)
+    return fig
+
+
+def plot_clustering(config: IntentionsConfig, summary: dict):
+    """NMI and ARI of the training demos (mean ± 1 s.e. over worlds) against K_true >= 2."""
+    from matplotlib.figure import Figure
+
+    labels = method_labels(config)
+    fig = Figure(figsize=(9.6, 4.2), layout="constrained")
+    axes = fig.subplots(1, 2)
+    methods = [m for m in config.methods if m in WITH_COMPONENTS]
+    ks = [k for k in config.intents if k >= 2]
+    for ax, metric in zip(axes, ("nmi", "ari"), strict=True):
+        for j, m in enumerate(methods):
+            have = [k for k in ks if m in summary[k] and metric in summary[k][m]]
+            if have:
+                _errorbar(ax, have, [summary[k][m][metric] for k in have], labels[m], 0.04 * (j - len(methods) / 2))
+        ax.set_xticks(ks or list(config.intents))
+        ax.set_xlabel("true intents K_true")
+        ax.set_ylabel(f"{metric.upper()} of most responsible component vs intent\n(mean ± s.e. over worlds)")
+        if not ks:
+            ax.text(0.5, 0.5, "needs K_true >= 2", ha="center", va="center", transform=ax.transAxes)
+    axes[0].legend(fontsize=7)
+    fig.suptitle(
+        f"Which demo follows which reward: training demos ({config.n_trials} worlds; {_NO_PAPER})", fontsize=10
+    )
+    return fig
+
+
+def plot_selection(config: IntentionsConfig, chosen: dict):
+    """Per selectable method: held-out lpd per step (mean ± 1 s.e. over worlds) against the fitted K, one line per
+    K_true (the K kept in each world is the largest)."""
+    from matplotlib.figure import Figure
+
+    methods = list(config.select_methods) or ["sirl"]
+    fig = Figure(figsize=(4.8 * len(methods), 4.2), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(1, len(methods)))
+    cands = list(config.select_components)
+    for ax, m in zip(axes, methods, strict=True):
+        for j, k in enumerate(config.intents):
+            s = chosen.get(k, {}).get(m)
+            if s:
+                label = f"K_true = {k} (kept K_true in {s['picked']}/{s['n']})"
+                _errorbar(ax, cands, s["lpd"], label, 0.04 * (j - len(config.intents) / 2))
+        ax.set_xticks(cands)
+        ax.set_xlabel("fitted components K")
+        ax.set_ylabel("held-out lpd / step (mean ± s.e. over worlds)")
+        ax.set_title({"sirl": f"SIRL, ε = {config.budget.sirl.eps:g}", "emirl": "EM-MLIRL"}.get(m, m), fontsize=10)
+        ax.legend(fontsize=7)
+    fig.suptitle(f"Choosing K by held-out likelihood ({config.n_trials} worlds; {_NO_PAPER})", fontsize=10)
+    return fig
+
+
+# ------------------------------------------------------------------------------------------- report
+
+
+def _mean_of(rows: list[dict], k: int, method: str, key: str) -> float:
+    return float(np.mean([r[key] for r in rows if r["k_true"] == k and r["method"] == method]))
+
+
+def _cell(stat, digits=3) -> str:
+    return "–" if stat is None else format_mean_se(stat, digits)
+
+
+def intent_record(world) -> dict:
+    """A world's intents as :func:`psirl.intents.with_intents` recorded them (one rule intent: the preset's)."""
+    settings = world.settings if isinstance(world.settings, dict) else {}
+    return settings.get("intents", {"n_intents": 1, "kind": "rule", "rules": "the preset's"})
+
+
+def _intents_text(config: IntentionsConfig, intents: dict) -> str:
+    if config.intent_kind != "rule":
+        return "Linear intents: K_true weight vectors per world, in summary.json (intents)."
+    parts, negated = [], False
+    for t, record in intents.items():
+        rules = record.get("rules")
+        if isinstance(rules, list):
+            cells = [
+                f"{i}: colours ({int(a)}, {int(b)}), {both:+g} / {first:+g}"
+                for i, (a, b, both, first) in enumerate(rules)
+            ]
+            parts.append(f"world {t}: " + "; ".join(cells))
+            keyed = {(int(a), int(b), float(both), float(first)) for a, b, both, first in rules}
+            negated |= any((a, b, -both, -first) in keyed for a, b, both, first in keyed)
+        else:
+            parts.append(f"world {t}: {rules}")
+    text = (
+        "The intents of each world (rule: reward near both outer colours / near only the first; intent 0 is the "
+        "preset's rule): " + " | ".join(parts) + "."
+    )
+    if negated:
+        text += (
+            " Where one intent is the negation of another (same colours, both rewards negated), every single reward "
+            "has the same mean EVD over the two (the sum of their values does not depend on the policy), so there a "
+            "one-reward method's mean matched EVD is a property of the world, not of the method."
+        )
+    return text
+
+
+def _report_blocks(config, rows, labelled, summary, pairs, chosen, figures, intents=None) -> list[dict]:
+    s = config.setting
+    labels = method_labels(config)
+    n = config.n_trials
+    blocks: list[dict] = [
+        {
+            "type": "text",
+            "text": f"No counterpart in the paper: its demos come from one expert. {n} world(s) of the paper's "
+            f"setting ({s.grid_size}x{s.grid_size} objectworld, {s.n_objects} objects, {s.n_colours} colours, "
+            f"{s.features} features), each with K_true in {{{', '.join(map(str, config.intents))}}} true rewards "
+            f"({config.intent_kind} intents, psirl.intents) on the same layout; {s.n_demos} optimal demos of length "
+            f"{s.demo_length} per intent, intents drawn with equal weights, {config.test_fraction:.0%} held out. "
+            "Every method is fitted on the train part. Matched EVD: each intent's EVD (mean over states) under the "
+            "component assigned to it by minimum total EVD (Hungarian); a one-reward method's reward is judged "
+            "against every intent. NMI / ARI: each demo's most responsible component against its true intent "
+            "(SIRL/DSIRL: responsibilities over draws). Held-out lpd per step: the action predictive on the "
+            "held-out demos (SIRL/DSIRL: over draws of the mixture, i.e. the alpha-weighted mixture predictive; "
+            "EM-MLIRL: log sum_k alpha_k p(actions | W_k); BIRL: its Boltzmann predictive over posterior draws).",
+        },
+        {
+            "type": "text",
+            "text": f"Small eps = {config.small_eps:g}: SIRL's subsets are drawn without regard to intent, so at "
+            f"eps {config.budget.sirl.eps:g} every subset is nearly the pooled demos and every first-stage W lands "
+            "near the pooled solution; a subset of a third of the demos varies in its intents' shares several times "
+            "as much while still holding several demos of each intent (module docstring).",
+        },
+        *([{"type": "text", "text": _intents_text(config, intents)}] if intents else []),
+        *[{"type": "text", "text": t} for t in fairness_text(config.budget, ("sirl", "dsirl", "birl"))],
+        {
+            "type": "text",
+            "text": "MaxEnt runs the library's converging default (Adam at 0.05 until the per-demo-step gradient "
+            f"norm is below 1e-3, at most 2000 steps) and is the paired baseline. EM-MLIRL runs at most "
+            f"{config.emirl.max_iterations} EM iterations of {config.emirl.m_steps} Adam steps (rate "
+            f"{config.emirl.learning_rate:g}), its E-step on the causal form (design.md section 9).",
+        },
+        {"type": "heading", "text": "Matched EVD", "level": 2},
+        {
+            "type": "figure",
+            "path": figures["matched_evd"],
+            "caption": "Matched EVD (mean over intents) against the number of experts; error bars ±1 s.e. over "
+            f"worlds; {_NO_PAPER}.",
+        },
+    ]
+    for k in config.intents:
+        present = [m for m in config.methods if m in summary[k]]
+        blocks.append(
+            table_block(
+                f"K_true = {k}: matched EVD per intent and its mean, and the EVD of the headline reward (mixture mean, "
+                f"posterior mean; mean over intents), mean ± s.e. over {n} world(s)"
+                + (
+                    f"; at K_true = {config.paper_components} the K = {config.paper_components} rows are the K = "
+                    "K_true fits"
+                    if k == config.paper_components
+                    else ""
+                ),
+                ["method", *(f"intent {i}" for i in range(k)), "mean", "headline EVD", "weights ≥ 5%", "n"],
+                [
+                    [
+                        labels[m],
+                        *(format_mean_se(summary[k][m]["matched_evd"][i], 4) for i in range(k)),
+                        format_mean_se(summary[k][m]["matched_evd_mean"], 4),
+                        format_mean_se(summary[k][m]["evd_headline"], 4),
+                        f"{_mean_of(rows, k, m, 'components_above_5pct'):.2f}",
+                        str(summary[k][m]["matched_evd_mean"]["n"]),
+                    ]
+                    for m in present
+                ],
+            )
+        )
+    blocks.append({"type": "heading", "text": "Paired differences against MaxEnt", "level": 2})
+    for k in config.intents:
+        evd, lpd = pairs[k]["matched_evd_mean"], pairs[k]["lpd_per_step"]
+        blocks.append(
+            table_block(
+                f"K_true = {k}: each method minus {labels[BASELINE]}, world by world: mean ± s.e., 95% t-interval and "
+                "the worlds where the method is better (matched EVD lower; held-out lpd higher)",
+                ["method", "matched EVD − MaxEnt", "95% CI", "lower in", "lpd/step − MaxEnt", "95% CI", "higher in"],
+                [
+                    [
+                        labels[m],
+                        format_mean_se(evd[m], 4),
+                        format_interval(evd[m], 4),
+                        f"{evd[m]['wins']}/{evd[m]['n']}",
+                        format_mean_se(lpd[m], 4),
+                        format_interval(lpd[m], 4),
+                        f"{lpd[m]['wins']}/{lpd[m]['n']}",
+                    ]
+                    for m in config.methods
+                    if m in evd and m in lpd
+                ],
+            )
+        )
+    multi = [k for k in config.intents if k >= 2]
+    blocks += [
+        {"type": "heading", "text": "Which demo follows which reward", "level": 2},
+        {
+            "type": "figure",
+            "path": figures["clustering"],
+            "caption": "NMI and ARI of each training demo's most responsible component against its true intent "
+            f"(1: the intents recovered exactly; about 0: unrelated); error bars ±1 s.e. over worlds; {_NO_PAPER}.",
+        },
+    ]
+    for k in multi:
+        present = [m for m in config.methods if m in WITH_COMPONENTS and m in summary[k]]
+        blocks.append(
+            table_block(
+                f"K_true = {k}: clustering agreement with the true intents (mean ± s.e. over {n} world(s)) and how "
+                "many components the training demos use (their most responsible components)",
+                ["method", "NMI train", "ARI train", "NMI held-out", "ARI held-out", "components used"],
+                [
+                    [
+                        labels[m],
+                        _cell(summary[k][m].get("nmi")),
+                        _cell(summary[k][m].get("ari")),
+                        _cell(summary[k][m].get("nmi_heldout")),
+                        _cell(summary[k][m].get("ari_heldout")),
+                        f"{_mean_of(rows, k, m, 'components_used'):.2f}",
+                    ]
+                    for m in present
+                ],
+            )
+        )
+    if not multi:
+        blocks.append(
+            {"type": "text", "text": "No K_true >= 2 in this run: clustering agreement needs several intents."}
+        )
+    blocks += [
+        {"type": "heading", "text": "Held-out log predictive density", "level": 2},
+        {
+            "type": "figure",
+            "path": figures["heldout"],
+            "caption": "Held-out log predictive density per step (higher is better; a uniform policy scores "
+            f"log(1/5) = {math.log(1 / 5):.3f}); error bars ±1 s.e. over worlds; {_NO_PAPER}.",
+        },
+        table_block(
+            f"Held-out lpd per step and action agreement (mean ± s.e. over {n} world(s))",
+            [
+                "method",
+                *(f"lpd/step K_true = {k}" for k in config.intents),
+                *(f"agreement K_true = {k}" for k in config.intents),
+            ],
+            [
+                [
+                    labels[m],
+                    *(_cell(summary[k].get(m, {}).get("lpd_per_step"), 4) for k in config.intents),
+                    *(_cell(summary[k].get(m, {}).get("action_agreement"), 3) for k in config.intents),
+                ]
+                for m in config.methods
+            ],
+        ),
+    ]
+    if config.select_methods:
+        cands = list(config.select_components)
+        sel_rows = []
+        for k in config.intents:
+            for m, s in chosen[k].items():
+                sel_rows.append(
+                    [
+                        str(k),
+                        {"sirl": f"SIRL, ε = {config.budget.sirl.eps:g}", "emirl": "EM-MLIRL"}[m],
+                        f"{s['picked']}/{s['n']}",
+                        ", ".join(f"K={c}: {s['chosen'][c]}" for c in cands),
+                        *(format_mean_se(v, 4) for v in s["lpd"]),
+                    ]
+                )
+        blocks += [
+            {"type": "heading", "text": "Choosing K by held-out likelihood", "level": 2},
+            {
+                "type": "figure",
+                "path": figures["selection"],
+                "caption": "Held-out lpd per step against the fitted K, per K_true; error bars ±1 s.e. over worlds; "
+                f"{_NO_PAPER}.",
+            },
+            table_block(
+                f"K kept by the largest held-out lpd per step among K in {{{', '.join(map(str, cands))}}} (the rule of "
+                "psirl fit sirl --select heldout), per world: how often it is K_true, the Ks kept, and the mean "
+                "held-out lpd per step of each candidate (mean ± s.e. over worlds)",
+                ["K_true", "method", "kept K_true", "K kept (worlds)", *(f"lpd K={c}" for c in cands)],
+                sel_rows,
+            ),
+        ]
+    blocks += [
+        {"type": "heading", "text": "Runtimes and diagnostics", "level": 2},
+        table_block(
+            "Wall time per fit, seconds (mean ± s.e. over worlds; compilation included)",
+            ["method", *(f"K_true = {k}" for k in config.intents)],
+            [
+                [labels[m], *(_cell(summary[k].get(m, {}).get("wall_time"), 2) for k in config.intents)]
+                for m in config.methods
+            ],
+        ),
+        *_point_convergence(config, rows),
+        *diagnostics_tables(labelled, key="fit", per_fit=False),
+        {"type": "heading", "text": "Configuration", "level": 2},
+        config_block(config),
+    ]
+    return blocks
+
+
+def _point_convergence(config: IntentionsConfig, rows: list[dict]) -> list[dict]:
+    labels = method_labels(config)
+    out = []
+    for m in ("emirl", BASELINE):
+        sub = [r for r in rows if r["method"] == m]
+        if not sub:
+            continue
+        count = "em_iterations" if m == "emirl" else "steps"
+        out.append(
+            [
+                labels[m],
+                f"{sum(r['converged'] for r in sub)}/{len(sub)}",
+                f"{np.median([r[count] for r in sub]):g}",
+                "EM iterations" if m == "emirl" else "Adam steps",
+            ]
+        )
+    if not out:
+        return []
+    return [
+        table_block(
+            "Convergence of EM-MLIRL (responsibilities moved < 1e-4 and gradient norm < 1e-3) and MaxEnt (gradient "
+            "norm < 1e-3)",
+            ["method", "converged / fits", "median length", "unit"],
+            out,
+        )
+    ]
+
+
+def _add_intent_kind_option(parser) -> None:
+    from psirl.choices import INTENT_KINDS
+
+    parser.add_argument(
+        "--intent-kind",
+        choices=INTENT_KINDS,
+        default=None,
+        help="rule (default): objectworld's rule with the colour roles permuted or re-weighted; linear: linear "
+        "rewards in the features (psirl.intents)",
+    )
+
+
+def _apply_intent_kind_option(args, config: IntentionsConfig) -> IntentionsConfig:
+    return dataclasses.replace(config, intent_kind=args.intent_kind) if args.intent_kind else config
+
+
+#: The command line: ``python -m psirl.analysis.intentions`` and ``psirl experiment intentions``.
+COMMAND = driver.ExperimentCommand(
+    __doc__,
+    run,
+    quick=QUICK,
+    full=FULL,
+    out="results/intentions",
+    full_help="20 worlds, K_true in {1, 2, 3}, every method at full budget",
+    methods=METHODS,
+    extra_arguments=_add_intent_kind_option,
+    apply_extra_arguments=_apply_intent_kind_option,
+)
+
+
+if __name__ == "__main__":
+    raise SystemExit(COMMAND.main())
