@@ -407,7 +407,7 @@ COMMAND = driver.ExperimentCommand(
     quick=QUICK,
     full=FULL,
     out="results/robustness",
-    full_help="the full configuration (3 worlds, 6 members)",
+    full_help="the full configuration (10 worlds, 6 members, MaxEnt baselines)",
 )
 
 
