@@ -19,6 +19,7 @@ EXPERIMENTS = {
     "gym": "psirl.analysis.gym",
     "restarts": "psirl.analysis.restarts",
     "intentions": "psirl.analysis.intentions",
+    "levine": "psirl.analysis.levine",
 }
 
 
@@ -55,7 +56,7 @@ def register_experiment(commands, parents) -> None:
     commands.add_parser(
         "experiment",
         parents=parents,
-        help="run one experiment (recovery, robustness, hyperparameter, transfer, gym, restarts, intentions) "
+        help="run one experiment (recovery, robustness, hyperparameter, transfer, gym, restarts, intentions, levine) "
         "and write its report",
         description="Run one of the paper's experiments (or the transfer experiment); quick by default.",
         populate=populate,
