@@ -178,12 +178,12 @@ def plot_panel(stats: dict, summary: dict, epochs: tuple[int, ...]):
                 capsize=3,
                 label=f"{METHOD_LABELS[family].split(' (')[0]}, {labels[update]}",
             )
-    for method in FAMILIES.values():
+    for method, colour, style in (("sirl", "black", "-"), ("dsirl", "dimgrey", ":")):
         if method in summary:
             s = summary[method]["evd_mean"]
-            se = 0.0 if math.isnan(s["se"]) else s["se"]
-            line = ax.axhline(s["mean"], lw=1.5, label=METHOD_LABELS[method])
-            ax.axhspan(s["mean"] - se, s["mean"] + se, color=line.get_color(), alpha=0.15)
+            se = 0.0 if s["se"] is None or math.isnan(s["se"]) else s["se"]
+            ax.axhline(s["mean"], lw=1.5, color=colour, ls=style, label=f"{METHOD_LABELS[method]} ± s.e.")
+            ax.axhspan(s["mean"] - se, s["mean"] + se, color=colour, alpha=0.12)
     ax.set_xscale("log")
     ticks = [*epochs, x_conv]
     ax.set_xticks(ticks, [*map(str, epochs), "conv."])

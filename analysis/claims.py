@@ -86,15 +86,15 @@ def claim_c1(results: Path) -> list[str]:
                         f"**{pair_verdict(p)}**"
                     )
                 paper_update = {p["epochs"]: p for p in panel["paired"].get(family, {}).get("paper", [])}
-                flips = [e for e, p in sorted(paper_update.items()) if p["hi"] >= 0]
+                wins = [e for e, p in sorted(paper_update.items()) if p["hi"] < 0]
                 if paper_update:
+                    where = (
+                        f"its interval lies below 0 at {', '.join(map(str, wins))} steps of {sorted(paper_update)}"
+                        if wins
+                        else f"its interval lies below 0 at none of {sorted(paper_update)} steps"
+                    )
                     lines.append(
-                        f"{scale} scale, budget panel ({family}, the paper's update): "
-                        + (
-                            f"{ours.upper()} stops winning at {flips[0]} steps"
-                            if flips
-                            else f"{ours.upper()} wins at every budget up to {max(paper_update)} steps"
-                        )
+                        f"{scale} scale, budget panel ({ours.upper()} − {family}, the paper's update): {where}"
                     )
     return lines
 
