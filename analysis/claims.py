@@ -30,7 +30,8 @@ COMMANDS = {
     "recovery_sum": "psirl compare --full --trials 20 --gradient-scale sum "
     "--methods maxent,maxent_long,deepmaxent,deepmaxent_long,sirl,dsirl --executor process --workers 2",
     "robustness": "psirl experiment robustness --full --executor process --workers 2",
-    "hyperparameter": "psirl experiment hyperparameter --full --executor process --workers 2",
+    "hyperparameter": "psirl experiment hyperparameter --full --sweeps SWEEP --executor process --workers 2 "
+    "--out results/hyperparameter_SWEEP (SWEEP: n_demos, demo_length, eps; one run each)",
     "restarts": "psirl experiment restarts --full --executor process --workers 2",
 }
 
@@ -137,8 +138,22 @@ def claim_c3(results: Path) -> list[str]:
     return lines
 
 
+def load_hyperparameter(results: Path) -> dict | None:
+    """The hyperparameter sweeps' ``trends`` and ``paired`` by sweep, from ``hyperparameter/`` and from one-sweep
+    runs ``hyperparameter_SWEEP/`` (``--sweeps SWEEP``: a full run split to fit a session), the latter winning."""
+    found = [results / "hyperparameter"] + sorted(results.glob("hyperparameter_*"))
+    merged: dict = {"trends": {}, "paired": {}}
+    for folder in found:
+        s = _load(results, folder.name)
+        if s is None or "trends" not in s:
+            continue
+        merged["trends"].update(s["trends"])
+        merged["paired"].update(s["paired"])
+    return merged if merged["trends"] else None
+
+
 def claim_c4(results: Path) -> list[str]:
-    s = _load(results, "hyperparameter")
+    s = load_hyperparameter(results)
     if s is None or "trends" not in s:
         return [_missing("hyperparameter")]
     lines = []
@@ -161,8 +176,8 @@ def claim_c4(results: Path) -> list[str]:
 
 
 def claim_c5(results: Path) -> list[str]:
-    s = _load(results, "hyperparameter")
-    if s is None or "paired" not in s:
+    s = load_hyperparameter(results)
+    if s is None or "n_demos" not in s["paired"]:
         return [_missing("hyperparameter")]
     lines = []
     for pair, points in s["paired"].get("n_demos", {}).items():
@@ -252,6 +267,9 @@ EXPERIMENTS = {
     "recovery_sum": "recovery on the sum scale, 20 worlds (no BIRL: it has no gradient scale)",
     "robustness": "robustness (paper Fig. 2), 10 worlds",
     "hyperparameter": "hyperparameter sweeps (paper Figs. 3-5), 3 sweeps x 7 points x 10 worlds",
+    "hyperparameter_n_demos": "hyperparameter: the number of demos (paper Fig. 3), 7 points x 10 worlds",
+    "hyperparameter_demo_length": "hyperparameter: the demo length (paper Fig. 4), 7 points x 10 worlds",
+    "hyperparameter_eps": "hyperparameter: eps (paper Fig. 5), 7 points x 10 worlds",
     "transfer": "transfer (5 worlds x 5 new layouts)",
     "gym": "gym: FrozenLake 8x8 and Taxi, 200 demos, 3 trials",
     "restarts": "restarts (claim C6), 20 worlds",

@@ -48,3 +48,18 @@ def test_experiments_table_reads_the_provenance(tmp_path):
     assert claims.provenance(tmp_path / "robustness" / "report.md")["wall time"] == "109 s"
     table = claims.experiments_markdown(tmp_path)
     assert "`psirl experiment robustness --full` | 109 s |" in table and "not this" not in table
+
+
+def test_hyperparameter_claims_merge_one_sweep_runs(tmp_path):
+    """C4 reads the trends of one-sweep runs (hyperparameter_SWEEP/), C5 the n_demos paired points below 200."""
+    slope = {"mean": -0.5, "se": 0.1, "lo": -0.7, "hi": -0.3, "n": 10}
+    trend = {"slope": slope, "falls": 9, "worlds": 10, "spearman_rho": -0.6, "spearman_p": 0.001, "log_x": True}
+    point = {"value": 40, "mean": -0.2, "se": 0.05, "lo": -0.3, "hi": -0.1, "n": 10, "wins": 8}
+    for sweep, paired in (("n_demos", {"sirl-maxent_long": [point, {**point, "value": 320}]}), ("eps", {})):
+        (tmp_path / f"hyperparameter_{sweep}").mkdir()
+        summary = {"trends": {sweep: {"sirl": trend}}, "paired": {sweep: paired} if paired else {}}
+        (tmp_path / f"hyperparameter_{sweep}" / "summary.json").write_text(json.dumps(summary))
+    c4 = claims.claim_c4(tmp_path)
+    assert len(c4) == 2 and all("→ **holds**" in line for line in c4)
+    c5 = claims.claim_c5(tmp_path)
+    assert c5 == ["40 demos, SIRL − maxent_long: -0.200 ± 0.050 [-0.300, -0.100], 8/10 → **holds**"]
