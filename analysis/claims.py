@@ -10,7 +10,9 @@ Verdict rules (a paired difference is "our method minus the other", so negative 
 - a paired EVD difference **holds** when its 95% t-interval lies below zero, **does not hold** when it lies
   above zero, and is **no difference** when it contains zero;
 - a trend **holds** when the 95% interval of the per-world slope lies below zero;
-- a bound holds when the largest value over worlds is within the paper's.
+- a bound holds when the largest value over worlds is within the paper's;
+- a solution set holds "rewards of different patterns" when the 95% interval of its members' mean pairwise
+  reward correlation lies below :data:`DIFFERENT_PATTERNS` (0.9).
 """
 
 from __future__ import annotations
@@ -24,6 +26,8 @@ from psirl.analysis.stats import mean_se, paired_differences
 #: The paper's Fig. 1 EVDs and covariance bounds (claims C1, C2).
 PAPER_FIG1 = "MaxEnt 48.9, Deep MaxEnt 31.1, SIRL 33.7, DSIRL 11.3"
 PAPER_COV = {"sirl": 5.53, "dsirl": 1.36}
+#: C3's "rewards of different patterns": the members' mean pairwise reward correlation below this (its interval).
+DIFFERENT_PATTERNS = 0.9
 #: The command that reproduces each experiment's folder.
 COMMANDS = {
     "recovery": "psirl compare --full --trials 20 --executor process --workers 2",
@@ -126,10 +130,12 @@ def claim_c3(results: Path) -> list[str]:
     for m, stats in s["sets"].items():
         corr = stats.get("member_reward_corr_mean")
         if corr:
+            verdict = "holds" if corr["hi"] < DIFFERENT_PATTERNS else "does not hold (the members' rewards are alike)"
             lines.append(
-                f"{m.upper()}: members' pairwise reward correlation {corr['mean']:.3f} ± {corr['se']:.3f}, "
-                f"weight distance {stats['member_distance_mean']['mean']:.3f}, members' EVD mean "
-                f"{stats['member_evd_mean']['mean']:.3f}, max {stats['member_evd_max']['mean']:.3f}"
+                f"{m.upper()} different patterns: members' pairwise reward correlation {corr['mean']:.3f} ± "
+                f"{corr['se']:.3f} [{corr['lo']:.3f}, {corr['hi']:.3f}] (weight distance "
+                f"{stats['member_distance_mean']['mean']:.3f}; members' EVD mean "
+                f"{stats['member_evd_mean']['mean']:.3f}, max {stats['member_evd_max']['mean']:.3f}) → **{verdict}**"
             )
         for base in ("maxent", "maxent_long"):
             d = s["paired"].get(f"{m}:member_evd_max-{base}")
@@ -323,7 +329,8 @@ def claims_markdown(results: Path) -> str:
             "",
             "Verdict rules: a paired difference holds when its 95% interval lies below 0 and is no difference when "
             "it contains 0; a trend holds when the interval of the per-world slope lies below 0; a bound holds when "
-            "the largest value over worlds is within the paper's.",
+            "the largest value over worlds is within the paper's; a solution set has rewards of different patterns "
+            f"when the interval of its members' mean pairwise reward correlation lies below {DIFFERENT_PATTERNS}.",
             "",
             "| claim | the paper | what we measure at full scale | verdict | reproduce |",
             "|---|---|---|---|---|",
