@@ -53,6 +53,8 @@ COMMANDS = {
         ["world", "demos", "ckpt"],
     ),
     "fit birl": (["fit", "birl", "{world}", "{demos}", "--out", "{OUT}"], ["world", "demos"]),
+    "fit gpirl": (["fit", "gpirl", "{world}", "{demos}", "--out", "{OUT}"], ["world", "demos"]),
+    "fit emirl": (["fit", "emirl", "{world}", "{demos}", "--out", "{OUT}"], ["world", "demos"]),
     "solutions": (
         ["solutions", "{world}", "{sirl}", "--evd-below", "1", "--min-distance", "0.1", "--out", "{OUT}"],
         ["world", "sirl"],
