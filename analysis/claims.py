@@ -23,6 +23,8 @@ from pathlib import Path
 
 from psirl.analysis.stats import mean_se, paired_differences
 
+#: The hyperparameter sweeps (claim C4 needs all three).
+SWEEPS = ("n_demos", "demo_length", "eps")
 #: The paper's Fig. 1 EVDs and covariance bounds (claims C1, C2).
 PAPER_FIG1 = "MaxEnt 48.9, Deep MaxEnt 31.1, SIRL 33.7, DSIRL 11.3"
 PAPER_COV = {"sirl": 5.53, "dsirl": 1.36}
@@ -162,7 +164,7 @@ def claim_c4(results: Path) -> list[str]:
     s = load_hyperparameter(results)
     if s is None or "trends" not in s:
         return [_missing("hyperparameter")]
-    lines = []
+    lines = [f"{sweep}: {_missing('hyperparameter')}" for sweep in SWEEPS if sweep not in s["trends"]]
     for sweep, per in s["trends"].items():
         for m in ("sirl", "dsirl"):
             t = per.get(m)
@@ -317,7 +319,10 @@ def claims_markdown(results: Path) -> str:
     for cid, words, measure, names in CLAIMS:
         found = measure(results) or ["no rows"]
         commands = "<br>".join(f"`{COMMANDS[n]}`" for n in names)
-        rows.append(f"| {cid} | {words} | {'<br>'.join(found)} | **{overall_verdict(found)}** | {commands} |")
+        verdict = overall_verdict(found)
+        if any("not run at full scale yet" in line for line in found) and verdict != "not measured yet":
+            verdict += " (so far: some of its runs have not run at full scale)"
+        rows.append(f"| {cid} | {words} | {'<br>'.join(found)} | **{verdict}** | {commands} |")
     return "\n".join(
         [
             "# Does SIRL do what the paper says?",

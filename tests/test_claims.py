@@ -60,6 +60,8 @@ def test_hyperparameter_claims_merge_one_sweep_runs(tmp_path):
         summary = {"trends": {sweep: {"sirl": trend}}, "paired": {sweep: paired} if paired else {}}
         (tmp_path / f"hyperparameter_{sweep}" / "summary.json").write_text(json.dumps(summary))
     c4 = claims.claim_c4(tmp_path)
-    assert len(c4) == 2 and all("→ **holds**" in line for line in c4)
+    judged = [line for line in c4 if "→" in line]
+    assert len(judged) == 2 and all("→ **holds**" in line for line in judged)
+    assert [line.split(":")[0] for line in c4 if "→" not in line] == ["demo_length"]  # the sweep not run
     c5 = claims.claim_c5(tmp_path)
     assert c5 == ["40 demos, SIRL − maxent_long: -0.200 ± 0.050 [-0.300, -0.100], 8/10 → **holds**"]
