@@ -14,14 +14,13 @@ update and with Adam at the long run's rate, and once more with the library's co
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 import warnings
 
 import numpy as np
 
-from psirl.analysis.methods import METHOD_LABELS, Budget, trial_key
+from psirl.analysis.methods import METHOD_LABELS, Budget, converging_config, trial_key
 from psirl.analysis.stats import mean_se
 
 #: The families of the panel: each baseline and the distributional method it is compared with.
@@ -33,13 +32,11 @@ CONVERGED = "converged"
 
 
 def _config(family: str, update: str, epochs, budget: Budget):
-    from psirl.irl.maxent import DEEP_MAXENT_CONFIG, PointFitConfig
+    from psirl.irl.maxent import PointFitConfig
 
     deep = family == "deepmaxent"
     if epochs == CONVERGED:  # the library's default: stop at grad_tol, at most its cap
-        return dataclasses.replace(
-            DEEP_MAXENT_CONFIG if deep else PointFitConfig(), gradient_scale=budget.gradient_scale
-        )
+        return converging_config(deep, budget)
     if update == "paper":
         return PointFitConfig.paper(epochs=int(epochs), gradient_scale=budget.gradient_scale)
     return PointFitConfig(

@@ -233,15 +233,22 @@ def reward_model(name: str, n_features: int):
     return (deep_sirl if deep else linear_sirl).reward_model(n_features)
 
 
+def converging_config(deep: bool, budget: Budget):
+    """The library's converging default of MaxEnt (``deep=False``) or Deep MaxEnt (stop at ``grad_tol``, at most
+    its cap; :class:`psirl.irl.maxent.PointFitConfig`, :data:`psirl.irl.maxent.DEEP_MAXENT_CONFIG`) on the
+    budget's gradient scale."""
+    from psirl.irl.maxent import DEEP_MAXENT_CONFIG, PointFitConfig
+
+    return dataclasses.replace(DEEP_MAXENT_CONFIG if deep else PointFitConfig(), gradient_scale=budget.gradient_scale)
+
+
 def _fit_point(name: str, key, world, demos, budget: Budget) -> MethodFit:
-    from psirl.irl.maxent import DEEP_MAXENT_CONFIG, ConvergenceWarning, PointFitConfig, fit_deep_maxent, fit_maxent
+    from psirl.irl.maxent import ConvergenceWarning, PointFitConfig, fit_deep_maxent, fit_maxent
     from psirl.irl.point_io import point_fit_datatree
 
     deep = name.startswith("deep")
     if name.endswith("_converged"):  # the library's converging default: stop at grad_tol, at most its cap
-        config = dataclasses.replace(
-            DEEP_MAXENT_CONFIG if deep else PointFitConfig(), gradient_scale=budget.gradient_scale
-        )
+        config = converging_config(deep, budget)
     elif name.endswith("_long"):  # a fixed number of Adam steps, every trial the same
         lr = budget.deep_long_lr if deep else budget.long_lr
         config = PointFitConfig(

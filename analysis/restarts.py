@@ -28,7 +28,15 @@ import numpy as np
 
 from psirl.analysis import driver
 from psirl.analysis.executor import Executor, InProcess
-from psirl.analysis.methods import METHOD_LABELS, Budget, Setting, fit_method, make_trial, trial_key
+from psirl.analysis.methods import (
+    METHOD_LABELS,
+    Budget,
+    Setting,
+    converging_config,
+    fit_method,
+    make_trial,
+    trial_key,
+)
 from psirl.analysis.staging import prepare_output, save_figure, with_staged_output, write_json
 from psirl.analysis.stats import mean_se, paired_differences
 from psirl.analysis.tables import config_block, fairness_text, format_interval, format_mean_se, table
@@ -66,16 +74,12 @@ def _starts(config: RestartsConfig, trial: int, family: str, n: int, world, demo
     """``n`` fits of ``family`` (``maxent`` / ``deepmaxent``, the converging defaults) from random starts:
     per start its final weights (MaxEnt only: the networks' are not needed), training log-likelihood (the last
     recorded, on the gradient scale), EVD, steps and wall time."""
-    import dataclasses as dc
-
-    from psirl.irl.maxent import DEEP_MAXENT_CONFIG, ConvergenceWarning, PointFitConfig, fit_deep_maxent, fit_maxent
+    from psirl.irl.maxent import ConvergenceWarning, fit_deep_maxent, fit_maxent
     from psirl.metrics import evaluate_reward
 
     deep = family == "deepmaxent"
     fit = fit_deep_maxent if deep else fit_maxent
-    fit_config = dc.replace(
-        DEEP_MAXENT_CONFIG if deep else PointFitConfig(), gradient_scale=config.budget.gradient_scale
-    )
+    fit_config = converging_config(deep, config.budget)
     out = []
     for i in range(n):
         t0 = time.perf_counter()
