@@ -37,8 +37,8 @@ Metrics per fit (rows of ``summary.json``):
   held-out demos. For SIRL, DSIRL and BIRL it averages the demo's likelihood over the fit's reward draws; a SIRL
   or DSIRL fit's draws come from its mixture, so this is the alpha-weighted mixture predictive
   ``log sum_k alpha_k E_{W ~ N(mu_k, Sigma_k)} p(a | s, W)``, by Monte Carlo. For EM-MLIRL it is the exact
-  ``log sum_k alpha_k p(a | s, W_k)`` (:func:`emirl_log_predictive`; its result's draws are its K components,
-  equally weighted, so :func:`psirl.heldout.evaluate_heldout` would ignore alpha).
+  ``log sum_k alpha_k p(a | s, W_k)`` (its result's draws are its K components, which
+  :func:`psirl.heldout.evaluate_heldout` weights by alpha: :func:`psirl.heldout.draw_weights`).
 - **K by held-out likelihood**: SIRL at the paper's eps (and EM-MLIRL) fitted with each K in
   :attr:`IntentionsConfig.select_components` on the train part, the K with the largest held-out lpd per step kept
   (the rule of ``psirl fit sirl --components 1,2,3,4 --select heldout --heldout test.nc``): how often is it
@@ -230,20 +230,6 @@ def matched(mdp, true_rewards, component_rewards) -> dict:
     }
 
 
-def emirl_log_predictive(mdp, weights, component_rewards, demos) -> dict:
-    """``lpd_i = log sum_k alpha_k p(a^i | s^i, r_k)`` (the soft policy's action predictive of each component,
-    weighted by alpha): :func:`psirl.heldout.log_predictive_density` of ``log_lik + log(alpha_k K)``, whose mean
-    over the K components is the alpha-weighted sum."""
-    from psirl.heldout import action_log_likelihoods, log_predictive_density
-
-    ll = action_log_likelihoods(mdp, np.asarray(component_rewards), demos, likelihood="maxent")
-    w = np.asarray(weights, dtype=np.float64)
-    with np.errstate(divide="ignore"):
-        shifted = ll + np.log(w * len(w))[:, None]
-    lpd = log_predictive_density(shifted, demos.lengths)
-    return {"lpd_per_step": lpd["per_step"], "lpd_per_step_se": lpd["per_step_se"]}
-
-
 def _clustering(intent, resp, suffix: str) -> dict:
     from psirl.metrics import clustering_agreement
 
@@ -345,16 +331,12 @@ def _emirl_fit(config: IntentionsConfig, data: Data, components: int) -> dict:
         result = fit_emirl(key, data.world.mdp, data.world.features, data.train, config=em)
     tree = emirl_datatree(result, data.train, mdp=data.world.mdp)
     wall = time.perf_counter() - t0
-    heldout = {
-        **evaluate_heldout(data.world.mdp, tree, data.test),
-        **emirl_log_predictive(data.world.mdp, result.weights, result.rewards, data.test),
-    }
     row = score_fit(
         data,
         tree,
         result.rewards,
         result.weights,
-        heldout=heldout,
+        heldout=evaluate_heldout(data.world.mdp, tree, data.test),
         resp_train=result.responsibilities,
         resp_test=point_responsibilities(data.world.mdp, result.weights, result.rewards, data.test),
     )

@@ -72,6 +72,7 @@ __all__ = [
     "action_agreement",
     "visitation_distance",
     "representative_reward",
+    "draw_weights",
     "heldout_metrics",
     "evaluate_heldout",
 ]
@@ -231,17 +232,27 @@ def _ratio(numerators: np.ndarray, denominators: np.ndarray) -> tuple[float, flo
     return float(ratio), float(se)
 
 
-def log_predictive_density(log_lik: np.ndarray, lengths) -> dict:
+def log_predictive_density(log_lik: np.ndarray, lengths, *, weights=None) -> dict:
     """Held-out log predictive density from ``log_lik[draw, demo]``.
 
-    ``lpd_i = logsumexp_d log_lik[d, i] - log D``; returns ``per_step`` (``sum lpd_i / sum L_i``), its
-    standard error ``per_step_se`` over demos, ``per_demo`` (the ``lpd_i``) and ``total``.
+    ``lpd_i = log sum_d w_d exp(log_lik[d, i])`` with ``w_d = 1 / D`` (draws from the posterior) or the given
+    ``weights[draw]`` (non-negative, summing to 1: an EM-MLIRL result's draws are its components, weighted by
+    alpha); returns ``per_step`` (``sum lpd_i / sum L_i``), its standard error ``per_step_se`` over demos,
+    ``per_demo`` (the ``lpd_i``) and ``total``.
     """
     ll = np.asarray(log_lik, dtype=np.float64)
     if ll.ndim != 2:
         raise ValueError(f"log_lik must have shape [n_draws, n_demos], got {ll.shape}")
+    if weights is None:
+        w = np.full(ll.shape[0], 1.0 / ll.shape[0])
+    else:
+        w = np.asarray(weights, dtype=np.float64)
+        if w.shape != (ll.shape[0],):
+            raise ValueError(f"weights must have shape [{ll.shape[0]}] (one per draw), got {w.shape}")
+        if not (np.all(np.isfinite(w)) and np.all(w >= 0) and abs(w.sum() - 1.0) < 1e-6):
+            raise ValueError(f"weights must be non-negative and sum to 1, got {w.tolist()}")
     top = ll.max(axis=0)
-    lpd = top + np.log(np.mean(np.exp(ll - top), axis=0))
+    lpd = top + np.log(np.sum(w[:, None] * np.exp(ll - top), axis=0))
     per_step, se = _ratio(lpd, np.asarray(lengths))
     return {"per_step": per_step, "per_step_se": se, "per_demo": lpd, "total": float(lpd.sum())}
 
@@ -337,17 +348,19 @@ def heldout_metrics(
     likelihood: str = "maxent",
     beta: float = 1.0,
     n_iter: int | None = None,
+    draw_weights=None,
 ) -> dict:
     """Held-out metrics of reward draws ``rewards[n_draws, S]`` on ``demos`` (no true reward needed).
 
     ``point_reward`` (default: the mean of the draws) gives the policy of ``action_agreement`` and
-    ``visitation_tv``. Returns plain floats: ``lpd_per_step``, ``lpd_per_step_se``, ``action_agreement``,
+    ``visitation_tv``; ``draw_weights[n_draws]`` (default: equal) weight the draws in the predictive
+    (:func:`log_predictive_density`). Returns plain floats: ``lpd_per_step``, ``lpd_per_step_se``, ``action_agreement``,
     ``action_agreement_se``, ``visitation_tv``, ``visitation_tv_se``, ``n_demos``, ``n_steps``, ``n_draws``.
     """
     rewards, demos = _prepare(mdp, rewards, demos)
     ll = action_log_likelihoods(mdp, rewards, demos, likelihood=likelihood, beta=beta, n_iter=n_iter)
     lengths = demos.lengths
-    lpd = log_predictive_density(ll, lengths)
+    lpd = log_predictive_density(ll, lengths, weights=draw_weights)
     point = rewards.mean(axis=0) if point_reward is None else np.asarray(point_reward)
     policy = optimal_action_policy(mdp, point)
     agree = action_agreement(policy, demos)
@@ -366,9 +379,22 @@ def heldout_metrics(
     }
 
 
+def draw_weights(tree: xr.DataTree) -> np.ndarray | None:
+    """The weights of a result's draws in its predictive: an EM-MLIRL result's draws are its K components, so
+    its predictive is ``sum_k alpha_k p(. | r_k)`` (``components/weights``); ``None`` (equal weights) for a
+    result whose draws are samples."""
+    if tree.attrs.get("method") != "emirl":
+        return None
+    weights = np.asarray(tree["components"]["weights"].values, dtype=np.float64)
+    n_draws = reward_draws(tree).sizes["chain"] * reward_draws(tree).sizes["draw"]
+    if weights.shape != (n_draws,):
+        raise ValueError(f"EM-MLIRL result has {weights.size} component weights but {n_draws} reward draws")
+    return weights
+
+
 def evaluate_heldout(mdp: TabularMDP, tree: xr.DataTree, demos: Demos) -> dict:
-    """:func:`heldout_metrics` of a result file's draws, with its method's predictive (:func:`likelihood_of`)
-    and its representative reward (:func:`representative_reward`)."""
+    """:func:`heldout_metrics` of a result file's draws, with its method's predictive (:func:`likelihood_of`),
+    its draws' weights (:func:`draw_weights`) and its representative reward (:func:`representative_reward`)."""
     rewards = reward_draws(tree).values
     if rewards.shape[-1] != mdp.n_states:
         raise ValueError(f"result rewards have {rewards.shape[-1]} states but the world has {mdp.n_states}")
@@ -377,5 +403,6 @@ def evaluate_heldout(mdp: TabularMDP, tree: xr.DataTree, demos: Demos) -> dict:
         rewards.reshape(-1, rewards.shape[-1]),
         demos,
         point_reward=representative_reward(tree),
+        draw_weights=draw_weights(tree),
         **likelihood_of(tree),
     )

@@ -100,6 +100,30 @@ def test_emirl_result_opens_in_arviz(two_experts, tmp_path):
     az.plot_trace(tree, var_names=["W"])
 
 
+def test_emirl_heldout_predictive_weights_components_by_alpha(two_experts):
+    from scipy.special import logsumexp
+
+    from psirl.heldout import action_log_likelihoods, evaluate_heldout
+
+    world, _, demos, _ = two_experts
+    config = EMIRLConfig(n_components=2, max_iterations=3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        em = fit_emirl(jax.random.key(0), world.mdp, world.features, demos, config=config)
+    tree = emirl_datatree(em, demos, seed=0, mdp=world.mdp)
+    ll = action_log_likelihoods(world.mdp, np.asarray(em.rewards), demos)  # [K, demo]
+    steps = float(np.asarray(demos.lengths).sum())
+    for alpha in ([0.9, 0.1], [0.0, 1.0]):
+        tree["components"]["weights"].values[:] = alpha
+        got = evaluate_heldout(world.mdp, tree, demos)["lpd_per_step"]
+        with np.errstate(divide="ignore"):
+            expected = logsumexp(np.log(alpha)[:, None] + ll, axis=0).sum() / steps
+        assert got == pytest.approx(expected, rel=1e-6)
+    # negative control: equal weights give another value (the components differ)
+    uniform = logsumexp(np.log([0.5, 0.5])[:, None] + ll, axis=0).sum() / steps
+    assert abs(uniform - expected) > 1e-3
+
+
 def test_emirl_bad_input_errors(two_experts):
     world, _, demos, _ = two_experts
     with pytest.raises(ValueError, match="K must be an integer >= 1"):

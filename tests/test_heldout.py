@@ -96,6 +96,19 @@ def test_log_predictive_density_by_hand(two_state):
     assert (out["n_demos"], out["n_steps"], out["n_draws"]) == (3, 5, 2)
 
 
+def test_weighted_log_predictive_density_by_hand(two_state):
+    mdp, demos, rewards = two_state
+    out = heldout.heldout_metrics(mdp, rewards, demos, draw_weights=[0.25, 0.75])
+    lpd = np.log([1 / 8 / 4 + 1 / 4 * 3 / 4, 3 / 8 / 4 + 1 / 4 * 3 / 4, 1 / 2])
+    assert out["lpd_per_step"] == pytest.approx(lpd.sum() / 5, rel=1e-6)
+    # a weightless draw contributes nothing
+    only = heldout.heldout_metrics(mdp, rewards, demos, draw_weights=[1.0, 0.0])
+    assert only["lpd_per_step"] == pytest.approx(math.log(1 / 8 * 3 / 8 * 1 / 2) / 5, rel=1e-6)
+    for bad, match in (([0.5], "shape"), ([0.7, 0.7], "sum to 1"), ([1.5, -0.5], "non-negative")):
+        with pytest.raises(ValueError, match=match):
+            heldout.heldout_metrics(mdp, rewards, demos, draw_weights=bad)
+
+
 def test_action_agreement_and_visitation_by_hand(two_state):
     mdp, demos, rewards = two_state
     # reward [0, 1]: the optimal policy switches in 0 and stays in 1

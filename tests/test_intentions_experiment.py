@@ -6,16 +6,12 @@ import math
 import jax
 import numpy as np
 import pytest
-from scipy.special import logsumexp
 
 from psirl.analysis import intentions
 from psirl.analysis.methods import Budget, Setting
-from psirl.envs import gridworld
-from psirl.heldout import action_log_likelihoods
 from psirl.io import load_demo_intents, load_world
 from psirl.irl.emirl import EMIRLConfig
 from psirl.irl.mcem import SIRLConfig
-from psirl.mdp import make_demos
 
 TINY = intentions.IntentionsConfig(
     setting=Setting(grid_size=5, n_objects=8, n_demos=6, demo_length=4),
@@ -37,21 +33,6 @@ HEADINGS = (
     "Runtimes and diagnostics",
     "Configuration",
 )
-
-
-def test_emirl_log_predictive_is_the_alpha_weighted_mixture():
-    world = gridworld(3, goal=(2, 2))
-    rng = np.random.default_rng(0)
-    rewards = rng.normal(size=(2, world.mdp.n_states)).astype(np.float32)
-    demos = make_demos(np.array([[0, 1, 2], [3, 4, 5]]), np.array([[0, 0, 1], [1, 2, 0]]), np.ones((2, 3), bool))
-    ll = action_log_likelihoods(world.mdp, rewards, demos)  # [K, n]
-    weights = np.array([0.3, 0.7])
-    got = intentions.emirl_log_predictive(world.mdp, weights, rewards, demos)
-    expected = logsumexp(np.log(weights)[:, None] + ll, axis=0).sum() / 6.0
-    assert got["lpd_per_step"] == pytest.approx(expected, rel=1e-6)
-    # an empty component contributes nothing: the other component's own predictive
-    one = intentions.emirl_log_predictive(world.mdp, np.array([1.0, 0.0]), rewards, demos)
-    assert one["lpd_per_step"] == pytest.approx(ll[0].sum() / 6.0, rel=1e-6)
 
 
 def test_fits_are_shared_between_methods_and_selection():
