@@ -35,6 +35,7 @@ from psirl.likelihood import check_gradient_scale, demo_scale
 __all__ = [
     "OPTIMIZERS",
     "OPTIMIZER_NAMES",
+    "check_ascent_options",
     "make_optimizer",
     "ascent_step",
     "CPU_COMPILER_OPTIONS",
@@ -47,6 +48,19 @@ __all__ = [
 OPTIMIZERS = {"sgd": optax.sgd, "adam": optax.adam}
 #: Names of the optimisers (:data:`OPTIMIZERS`).
 OPTIMIZER_NAMES = tuple(OPTIMIZERS)
+
+
+def check_ascent_options(config) -> None:
+    """Raise ``ValueError`` naming the bad setting of a gradient-ascent config (``learning_rate`` > 0, a known
+    ``optimizer``, ``init_scale`` > 0, a known ``gradient_scale``): the settings MaxEnt's and EM-MLIRL's M-step
+    share."""
+    if not config.learning_rate > 0:
+        raise ValueError(f"learning_rate must be > 0, got {config.learning_rate}")
+    if config.optimizer not in OPTIMIZERS:
+        raise ValueError(f"unknown optimizer {config.optimizer!r}; expected one of {', '.join(OPTIMIZERS)}")
+    if not config.init_scale > 0:
+        raise ValueError(f"init_scale must be > 0, got {config.init_scale}")
+    check_gradient_scale(config.gradient_scale)
 
 
 def make_optimizer(name: str, learning_rate) -> optax.GradientTransformation:

@@ -41,10 +41,10 @@ from scipy.special import logsumexp
 
 from psirl import rewards
 from psirl.config import option
-from psirl.irl.ascent import OPTIMIZER_NAMES, OPTIMIZERS, ascent_step, make_optimizer
+from psirl.irl.ascent import OPTIMIZER_NAMES, ascent_step, check_ascent_options, make_optimizer
 from psirl.irl.first_stage import StageData, maxent_functions
 from psirl.irl.maxent import ConvergenceWarning
-from psirl.likelihood import GRADIENT_SCALE_HELP, GRADIENT_SCALES, check_gradient_scale, demo_counts, demo_scale
+from psirl.likelihood import GRADIENT_SCALE_HELP, GRADIENT_SCALES, demo_counts, demo_scale
 from psirl.mdp import Demos, TabularMDP, check_demos, check_features
 from psirl.responsibilities import FORMS, demo_log_g, responsibilities
 
@@ -77,13 +77,7 @@ class EMIRLConfig:
         for name in ("max_iterations", "m_steps"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if not self.learning_rate > 0:
-            raise ValueError(f"learning_rate must be > 0, got {self.learning_rate}")
-        if self.optimizer not in OPTIMIZERS:
-            raise ValueError(f"unknown optimizer {self.optimizer!r}; expected one of {', '.join(OPTIMIZERS)}")
-        if not self.init_scale > 0:
-            raise ValueError(f"init_scale must be > 0, got {self.init_scale}")
-        check_gradient_scale(self.gradient_scale)
+        check_ascent_options(self)
 
 
 class EMIRLResult(NamedTuple):

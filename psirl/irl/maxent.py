@@ -26,12 +26,11 @@ import jax.numpy as jnp
 
 from psirl import rewards
 from psirl.config import option
-from psirl.irl.ascent import OPTIMIZER_NAMES, OPTIMIZERS, ascent_step, make_optimizer
+from psirl.irl.ascent import OPTIMIZER_NAMES, ascent_step, check_ascent_options, make_optimizer
 from psirl.irl.first_stage import reward_gradient
 from psirl.likelihood import (
     GRADIENT_SCALE_HELP,
     GRADIENT_SCALES,
-    check_gradient_scale,
     demo_counts,
     demo_scale,
     weighted_counts,
@@ -73,13 +72,7 @@ class PointFitConfig:
     def __post_init__(self):
         if int(self.epochs) < 1:
             raise ValueError(f"epochs must be >= 1, got {self.epochs}")
-        if not self.learning_rate > 0:
-            raise ValueError(f"learning_rate must be > 0, got {self.learning_rate}")
-        if self.optimizer not in OPTIMIZERS:
-            raise ValueError(f"unknown optimizer {self.optimizer!r}; expected one of {', '.join(OPTIMIZERS)}")
-        if not self.init_scale > 0:
-            raise ValueError(f"init_scale must be > 0, got {self.init_scale}")
-        check_gradient_scale(self.gradient_scale)
+        check_ascent_options(self)
 
     @classmethod
     def paper(cls, **changes) -> PointFitConfig:
