@@ -21,6 +21,7 @@ import argparse
 import json
 from pathlib import Path
 
+from psirl.analysis.staging import read_provenance
 from psirl.analysis.stats import mean_se, paired_differences
 
 #: The hyperparameter sweeps (claim C4 needs all three).
@@ -286,19 +287,6 @@ EXPERIMENTS = {
 }
 
 
-def provenance(report: Path) -> dict:
-    """The ``| key | value |`` rows of a report's Provenance section (command, psirl, machine, wall time)."""
-    rows, inside = {}, False
-    for line in report.read_text().splitlines():
-        if line.startswith("## "):
-            inside = line.strip() == "## Provenance"
-        elif inside and line.startswith("| ") and not line.startswith("|  |"):
-            cells = [c.strip() for c in line.strip().strip("|").split("|")]
-            if len(cells) == 2:
-                rows[cells[0]] = cells[1]
-    return rows
-
-
 def experiments_markdown(results: Path) -> str:
     """The committed experiments: folder, what it is, the command that made it and its wall time, read from
     each report's Provenance section."""
@@ -307,7 +295,7 @@ def experiments_markdown(results: Path) -> str:
         report = results / name / "report.md"
         if not report.is_file():
             continue
-        p = provenance(report)
+        p = read_provenance(report)
         command = p.get("command", "–").strip("`").split(" --out ")[0]  # the output folder was a local one
         lines.append(f"| {what} | [`{name}/`]({name}/report.md) | `{command}` | {p.get('wall time', '–')} |")
     return "\n".join(lines)

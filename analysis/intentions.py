@@ -8,6 +8,9 @@ re-weighted; ``intent_kind="linear"`` for linear ones), ``K_true x setting.n_dem
 the experts with equal intent weights (:func:`psirl.demos.sample_intent_demos`) and split into train and held-out
 parts (:func:`psirl.demos.split_demos`). Trial ``t`` uses the same layout for every ``K_true`` (its intents are
 the first ``K_true`` of the largest ``K``'s), so the curves differ by the number of experts, not by the world.
+A run too long for one sitting runs in parts over ``K_true`` (``--intents 1``, ``--intents 2``, ...: the same
+layouts, as :attr:`IntentionsConfig.layout_intents` keeps the whole run's), joined by ``--merge DIRS``
+(:func:`merge`) into the report the whole run would write.
 
 Methods, each fitted on the train part (``METHODS``): SIRL with ``K = K_true`` and with the paper's ``K = 3``, each
 at the paper's eps (0.95) and at a small eps (:attr:`IntentionsConfig.small_eps`, 0.3); DSIRL (its defaults);
@@ -54,9 +57,13 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 import math
+import shutil
+import sys
 import time
 import warnings
+from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
@@ -118,6 +125,15 @@ class IntentionsConfig:
     test_fraction: float = 0.25
     n_trials: int = 20
     seed: int = 0
+    #: every layout is redrawn until it has this many intents with different optimal policies (``None``: the
+    #: largest of :attr:`intents`); a run over part of the ``K_true`` values (``--intents``) keeps the whole
+    #: run's, so its worlds, demos and fits are the whole run's (:func:`merge` joins such runs).
+    layout_intents: int | None = None
+
+    @property
+    def top_intents(self) -> int:
+        """The number of intents every layout supports (:attr:`layout_intents`, default ``max(intents)``)."""
+        return max(self.intents) if self.layout_intents is None else int(self.layout_intents)
 
 
 FULL = IntentionsConfig()
@@ -169,7 +185,7 @@ def make_worlds(config: IntentionsConfig, trial: int) -> tuple[dict, int]:
     times, until it has ``max(intents)`` intents with different optimal policies), with the first K intents."""
     from psirl.intents import INTENT_STREAM, with_intents
 
-    top = max(config.intents)
+    top = config.top_intents
     last = None
     for attempt in range(WORLD_ATTEMPTS):
         key = trial_key(config.seed, trial, "world", attempt)
@@ -593,7 +609,6 @@ def selection_summary(config: IntentionsConfig, rows: list[dict]) -> dict:
 @with_staged_output
 def run(config: IntentionsConfig, out, *, executor: Executor | None = None, progress: bool = False) -> dict:
     from psirl.io import save_demos, save_world
-    from psirl.report import save_manifest, write_report
 
     check_config(config)
     out = prepare_output(out)
@@ -613,8 +628,26 @@ def run(config: IntentionsConfig, out, *, executor: Executor | None = None, prog
             train, test, i_train, i_test = res["demos"][k]
             save_demos(train, out / "demos" / f"trial{t}_K{k}_train.nc", intent=i_train)
             save_demos(test, out / "demos" / f"trial{t}_K{k}_test.nc", intent=i_test)
-    rows = method_rows(config, results)
-    selection = selection_rows(config, results)
+    payload = {
+        "experiment": "intentions",
+        "config": dataclasses.asdict(config),
+        "world_attempts": {str(res["trial"]): res["world_attempt"] for res in results},
+        "intents": {str(res["trial"]): intent_record(res["worlds"][max(config.intents)]) for res in results},
+        "rows": method_rows(config, results),
+        "selection": selection_rows(config, results),
+        "all_fits": [r for res in results for k in config.intents for r in res["fits"][k].values()],
+    }
+    return write_outputs(config, out, payload)
+
+
+def write_outputs(config: IntentionsConfig, out, payload: dict, provenance: list | None = None) -> dict:
+    """The summary, paired tables, K selection, figures, ``summary.json`` and report of a run's ``payload``
+    (its ``rows``, ``selection``, ``all_fits``, ``world_attempts`` and ``intents``), in ``out``; ``provenance``
+    (report blocks) ends the report. Returns the payload with the summaries."""
+    from psirl.report import save_manifest, write_report
+
+    out = Path(out)
+    rows, selection = payload["rows"], payload["selection"]
     summary = summarise_rows(config, rows)
     pairs = paired(config, rows)
     chosen = selection_summary(config, selection)
@@ -634,25 +667,131 @@ def run(config: IntentionsConfig, out, *, executor: Executor | None = None, prog
     )
     save_figure(plot_selection(config, chosen), out / figures["selection"])
     payload = {
-        "experiment": "intentions",
+        **payload,
         "config": dataclasses.asdict(config),
-        "world_attempts": {str(res["trial"]): res["world_attempt"] for res in results},
-        "intents": {str(res["trial"]): intent_record(res["worlds"][max(config.intents)]) for res in results},
-        "rows": rows,
-        "selection": selection,
         "summary": {str(k): v for k, v in summary.items()},
         "paired": {str(k): v for k, v in pairs.items()},
         "k_selection": {str(k): v for k, v in chosen.items()},
-        "all_fits": [r for res in results for k in config.intents for r in res["fits"][k].values()],
     }
     write_json(out / "summary.json", payload)
     labelled = [
         {**r, "method": r["method"] if r["method"] == "birl" else method_labels(config)[r["method"]]} for r in rows
     ]
     blocks = _report_blocks(config, rows, labelled, summary, pairs, chosen, figures, payload["intents"])
-    save_manifest(out, "Intentions: demos from several experts (no paper counterpart)", blocks)
+    save_manifest(out, "Intentions: demos from several experts (no paper counterpart)", blocks + (provenance or []))
     write_report(out)
     return payload
+
+
+def _plain_json(value):
+    """``value`` as JSON reads it back (tuples as lists, keys as strings): the form a saved config compares in."""
+    return json.loads(json.dumps(value))
+
+
+def merge(config: IntentionsConfig, shards, out) -> dict:
+    """One run's outputs from runs over parts of ``config.intents`` (``--intents K``), in ``out``.
+
+    Each shard folder holds a finished run's ``summary.json`` and report; its config must be ``config`` with
+    only its own ``intents`` (the same ``layout_intents``, so the same worlds), and the shards' ``K_true`` values
+    must cover ``config.intents`` once each; else ``ValueError`` names what differs. The merged report lists the
+    shards' commands, commits and wall times under Provenance. The fits' netCDF files are not merged (a shard
+    keeps only worlds and demos; its fits are rows)."""
+    from psirl.analysis.staging import read_provenance, staged_output
+    from psirl.analysis.tasks import config_differences
+
+    check_config(config)
+    if config.layout_intents is None:
+        config = dataclasses.replace(config, layout_intents=max(config.intents))
+    loaded, covered = [], []
+    for shard in map(Path, shards):
+        path = shard / "summary.json"
+        if not path.is_file():
+            raise FileNotFoundError(f"{shard} holds no summary.json of a finished intentions run")
+        payload = json.loads(path.read_text())
+        if payload.get("experiment") != "intentions":
+            raise ValueError(f"{shard} is a {payload.get('experiment')!r} run, not an intentions run")
+        intents = tuple(int(k) for k in payload["config"]["intents"])
+        expected = _plain_json(dataclasses.asdict(dataclasses.replace(config, intents=intents)))
+        problems = config_differences(_flatten(payload["config"]), _flatten(expected))
+        if problems:
+            raise ValueError(f"{shard} was run under another config: " + "; ".join(problems))
+        loaded.append((shard, intents, payload))
+        covered += intents
+    if sorted(covered) != sorted(config.intents):
+        raise ValueError(f"the shards' K_true values {sorted(covered)} do not cover {list(config.intents)} once each")
+    attempts = {json.dumps(p["world_attempts"], sort_keys=True) for _, _, p in loaded}
+    if len(attempts) != 1:
+        raise ValueError("the shards drew different layouts (world_attempts differ)")
+    order = {k: i for i, k in enumerate(config.intents)}
+    loaded.sort(key=lambda item: order[item[1][0]])
+    top = max(loaded, key=lambda item: max(item[1]))[2]
+
+    def joined(name):  # the whole run's order: by trial, then K_true (stable within one)
+        return sorted((r for _, _, p in loaded for r in p[name]), key=lambda r: (r["trial"], order[r["k_true"]]))
+
+    payload = {
+        "experiment": "intentions",
+        "world_attempts": top["world_attempts"],
+        "intents": top["intents"],
+        "rows": joined("rows"),
+        "selection": joined("selection"),
+        "all_fits": joined("all_fits"),
+        "merged_from": [str(shard) for shard, _, _ in loaded],
+    }
+    rows, seconds = [], 0.0
+    for shard, intents, _ in loaded:
+        report = shard / "report.md"
+        p = read_provenance(report) if report.is_file() else {}
+        wall = p.get("wall time", "–")
+        seconds += float(wall.split()[0]) if wall[:1].isdigit() else float("nan")
+        rows.append(
+            [", ".join(map(str, intents)), p.get("command", "–"), p.get("psirl", "–"), p.get("machine", "–"), wall]
+        )
+    blocks = [
+        {"type": "heading", "text": "Merged runs", "level": 2},
+        {
+            "type": "table",
+            "caption": "The runs over parts of K_true this report joins (psirl.analysis.intentions.merge)",
+            "columns": ["K_true", "command", "psirl", "machine", "wall time"],
+            "rows": rows,
+        },
+    ]
+    with staged_output(out) as stage:
+        for shard, _, _ in loaded:
+            for sub in ("worlds", "demos"):
+                for f in sorted((shard / sub).glob("*.nc")) if (shard / sub).is_dir() else []:
+                    (stage / sub).mkdir(parents=True, exist_ok=True)
+                    shutil.copy2(f, stage / sub / f.name)
+        return write_outputs(config, stage, payload, blocks + _merge_provenance(seconds))
+
+
+def _flatten(config: dict, prefix: str = "") -> dict:
+    out = {}
+    for key, value in config.items():
+        if isinstance(value, dict):
+            out.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+def _merge_provenance(seconds: float) -> list[dict]:
+    """The Provenance section of a merged report: the merge command, this psirl and machine, and the merged
+    runs' wall time together (each run's is in the "Merged runs" table)."""
+    from psirl.analysis.staging import machine, source_commit
+    from psirl.files import psirl_version
+
+    command = " ".join(["psirl" if Path(sys.argv[0]).name == "psirl" else Path(sys.argv[0]).name, *sys.argv[1:]])
+    rows = [
+        ["command", f"`{command}`"],
+        ["psirl", f"{psirl_version()}, commit {source_commit()}"],
+        ["machine", machine()],
+        ["wall time", f"{seconds:.0f} s (the merged runs together)"],
+    ]
+    return [
+        {"type": "heading", "text": "Provenance", "level": 2},
+        {"type": "table", "caption": "How this report was made", "columns": ["", ""], "rows": rows},
+    ]
 
 
 def check_config(config: IntentionsConfig) -> None:
@@ -676,6 +815,10 @@ def check_config(config: IntentionsConfig) -> None:
         raise ValueError(f"select_components must be integers >= 1, got {config.select_components}")
     if not 0 < config.small_eps <= 1:
         raise ValueError(f"small_eps must be in (0, 1], got {config.small_eps}")
+    if config.layout_intents is not None and config.layout_intents < max(config.intents):
+        raise ValueError(
+            f"layout_intents must be at least the largest K_true ({max(config.intents)}), got {config.layout_intents}"
+        )
 
 
 # ------------------------------------------------------------------------------------------- figures
@@ -729,7 +872,8 @@ def plot_clustering(config: IntentionsConfig, summary: dict):
         ax.set_ylabel(f"{metric.upper()} of most responsible component vs intent\n(mean ± s.e. over worlds)")
         if not ks:
             ax.text(0.5, 0.5, "needs K_true >= 2", ha="center", va="center", transform=ax.transAxes)
-    axes[0].legend(fontsize=7)
+    if ks:
+        axes[0].legend(fontsize=7)
     fig.suptitle(
         f"Which demo follows which reward: training demos ({config.n_trials} worlds; {_NO_PAPER})", fontsize=10
     )
@@ -1033,7 +1177,7 @@ def _point_convergence(config: IntentionsConfig, rows: list[dict]) -> list[dict]
     ]
 
 
-def _add_intent_kind_option(parser) -> None:
+def _add_options(parser) -> None:
     from psirl.choices import INTENT_KINDS
 
     parser.add_argument(
@@ -1043,14 +1187,52 @@ def _add_intent_kind_option(parser) -> None:
         help="rule (default): objectworld's rule with the colour roles permuted or re-weighted; linear: linear "
         "rewards in the features (psirl.intents)",
     )
+    parser.add_argument(
+        "--intents",
+        default=None,
+        help="comma-separated part of the K_true values (e.g. 1) to run on the whole run's worlds, so that a run "
+        "too long for one sitting runs in parts; --merge joins them",
+    )
+    parser.add_argument(
+        "--merge",
+        default=None,
+        metavar="DIRS",
+        help="comma-separated folders of --intents runs of this config: write their joined report into --out "
+        "instead of fitting",
+    )
 
 
-def _apply_intent_kind_option(args, config: IntentionsConfig) -> IntentionsConfig:
-    return dataclasses.replace(config, intent_kind=args.intent_kind) if args.intent_kind else config
+def _apply_options(args, config: IntentionsConfig) -> IntentionsConfig:
+    if args.intent_kind:
+        config = dataclasses.replace(config, intent_kind=args.intent_kind)
+    if args.intents:
+        try:
+            part = tuple(int(k) for k in driver.split_commas(args.intents))
+        except ValueError:
+            raise ValueError(f"--intents takes comma-separated integers, got {args.intents!r}") from None
+        unknown = [k for k in part if k not in config.intents]
+        if unknown or not part:
+            raise ValueError(f"--intents {args.intents}: choose from this run's K_true values {list(config.intents)}")
+        config = dataclasses.replace(config, intents=part, layout_intents=config.top_intents)
+    return config
+
+
+class _Command(driver.ExperimentCommand):
+    """The experiment's command line, with ``--merge`` (join ``--intents`` runs instead of fitting)."""
+
+    def main_from_args(self, args) -> int:
+        if not args.merge:
+            return super().main_from_args(args)
+        if args.intents:
+            raise ValueError("--merge joins runs over parts of K_true; give it the whole run's options, not --intents")
+        merge(self.config_from_args(args), [Path(d) for d in driver.split_commas(args.merge)], args.out)
+        print((args.out / "report.md").read_text())
+        print(f"results written to {args.out}/ (report.html, report.md, summary.json, figures/)")
+        return 0
 
 
 #: The command line: ``python -m psirl.analysis.intentions`` and ``psirl experiment intentions``.
-COMMAND = driver.ExperimentCommand(
+COMMAND = _Command(
     __doc__,
     run,
     quick=QUICK,
@@ -1058,8 +1240,8 @@ COMMAND = driver.ExperimentCommand(
     out="results/intentions",
     full_help="20 worlds, K_true in {1, 2, 3}, every method at full budget",
     methods=METHODS,
-    extra_arguments=_add_intent_kind_option,
-    apply_extra_arguments=_apply_intent_kind_option,
+    extra_arguments=_add_options,
+    apply_extra_arguments=_apply_options,
 )
 
 

@@ -227,6 +227,20 @@ def source_commit() -> str:
     return commit + (" + local changes" if dirty else "")
 
 
+def read_provenance(report) -> dict:
+    """The ``| key | value |`` rows of a report's Provenance section (:func:`add_provenance`: command, psirl,
+    machine, wall time)."""
+    rows, inside = {}, False
+    for line in Path(report).read_text().splitlines():
+        if line.startswith("## "):
+            inside = line.strip() == "## Provenance"
+        elif inside and line.startswith("| ") and not line.startswith("|  |"):
+            cells = [c.strip() for c in line.strip().strip("|").split("|")]
+            if len(cells) == 2:
+                rows[cells[0]] = cells[1]
+    return rows
+
+
 def add_provenance(folder, *, wall_time: float, reused: int = 0) -> None:
     """Add a "Provenance" section to the report in ``folder`` (if it has one) and render it again: the command
     line, the psirl version and commit, the machine and the wall time of the run (and how many finished tasks

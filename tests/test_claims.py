@@ -3,6 +3,7 @@
 import json
 
 from psirl.analysis import claims
+from psirl.analysis.staging import read_provenance
 
 
 def _d(mean, lo, hi, wins=3, n=4):
@@ -45,7 +46,7 @@ def test_experiments_table_reads_the_provenance(tmp_path):
         "# R\n\n## Provenance\n\n*How*\n\n|  |  |\n|---|---|\n| command | `psirl experiment robustness --full "
         "--out /tmp/x` |\n| wall time | 109 s |\n\n## After\n\n| command | not this |\n"
     )
-    assert claims.provenance(tmp_path / "robustness" / "report.md")["wall time"] == "109 s"
+    assert read_provenance(tmp_path / "robustness" / "report.md")["wall time"] == "109 s"
     table = claims.experiments_markdown(tmp_path)
     assert "`psirl experiment robustness --full` | 109 s |" in table and "not this" not in table
 

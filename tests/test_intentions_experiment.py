@@ -50,8 +50,15 @@ def test_fits_are_shared_between_methods_and_selection():
         intentions.check_config(intentions.IntentionsConfig(intents=(0, 2)))
 
 
-def test_intentions_tiny(tmp_path):
-    payload = intentions.run(TINY, tmp_path)
+@pytest.fixture(scope="module")
+def whole(tmp_path_factory):
+    """The tiny run over every K_true: ``(folder, payload)``."""
+    folder = tmp_path_factory.mktemp("whole")
+    return folder, intentions.run(TINY, folder)
+
+
+def test_intentions_tiny(whole):
+    tmp_path, payload = whole
     rows = payload["rows"]
     assert len(rows) == 2 * 2 * len(TINY.methods)  # worlds x K_true x methods
     for r in rows:
@@ -119,3 +126,45 @@ def test_worlds_share_their_layout_and_intents():
     key_free = intentions.make_worlds(TINY, 0)[0][2]  # the same config gives the same worlds
     assert np.array_equal(np.asarray(key_free.true_rewards), np.asarray(two.true_rewards))
     assert jax.numpy.asarray(two.true_rewards).shape == (2, 25)
+
+
+def _without_timings(rows):
+    return [{k: v for k, v in r.items() if k not in ("wall_time", "steps_per_second")} for r in rows]
+
+
+def test_parts_over_k_true_merge_into_the_whole_run(whole, tmp_path):
+    import argparse
+    import dataclasses
+
+    folder, payload = whole
+    parts = []
+    for k in (2, 1):  # in any order
+        part = dataclasses.replace(TINY, intents=(k,), layout_intents=2)
+        intentions.run(part, tmp_path / f"K{k}")
+        parts.append(tmp_path / f"K{k}")
+    merged = intentions.merge(TINY, parts, tmp_path / "merged")
+    # the same worlds, demos and fits as the whole run: every row equal but its timings
+    assert _without_timings(merged["rows"]) == _without_timings(payload["rows"])
+    assert merged["selection"] == payload["selection"] and merged["k_selection"] == payload["k_selection"]
+    assert merged["intents"] == payload["intents"] and merged["world_attempts"] == payload["world_attempts"]
+    md = (tmp_path / "merged" / "report.md").read_text()
+    assert "## Merged runs" in md and "## Provenance" in md and "(the merged runs together)" in md
+    assert (tmp_path / "merged" / "worlds" / "trial1_K2.nc").is_file()
+    assert sorted(p.name for p in (tmp_path / "merged" / "figures").glob("*.png")) == sorted(
+        p.name for p in (folder / "figures").glob("*.png")
+    )
+    # a part run under another config, or parts that do not cover K_true once each, are refused
+    with pytest.raises(ValueError, match="seed: 0 -> 1"):
+        intentions.merge(dataclasses.replace(TINY, seed=1), parts, tmp_path / "bad")
+    with pytest.raises(ValueError, match=r"do not cover \[1, 2\]"):
+        intentions.merge(TINY, parts[:1], tmp_path / "bad")
+    assert not (tmp_path / "bad").exists()
+    # without layout_intents a K_true = 1 part would draw its own layouts: the merge refuses it
+    intentions.run(dataclasses.replace(TINY, intents=(1,), n_trials=1), tmp_path / "own")
+    with pytest.raises(ValueError, match="layout_intents"):
+        intentions.merge(dataclasses.replace(TINY, n_trials=1), [tmp_path / "own", parts[0]], tmp_path / "bad")
+    # the command line's --intents keeps the whole run's layouts
+    args = argparse.Namespace(intent_kind=None, intents="1", merge=None)
+    assert intentions._apply_options(args, TINY) == dataclasses.replace(TINY, intents=(1,), layout_intents=2)
+    with pytest.raises(ValueError, match="choose from"):
+        intentions._apply_options(argparse.Namespace(intent_kind=None, intents="3", merge=None), TINY)
