@@ -142,39 +142,86 @@ def kendall(a, b) -> float:
     return float(stats.kendalltau(a, b).statistic)
 
 
-def run_trial(task: Task) -> dict:
-
+def trial_data(config: GymConfig, spec: EnvSpec, trial: int):
+    """``(world, train, test)`` of one (environment, trial): the environment's world, ``spec.n_demos`` demos
+    rolled out in the real environment by the eps-noisy expert, and their train / held-out split (the same
+    in every process: the keys come from the config)."""
     from psirl.demos import noisy_policy, rollout, split_demos
-    from psirl.heldout import evaluate_heldout, heldout_metrics
-    from psirl.metrics import evaluate_reward
 
-    config, spec = task.config, task.env
-    say = driver.progress_printer(task.progress, f"gym {spec.name}")
     env = make_env(spec)
     try:
         world = make_env_world(spec, env)
         expert = noisy_policy(world.mdp, world.true_reward, epsilon=spec.epsilon)
-        demos = rollout(
-            trial_key(config.seed, spec.name, task.trial, "demos"), env, expert, spec.n_demos, spec.max_steps
-        )
+        demos = rollout(trial_key(config.seed, spec.name, trial, "demos"), env, expert, spec.n_demos, spec.max_steps)
     finally:
         env.close()
-    train, test, _, _ = split_demos(trial_key(config.seed, spec.name, task.trial, "split"), demos, config.test_fraction)
+    train, test, _, _ = split_demos(trial_key(config.seed, spec.name, trial, "split"), demos, config.test_fraction)
+    return world, train, test
+
+
+def _base(spec: EnvSpec, trial: int, train, test) -> dict:
+    return {"env": spec.name, "trial": trial, "n_train": train.n_demos, "n_test": test.n_demos}
+
+
+def _fit(task: Task, name: str, world, train, test) -> dict:
+    """The (environment, trial, method) task: the fit and its held-out metrics (kept in ``task.store``)."""
+    from psirl.heldout import evaluate_heldout
+
+    config, spec = task.config, task.env
+    say = driver.progress_printer(task.progress, f"gym {spec.name}")
+    base = _base(spec, task.trial, train, test)
+
+    def compute():
+        key = trial_key(config.seed, spec.name, task.trial, name)
+        fit = fit_method(name, key, world, train, config.budget, samplers=task.samplers)
+        held = evaluate_heldout(world.mdp, fit.tree, test)
+        say(
+            f"trial {task.trial} {name:<12} EVD {fit.row['evd_mean']:.4f}  held-out lpd/step "
+            f"{held['lpd_per_step']:.4f}  agreement {held['action_agreement']:.3f}"
+        )
+        return {"row": {**base, "fit": f"{spec.name} trial {task.trial}", **fit.row, **held}}, {"fit": fit.tree}
+
+    return run_task(task.store, f"{spec.name}-trial{task.trial}-{name}", compute)
+
+
+class FitTask(NamedTuple):
+    """One method's fit on one (environment, trial): the unit a parallel executor runs."""
+
+    trial: Task
+    method: str
+
+
+def run_fit(task: FitTask) -> dict:
+    """Fit one method on one (environment, trial), or load it from the store; returns its row."""
+    world, train, test = trial_data(task.trial.config, task.trial.env, task.trial.trial)
+    return _fit(task.trial, task.method, world, train, test)["row"]
+
+
+#: The methods' order in a parallel run, slowest first (BIRL's NUTS, DSIRL, SIRL), so that no long fit starts
+#: last and leaves the other workers idle: longest-first scheduling.
+SLOWEST_FIRST = ("birl", "dsirl", "sirl")
+
+
+def fit_tasks(config: GymConfig, tasks: list[Task]) -> list[FitTask]:
+    """Every (environment, trial, method) fit of ``tasks``, :data:`SLOWEST_FIRST`, the environment listed last
+    (the larger, Taxi) first."""
+    rank = {m: i for i, m in enumerate(SLOWEST_FIRST)}
+    order = {e.name: -i for i, e in enumerate(config.envs)}
+    units = [FitTask(t, m) for t in tasks for m in config.methods]
+    return sorted(units, key=lambda u: (rank.get(u.method, len(rank)), order[u.trial.env.name], u.trial.trial))
+
+
+def run_trial(task: Task) -> dict:
+    """One (environment, trial): every method's fit (from the store where :func:`run_fit` ran it), the constant
+    reward's row and the ranking of the methods by each held-out metric against EVD."""
+    from psirl.heldout import heldout_metrics
+    from psirl.metrics import evaluate_reward
+
+    world, train, test = trial_data(task.config, task.env, task.trial)
+    base = _base(task.env, task.trial, train, test)
     rows, trees = [], {}
-    base = {"env": spec.name, "trial": task.trial, "n_train": train.n_demos, "n_test": test.n_demos}
-    for name in config.methods:
-
-        def compute(name=name):
-            key = trial_key(config.seed, spec.name, task.trial, name)
-            fit = fit_method(name, key, world, train, config.budget, samplers=task.samplers)
-            held = evaluate_heldout(world.mdp, fit.tree, test)
-            say(
-                f"trial {task.trial} {name:<12} EVD {fit.row['evd_mean']:.4f}  held-out lpd/step "
-                f"{held['lpd_per_step']:.4f}  agreement {held['action_agreement']:.3f}"
-            )
-            return {"row": {**base, "fit": f"{spec.name} trial {task.trial}", **fit.row, **held}}, {"fit": fit.tree}
-
-        done = run_task(task.store, f"{spec.name}-trial{task.trial}-{name}", compute)
+    for name in task.config.methods:
+        done = _fit(task, name, world, train, test)
         trees[name] = done["trees"]["fit"]
         rows.append(done["row"])
     zero = np.zeros((1, world.mdp.n_states))
@@ -212,7 +259,10 @@ def run(config: GymConfig, out, *, executor: Executor | None = None, progress: b
         for t in range(config.n_trials)
     ]
     meter = driver.task_meter(say, store, total=len(tasks) * len(config.methods))
-    results = executor.map(run_trial, tasks, on_done=meter)
+    if executor.name != "inprocess":  # one fit per unit, slowest first: no worker waits on another's trial
+        executor.map(run_fit, fit_tasks(config, tasks), on_done=meter)
+        meter = None
+    results = InProcess().map(run_trial, tasks, on_done=meter)  # in a parallel run, every fit from the store
     rows, rankings = [], []
     for res in results:
         name, t = res["env"], res["trial"]

@@ -62,3 +62,35 @@ def test_taxi_features_reproduce_the_reward_on_reachable_states():
     reachable = r != 0  # unreachable states ("delivered", taxi elsewhere) keep reward 0
     w, *_ = np.linalg.lstsq(f[reachable], r[reachable], rcond=None)
     np.testing.assert_allclose(f[reachable] @ w, r[reachable], atol=1e-4)
+
+
+def _comparable(value):
+    """A summary without what differs between runs: timings."""
+    if isinstance(value, dict):
+        return {k: _comparable(v) for k, v in value.items() if "time" not in k}
+    if isinstance(value, list):
+        return [_comparable(v) for v in value]
+    return value
+
+
+def test_process_pool_runs_fit_by_fit_with_the_same_numbers(tmp_path):
+    from psirl.analysis.executor import ProcessPool
+
+    config = gym.GymConfig(envs=(TINY_LAKE,), budget=TINY_BUDGET, methods=("maxent", "deepmaxent"), n_trials=2)
+    serial = gym.run(config, tmp_path / "serial")
+    pooled = gym.run(config, tmp_path / "pooled", executor=ProcessPool(2))
+    assert _comparable(pooled["rows"]) == _comparable(serial["rows"])
+    # (as JSON, where a NaN tau, two methods tied, equals itself)
+    assert json.dumps(_comparable(pooled["rankings"])) == json.dumps(_comparable(serial["rankings"]))
+    # the units of a parallel run: every (environment, trial, method), the slow methods first
+    units = gym.fit_tasks(
+        gym.GymConfig(envs=(TINY_LAKE, gym.TAXI), methods=("maxent", "birl", "sirl"), n_trials=2),
+        [gym.Task(config, e, t, False) for e in (TINY_LAKE, gym.TAXI) for t in range(2)],
+    )
+    assert [(u.method, u.trial.env.name, u.trial.trial) for u in units[:4]] == [
+        ("birl", "taxi", 0),
+        ("birl", "taxi", 1),
+        ("birl", "lake4", 0),
+        ("birl", "lake4", 1),
+    ]
+    assert len(units) == 12 and [u.method for u in units[-4:]] == ["maxent"] * 4
