@@ -282,7 +282,10 @@ EXPERIMENTS = {
     "transfer": "transfer (5 worlds x 5 new layouts)",
     "gym": "gym: FrozenLake 8x8 and Taxi, 200 demos, 3 trials",
     "restarts": "restarts (claim C6), 20 worlds",
-    "intentions": "several experts (K = 1, 2, 3 true intents)",
+    "intentions": "several experts (K = 1, 2, 3 true intents), 20 worlds",
+    "intentions_K1": "several experts, the K_true = 1 part (--intents 1), 20 worlds",
+    "intentions_K2": "several experts, the K_true = 2 part (--intents 2), 20 worlds",
+    "intentions_K3": "several experts, the K_true = 3 part (--intents 3), 20 worlds",
     "levine": "the GPIRL paper's benchmark (levine objectworld)",
 }
 
