@@ -718,10 +718,10 @@ def merge(config: IntentionsConfig, shards, out) -> dict:
         loaded.append((shard, intents, payload))
         covered += intents
     if sorted(covered) != sorted(config.intents):
-        raise ValueError(f"the shards' K_true values {sorted(covered)} do not cover {list(config.intents)} once each")
+        raise ValueError(f"the parts' K_true values {sorted(covered)} do not cover {list(config.intents)} once each")
     attempts = {json.dumps(p["world_attempts"], sort_keys=True) for _, _, p in loaded}
     if len(attempts) != 1:
-        raise ValueError("the shards drew different layouts (world_attempts differ)")
+        raise ValueError("the parts drew different layouts (world_attempts differ)")
     order = {k: i for i, k in enumerate(config.intents)}
     loaded.sort(key=lambda item: order[item[1][0]])
     top = max(loaded, key=lambda item: max(item[1]))[2]
