@@ -101,7 +101,8 @@ def test_dsirl_defaults_come_from_the_model():
 
 
 def test_point_fit_options_are_the_config_fields():
-    from psirl.irl.maxent import OPTIMIZERS, PointFitConfig
+    from psirl.irl.ascent import OPTIMIZERS
+    from psirl.irl.maxent import PointFitConfig
     from psirl.rewards import DEFAULT_HIDDEN
 
     assert config.from_args(PointFitConfig, _fit_args("maxent")) == PointFitConfig()
