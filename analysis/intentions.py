@@ -60,7 +60,6 @@ import functools
 import json
 import math
 import shutil
-import sys
 import time
 import warnings
 from pathlib import Path
@@ -683,11 +682,6 @@ def write_outputs(config: IntentionsConfig, out, payload: dict, provenance: list
     return payload
 
 
-def _plain_json(value):
-    """``value`` as JSON reads it back (tuples as lists, keys as strings): the form a saved config compares in."""
-    return json.loads(json.dumps(value))
-
-
 def merge(config: IntentionsConfig, shards, out) -> dict:
     """One run's outputs from runs over parts of ``config.intents`` (``--intents K``), in ``out``.
 
@@ -696,8 +690,9 @@ def merge(config: IntentionsConfig, shards, out) -> dict:
     must cover ``config.intents`` once each; else ``ValueError`` names what differs. The merged report lists the
     shards' commands, commits and wall times under Provenance. The fits' netCDF files are not merged (a shard
     keeps only worlds and demos; its fits are rows)."""
-    from psirl.analysis.staging import read_provenance, staged_output
+    from psirl.analysis.staging import provenance_blocks, read_provenance, staged_output
     from psirl.analysis.tasks import config_differences
+    from psirl.jsonsafe import jsonsafe
 
     check_config(config)
     if config.layout_intents is None:
@@ -711,8 +706,9 @@ def merge(config: IntentionsConfig, shards, out) -> dict:
         if payload.get("experiment") != "intentions":
             raise ValueError(f"{shard} is a {payload.get('experiment')!r} run, not an intentions run")
         intents = tuple(int(k) for k in payload["config"]["intents"])
-        expected = _plain_json(dataclasses.asdict(dataclasses.replace(config, intents=intents)))
-        problems = config_differences(_flatten(payload["config"]), _flatten(expected))
+        # the part's config as its summary.json holds it (write_json: jsonsafe), against this config's
+        expected = jsonsafe(dataclasses.asdict(dataclasses.replace(config, intents=intents)))
+        problems = config_differences(payload["config"], expected)
         if problems:
             raise ValueError(f"{shard} was run under another config: " + "; ".join(problems))
         loaded.append((shard, intents, payload))
@@ -762,36 +758,9 @@ def merge(config: IntentionsConfig, shards, out) -> dict:
                 for f in sorted((shard / sub).glob("*.nc")) if (shard / sub).is_dir() else []:
                     (stage / sub).mkdir(parents=True, exist_ok=True)
                     shutil.copy2(f, stage / sub / f.name)
-        return write_outputs(config, stage, payload, blocks + _merge_provenance(seconds))
-
-
-def _flatten(config: dict, prefix: str = "") -> dict:
-    out = {}
-    for key, value in config.items():
-        if isinstance(value, dict):
-            out.update(_flatten(value, f"{prefix}{key}."))
-        else:
-            out[f"{prefix}{key}"] = value
-    return out
-
-
-def _merge_provenance(seconds: float) -> list[dict]:
-    """The Provenance section of a merged report: the merge command, this psirl and machine, and the merged
-    runs' wall time together (each run's is in the "Merged runs" table)."""
-    from psirl.analysis.staging import machine, source_commit
-    from psirl.files import psirl_version
-
-    command = " ".join(["psirl" if Path(sys.argv[0]).name == "psirl" else Path(sys.argv[0]).name, *sys.argv[1:]])
-    rows = [
-        ["command", f"`{command}`"],
-        ["psirl", f"{psirl_version()}, commit {source_commit()}"],
-        ["machine", machine()],
-        ["wall time", f"{seconds:.0f} s (the merged runs together)"],
-    ]
-    return [
-        {"type": "heading", "text": "Provenance", "level": 2},
-        {"type": "table", "caption": "How this report was made", "columns": ["", ""], "rows": rows},
-    ]
+        return write_outputs(
+            config, stage, payload, blocks + provenance_blocks(f"{seconds:.0f} s (the merged runs together)")
+        )
 
 
 def check_config(config: IntentionsConfig) -> None:

@@ -241,29 +241,34 @@ def read_provenance(report) -> dict:
     return rows
 
 
-def add_provenance(folder, *, wall_time: float, reused: int = 0) -> None:
-    """Add a "Provenance" section to the report in ``folder`` (if it has one) and render it again: the command
-    line, the psirl version and commit, the machine and the wall time of the run (and how many finished tasks
-    a resumed run reused)."""
+def provenance_blocks(wall: str) -> list[dict]:
+    """The report blocks of a "Provenance" section: this command line, the psirl version and commit, the
+    machine, and ``wall`` (the wall time, in words)."""
     from psirl.files import psirl_version
-    from psirl.report import MANIFEST, load_manifest, save_manifest, write_report
 
-    folder = Path(folder)
-    if not (folder / MANIFEST).is_file():
-        return
-    manifest = load_manifest(folder)
     command = " ".join(["psirl" if Path(sys.argv[0]).name == "psirl" else Path(sys.argv[0]).name, *sys.argv[1:]])
-    wall = f"{wall_time:.0f} s" + (f" (resumed: {reused} finished tasks reused)" if reused else "")
     rows = [
         ["command", f"`{command}`"],
         ["psirl", f"{psirl_version()}, commit {source_commit()}"],
         ["machine", machine()],
         ["wall time", wall],
     ]
-    blocks = [
-        *manifest["blocks"],
+    return [
         {"type": "heading", "text": "Provenance", "level": 2},
         {"type": "table", "caption": "How this report was made", "columns": ["", ""], "rows": rows},
     ]
+
+
+def add_provenance(folder, *, wall_time: float, reused: int = 0) -> None:
+    """Add a "Provenance" section (:func:`provenance_blocks`) to the report in ``folder`` (if it has one) and
+    render it again; the wall time says how many finished tasks a resumed run reused."""
+    from psirl.report import MANIFEST, load_manifest, save_manifest, write_report
+
+    folder = Path(folder)
+    if not (folder / MANIFEST).is_file():
+        return
+    manifest = load_manifest(folder)
+    wall = f"{wall_time:.0f} s" + (f" (resumed: {reused} finished tasks reused)" if reused else "")
+    blocks = [*manifest["blocks"], *provenance_blocks(wall)]
     save_manifest(folder, manifest.get("title", "psirl report"), blocks)
     write_report(folder)
