@@ -21,11 +21,14 @@ import argparse
 import json
 from pathlib import Path
 
+from psirl.analysis.methods import METHOD_LABELS
 from psirl.analysis.staging import read_provenance
 from psirl.analysis.stats import mean_se, paired_differences
 
 #: The hyperparameter sweeps (claim C4 needs all three).
 SWEEPS = ("n_demos", "demo_length", "eps")
+#: The baselines whose trend C4 prints beside SIRL's and DSIRL's (not judged).
+BASELINE_TRENDS = ("maxent_long", "deepmaxent_long", "maxent", "deepmaxent")
 #: The paper's Fig. 1 EVDs and covariance bounds (claims C1, C2).
 PAPER_FIG1 = "MaxEnt 48.9, Deep MaxEnt 31.1, SIRL 33.7, DSIRL 11.3"
 PAPER_COV = {"sirl": 5.53, "dsirl": 1.36}
@@ -180,6 +183,18 @@ def claim_c4(results: Path) -> list[str]:
             lines.append(
                 f"{sweep}, {m.upper()}: slope {unit} {_ci(t['slope'], 4)}, falls in {t['falls']}/{t['worlds']} "
                 f"worlds, Spearman ρ {t['spearman_rho']:+.2f} → **{verdict}**"
+            )
+        # the baselines' slopes on the same worlds (absent where they do not use the swept value, as for eps):
+        # a fall that every method shows is the data's, not SIRL's
+        refs = [(m, per[m]) for m in BASELINE_TRENDS if per.get(m)]
+        if refs:
+            unit = "per doubling" if refs[0][1]["log_x"] else "per unit"
+            lines.append(
+                f"{sweep}, the baselines for comparison (no verdict): "
+                + "; ".join(
+                    f"{METHOD_LABELS[m]} {_ci(t['slope'], 4)} {unit}, falls in {t['falls']}/{t['worlds']}"
+                    for m, t in refs
+                )
             )
     return lines
 

@@ -58,11 +58,20 @@ def test_hyperparameter_claims_merge_one_sweep_runs(tmp_path):
     point = {"value": 40, "mean": -0.2, "se": 0.05, "lo": -0.3, "hi": -0.1, "n": 10, "wins": 8}
     for sweep, paired in (("n_demos", {"sirl-maxent_long": [point, {**point, "value": 320}]}), ("eps", {})):
         (tmp_path / f"hyperparameter_{sweep}").mkdir()
-        summary = {"trends": {sweep: {"sirl": trend}}, "paired": {sweep: paired} if paired else {}}
+        rising = {**trend, "slope": {**slope, "mean": 0.5, "lo": 0.3, "hi": 0.7}, "falls": 1}
+        trends = {"sirl": trend, "maxent_long": rising} if sweep == "n_demos" else {"sirl": trend}
+        summary = {"trends": {sweep: trends}, "paired": {sweep: paired} if paired else {}}
         (tmp_path / f"hyperparameter_{sweep}" / "summary.json").write_text(json.dumps(summary))
     c4 = claims.claim_c4(tmp_path)
     judged = [line for line in c4 if "→" in line]
     assert len(judged) == 2 and all("→ **holds**" in line for line in judged)
-    assert [line.split(":")[0] for line in c4 if "→" not in line] == ["demo_length"]  # the sweep not run
+    unjudged = [line for line in c4 if "→" not in line]
+    assert [line.split(":")[0] for line in unjudged] == [
+        "demo_length",
+        "n_demos, the baselines for comparison (no verdict)",
+    ]
+    # the baseline's slope is printed (not judged: its rise leaves the verdict "holds")
+    assert "MaxEnt (long run) +0.5000 ± 0.1000 [+0.3000, +0.7000] per doubling, falls in 1/10" in unjudged[1]
+    assert "does not hold" not in claims.overall_verdict(c4)
     c5 = claims.claim_c5(tmp_path)
     assert c5 == ["40 demos, SIRL − maxent_long: -0.200 ± 0.050 [-0.300, -0.100], 8/10 → **holds**"]
