@@ -7,7 +7,7 @@ import jax
 import numpy as np
 import pytest
 
-from psirl.analysis import intentions
+from psirl.analysis import intentions, intentions_config
 from psirl.analysis.methods import Budget, Setting
 from psirl.io import load_demo_intents, load_world
 from psirl.irl.emirl import EMIRLConfig
@@ -66,7 +66,7 @@ def test_intentions_tiny(whole):
             np.mean(r["matched_evd"])
         )
         assert math.isfinite(r["lpd_per_step"]) and r["lpd_per_step"] < 0
-        with_components = r["method"] in intentions.WITH_COMPONENTS
+        with_components = r["method"] in intentions_config.WITH_COMPONENTS
         assert ("nmi" in r) == (with_components and r["k_true"] >= 2)
         if "nmi" in r:
             assert 0.0 <= r["nmi"] <= 1.0 + 1e-9 and r["ari"] <= 1.0 + 1e-9
