@@ -305,6 +305,30 @@ EXPERIMENTS = {
 }
 
 
+#: The experiments the full-scale results must hold (the hyperparameter sweeps whole or one folder per sweep),
+#: with the command that runs each; one not yet run is listed under the runs table.
+FULL_SCALE = {
+    "recovery": COMMANDS["recovery"],
+    "robustness": COMMANDS["robustness"],
+    "hyperparameter": COMMANDS["hyperparameter"],
+    "transfer": "psirl experiment transfer --full --executor process --workers 2",
+    "gym": "psirl experiment gym --full --executor process --workers 2",
+}
+
+
+def missing_experiments(results: Path) -> list[str]:
+    """The :data:`FULL_SCALE` experiments without a report under ``results`` (for the hyperparameter sweeps:
+    those whose trend no summary holds, by sweep)."""
+    missing = []
+    for name in FULL_SCALE:
+        if name == "hyperparameter":
+            trends = (load_hyperparameter(results) or {}).get("trends", {})
+            missing += [f"hyperparameter_{sweep}" for sweep in SWEEPS if sweep not in trends]
+        elif not (results / name / "report.md").is_file():
+            missing.append(name)
+    return missing
+
+
 def experiments_markdown(results: Path) -> str:
     """The committed experiments: folder, what it is, the command that made it and its wall time, read from
     each report's Provenance section."""
@@ -316,6 +340,13 @@ def experiments_markdown(results: Path) -> str:
         p = read_provenance(report)
         command = p.get("command", "–").strip("`").split(" --out ")[0]  # the output folder was a local one
         lines.append(f"| {what} | [`{name}/`]({name}/report.md) | `{command}` | {p.get('wall time', '–')} |")
+    missing = missing_experiments(results)
+    if missing:
+        commands = {m: FULL_SCALE[m.split("_")[0]] for m in missing}
+        lines += [
+            "",
+            "Not run at full scale yet: " + "; ".join(f"**{m}** (`{c} --resume`)" for m, c in commands.items()),
+        ]
     return "\n".join(lines)
 
 

@@ -49,6 +49,17 @@ def test_experiments_table_reads_the_provenance(tmp_path):
     assert read_provenance(tmp_path / "robustness" / "report.md")["wall time"] == "109 s"
     table = claims.experiments_markdown(tmp_path)
     assert "`psirl experiment robustness --full` | 109 s |" in table and "not this" not in table
+    # the full-scale experiments not run are named with their commands, the one run is not
+    assert claims.missing_experiments(tmp_path) == [
+        "recovery",
+        "hyperparameter_n_demos",
+        "hyperparameter_demo_length",
+        "hyperparameter_eps",
+        "transfer",
+        "gym",
+    ]
+    assert "**gym** (`psirl experiment gym --full --executor process --workers 2 --resume`)" in table
+    assert "**robustness**" not in table
 
 
 def test_hyperparameter_claims_merge_one_sweep_runs(tmp_path):
