@@ -43,6 +43,8 @@ COMMANDS = {
     "hyperparameter": "psirl experiment hyperparameter --full --sweeps SWEEP --executor process --workers 2 "
     "--out results/hyperparameter_SWEEP (SWEEP: n_demos, demo_length, eps; one run each)",
     "restarts": "psirl experiment restarts --full --executor process --workers 2",
+    "transfer": "psirl experiment transfer --full --executor process --workers 2",
+    "gym": "psirl experiment gym --full --executor process --workers 2",
 }
 
 
@@ -305,15 +307,9 @@ EXPERIMENTS = {
 }
 
 
-#: The experiments the full-scale results must hold (the hyperparameter sweeps whole or one folder per sweep),
-#: with the command that runs each; one not yet run is listed under the runs table.
-FULL_SCALE = {
-    "recovery": COMMANDS["recovery"],
-    "robustness": COMMANDS["robustness"],
-    "hyperparameter": COMMANDS["hyperparameter"],
-    "transfer": "psirl experiment transfer --full --executor process --workers 2",
-    "gym": "psirl experiment gym --full --executor process --workers 2",
-}
+#: The experiments the full-scale results must hold (the hyperparameter sweeps whole or one folder per sweep);
+#: one not yet run is listed under the runs table with its command (:data:`COMMANDS`).
+FULL_SCALE = ("recovery", "robustness", "hyperparameter", "transfer", "gym")
 
 
 def missing_experiments(results: Path) -> list[str]:
@@ -342,7 +338,8 @@ def experiments_markdown(results: Path) -> str:
         lines.append(f"| {what} | [`{name}/`]({name}/report.md) | `{command}` | {p.get('wall time', '–')} |")
     missing = missing_experiments(results)
     if missing:
-        commands = {m: FULL_SCALE[m.split("_")[0]] for m in missing}
+        # a missing sweep (hyperparameter_SWEEP) is run by the hyperparameter command
+        commands = {m: COMMANDS["hyperparameter" if m.startswith("hyperparameter_") else m] for m in missing}
         lines += [
             "",
             "Not run at full scale yet: " + "; ".join(f"**{m}** (`{c} --resume`)" for m, c in commands.items()),
