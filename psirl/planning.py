@@ -69,6 +69,14 @@ __all__ = [
 #: (``python -m psirl.analysis.benchmark --only solve``; docs/design.md section 12).
 DENSE_MAX_STATES = 512
 
+#: How :func:`optimal_q`'s implicit gradient solves its one occupancy system (``"iterative"``, ``"dense"`` or
+#: ``"auto"``: :data:`DENSE_MAX_STATES`). Iterative: the adjoint is one column (or a few) against a
+#: ``gamma``-contraction, where successive approximation beats building and factoring ``I - gamma P_pi^T``.
+#: Measured on BIRL's potential gradient, one core (``python -m psirl.analysis.benchmark --only birl-gradient``,
+#: two runs): Taxi, 500 states, 5.8 -> 3.6 and 9.0 -> 4.9 ms (1.6x, 1.85x); the paper's world (100 states) and
+#: FrozenLake 8x8 (64) within 10% either way. Both agree to 4e-6 relative (float32).
+ADJOINT_SOLVE = "iterative"
+
 #: Sparse sums over at most this many actions (:func:`propagate`) or predecessors per state are written out
 #: term by term when the arrays outgrow the cache (at least :data:`WRITTEN_OUT_MIN_ELEMENTS` state-batch
 #: entries ``S x B``): XLA fuses the terms into one loop over ``[S, B]`` rows instead of materialising the
@@ -283,7 +291,7 @@ def _optimal_q_bwd(_tol, _max_iter, residuals, q_bar):
     gamma = mdp.discount
     pi = jax.nn.one_hot(greedy_policy(q), q.shape[1], dtype=q.dtype, axis=1)  # [S, A, B]
     v_bar = gamma * propagate(mdp, q_bar)
-    dense = _use_dense("auto", q.shape[0])
+    dense = _use_dense(ADJOINT_SOLVE, q.shape[0])
     tol = _solve_tol(None, q.dtype)
     x = _occupancy_discounted(mdp, pi, v_bar, gamma, dense=dense, tol=tol, max_iter=SOLVE_MAX_ITER)
     return None, q_bar.sum(axis=1) + x

@@ -8,7 +8,7 @@ import json
 import jax
 
 import psirl.analysis.benchmark as package
-from psirl.analysis.benchmark.birl import bench_birl
+from psirl.analysis.benchmark.birl import bench_birl, bench_birl_gradient
 from psirl.analysis.benchmark.first_stage import bench_first_stage
 from psirl.analysis.benchmark.fits import bench_maxent, bench_numpy_maxent, bench_sirl
 from psirl.analysis.benchmark.gpirl import bench_gpirl
@@ -24,6 +24,7 @@ BENCHES = {
     "maxent": bench_maxent,
     "sirl": bench_sirl,
     "birl": bench_birl,
+    "birl-gradient": bench_birl_gradient,
     "gpirl": bench_gpirl,
     "cli": bench_cli,
 }

@@ -71,3 +71,49 @@ def bench_birl(repeats: int) -> None:
             f"min/med {summed.min():.0f}/{np.median(summed):.0f} -> {summed.min() / sampling:.1f}/"
             f"{np.median(summed) / sampling:.1f} per s (excl. compile)"
         )
+
+
+def bench_birl_gradient(repeats: int) -> None:
+    """One gradient of BIRL's log posterior (what NUTS pays per leapfrog step) with the implicit gradient's
+    occupancy solve dense and iterative (:data:`psirl.planning.ADJOINT_SOLVE`): the paper's world and, with
+    gymnasium installed, the gym experiment's FrozenLake 8x8 and Taxi (trial 0's demos)."""
+    import jax.numpy as jnp
+
+    from psirl import planning
+    from psirl.analysis.benchmark.timing import timed
+    from psirl.likelihood import boltzmann_log_likelihoods
+
+    worlds = [("paper's world", *paper_world_and_demos())]
+    try:
+        from psirl.analysis.gym import FULL, trial_data
+
+        for spec in FULL.envs:
+            world, train, _ = trial_data(FULL, spec, 0)
+            worlds.append((spec.name, world, train))
+    except ImportError as err:  # gymnasium is an extra
+        print(f"(gym worlds left out: {err})")
+    print("\n## BIRL's potential gradient (value and gradient of the log likelihood), median ms")
+    print(f"{'world':<16} {'states':>6} {'dense':>8} {'iterative':>10} {'ratio':>6} {'max rel. diff':>14}")
+    saved = planning.ADJOINT_SOLVE
+    try:
+        for name, world, demos in worlds:
+            features = jnp.asarray(world.features, jnp.float32)
+            n_iter = planning.planning_iterations(world.mdp.discount)
+
+            def log_lik(w, world=world, features=features, demos=demos, n_iter=n_iter):
+                return boltzmann_log_likelihoods(world.mdp, features @ w, demos, beta=1.0, n_iter=n_iter).sum()
+
+            w = 0.3 * jax.random.normal(jax.random.key(1), (features.shape[1],))
+            times, grads = {}, {}
+            for method in ("dense", "iterative"):
+                planning.ADJOINT_SOLVE = method  # read when the gradient is traced: a fresh jit per method
+                grad = jax.jit(jax.value_and_grad(log_lik))
+                times[method], _ = timed(grad, w, repeats=repeats)
+                grads[method] = np.asarray(grad(w)[1])
+            diff = np.max(np.abs(grads["dense"] - grads["iterative"])) / np.max(np.abs(grads["dense"]))
+            print(
+                f"{name:<16} {world.mdp.n_states:>6} {times['dense'] * 1e3:>8.2f} {times['iterative'] * 1e3:>10.2f} "
+                f"{times['dense'] / times['iterative']:>6.2f} {diff:>14.1e}"
+            )
+    finally:
+        planning.ADJOINT_SOLVE = saved
