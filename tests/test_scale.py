@@ -357,6 +357,19 @@ def test_optimal_q_implicit_gradient_matches_finite_differences():
         np.testing.assert_allclose(jax.grad(log_p)(w), fd_w, rtol=1e-6)
 
 
+def test_optimal_q_gradient_is_the_same_with_either_adjoint_solve(monkeypatch):
+    # the iterative adjoint (planning.ADJOINT_SOLVE) against the dense LU solve, exact to round-off, in float32
+    world = objectworld(jax.random.key(3), grid_size=8, n_objects=12)
+    r = jnp.asarray(np.random.default_rng(2).normal(size=64), jnp.float32)
+    cotangent = jnp.asarray(np.random.default_rng(3).normal(size=(64, 5)), jnp.float32)
+    grads = {}
+    for method in ("dense", "iterative"):
+        monkeypatch.setattr(planning, "ADJOINT_SOLVE", method)
+        grads[method] = np.asarray(jax.grad(lambda r: jnp.sum(cotangent * planning.optimal_q(world.mdp, r)))(r))
+    scale = np.max(np.abs(grads["dense"]))
+    np.testing.assert_allclose(grads["iterative"], grads["dense"], atol=1e-5 * scale)
+
+
 def test_budget_option_and_environment(monkeypatch, tmp_path):
     from psirl.cli import main
 
