@@ -29,6 +29,11 @@ FAMILIES = {"maxent": "sirl", "deepmaxent": "dsirl"}
 UPDATES = ("paper", "adam")
 #: The label of the converging default's point.
 CONVERGED = "converged"
+#: The panel's caption; the paper reports the baselines at one budget only (its Fig. 1).
+BUDGET_CAPTION = (
+    "EVD mean against the baselines' budget; error bars ±1 s.e.; no counterpart in the paper, which reports the "
+    "baselines at one budget (its Fig. 1)"
+)
 
 
 def _config(family: str, update: str, epochs, budget: Budget):
@@ -225,7 +230,7 @@ def panel_blocks(stats: dict, paired: dict, figure: str) -> list[dict]:
             "and with the library's converging default (stop when the gradient norm per demo step is below "
             "grad_tol). The paper's ordering (Fig. 1) holds where the paired difference's interval lies below zero.",
         },
-        {"type": "figure", "path": figure, "caption": "EVD mean against the baselines' budget; error bars ±1 s.e."},
+        {"type": "figure", "path": figure, "caption": BUDGET_CAPTION},
         {
             "type": "table",
             "caption": "The distributional method minus the baseline at each budget, world by world: mean ± s.e., "

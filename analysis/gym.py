@@ -404,7 +404,7 @@ def _report_blocks(config: GymConfig, stats: dict, rows: list[dict], rankings: l
             "type": "figure",
             "path": "figures/gym.png",
             "caption": "Held-out log predictive density against EVD (error bars: s.e. over trials; with one trial, "
-            "over held-out demos).",
+            "over held-out demos); no counterpart in the paper, which has no outside environment.",
         },
         {"type": "heading", "text": "Diagnostics of the fits", "level": 2},
         *diagnostics_tables([r for r in rows if "warnings" in r], key="fit"),

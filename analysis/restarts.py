@@ -70,6 +70,10 @@ class Task(NamedTuple):
     store: TaskStore | None = None
 
 
+#: The figure's caption; the paper states claim C6 (Monte Carlo sampling escapes local minima) in words only.
+CAPTION = "Best-of-R Deep MaxEnt and DSIRL; ±1 s.e.; no counterpart in the paper, which states claim C6 in words"
+
+
 def _starts(config: RestartsConfig, trial: int, family: str, n: int, world, demos) -> list[dict]:
     """``n`` fits of ``family`` (``maxent`` / ``deepmaxent``, the converging defaults) from random starts:
     per start its final weights (MaxEnt only: the networks' are not needed), training log-likelihood (the last
@@ -284,7 +288,7 @@ def _report_blocks(config: RestartsConfig, summary: dict) -> list[dict]:
             ],
         ),
         {"type": "heading", "text": "Deep MaxEnt with restarts against DSIRL", "level": 2},
-        {"type": "figure", "path": "figures/restarts.png", "caption": "Best-of-R Deep MaxEnt and DSIRL; ±1 s.e."},
+        {"type": "figure", "path": "figures/restarts.png", "caption": CAPTION},
         table(
             "Deep MaxEnt, best of the first R restarts by training log-likelihood, and DSIRL minus it world by "
             f"world (negative: DSIRL better). DSIRL's wall time: {format_mean_se(summary['dsirl']['wall_time'], 1)} s "
