@@ -22,7 +22,7 @@ import threading
 import time
 from pathlib import Path
 
-from psirl.analysis.tasks import TASKS_FOLDER, finished_tasks
+from psirl.analysis.tasks import TASKS_FOLDER, finished_tasks, task_commits
 from psirl.files import pid_alive
 
 #: What an experiment writes into its output folder (and so removes from it before a new run).
@@ -185,9 +185,9 @@ def with_staged_output(run):
     @functools.wraps(run)
     def staged_run(config, out, *args, resume: bool = False, **kwargs):
         with staged_output(out, resume=resume) as stage:
-            t0, reused = time.perf_counter(), finished_tasks(stage)
+            t0, reused, commits = time.perf_counter(), finished_tasks(stage), task_commits(stage)
             result = run(config, stage, *args, **kwargs)
-            add_provenance(stage, wall_time=time.perf_counter() - t0, reused=reused)
+            add_provenance(stage, wall_time=time.perf_counter() - t0, reused=reused, reused_commits=commits)
             return result
 
     return staged_run
@@ -241,9 +241,10 @@ def read_provenance(report) -> dict:
     return rows
 
 
-def provenance_blocks(wall: str) -> list[dict]:
+def provenance_blocks(wall: str, reused_commits: dict[str, int] | None = None) -> list[dict]:
     """The report blocks of a "Provenance" section: this command line, the psirl version and commit, the
-    machine, and ``wall`` (the wall time, in words)."""
+    machine, ``wall`` (the wall time, in words) and, for a resumed run, the commits that wrote the finished
+    tasks it reused (``{commit: count}``)."""
     from psirl.files import psirl_version
 
     command = " ".join(["psirl" if Path(sys.argv[0]).name == "psirl" else Path(sys.argv[0]).name, *sys.argv[1:]])
@@ -253,15 +254,18 @@ def provenance_blocks(wall: str) -> list[dict]:
         ["machine", machine()],
         ["wall time", wall],
     ]
+    if reused_commits:
+        rows.append(["reused tasks made by", "; ".join(f"{c} ({n})" for c, n in reused_commits.items())])
     return [
         {"type": "heading", "text": "Provenance", "level": 2},
         {"type": "table", "caption": "How this report was made", "columns": ["", ""], "rows": rows},
     ]
 
 
-def add_provenance(folder, *, wall_time: float, reused: int = 0) -> None:
+def add_provenance(folder, *, wall_time: float, reused: int = 0, reused_commits: dict[str, int] | None = None) -> None:
     """Add a "Provenance" section (:func:`provenance_blocks`) to the report in ``folder`` (if it has one) and
-    render it again; the wall time says how many finished tasks a resumed run reused."""
+    render it again; the wall time says how many finished tasks a resumed run reused, and
+    ``reused_commits`` (:func:`psirl.analysis.tasks.task_commits`) which code made them."""
     from psirl.report import MANIFEST, load_manifest, save_manifest, write_report
 
     folder = Path(folder)
@@ -269,6 +273,6 @@ def add_provenance(folder, *, wall_time: float, reused: int = 0) -> None:
         return
     manifest = load_manifest(folder)
     wall = f"{wall_time:.0f} s" + (f" (resumed: {reused} finished tasks reused)" if reused else "")
-    blocks = [*manifest["blocks"], *provenance_blocks(wall)]
+    blocks = [*manifest["blocks"], *provenance_blocks(wall, reused_commits if reused else None)]
     save_manifest(folder, manifest.get("title", "psirl report"), blocks)
     write_report(folder)

@@ -15,7 +15,9 @@ gives the same results as an uninterrupted one.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
+import functools
 import json
 import math
 import re
@@ -27,12 +29,33 @@ import xarray as xr
 from psirl.files import ENGINE, atomic_write, digest, psirl_version
 from psirl.jsonsafe import jsonsafe
 
-__all__ = ["TASKS_FOLDER", "ResumeError", "TaskStore", "config_differences", "run_task", "finished_tasks"]
+__all__ = [
+    "TASKS_FOLDER",
+    "ResumeError",
+    "TaskStore",
+    "config_differences",
+    "run_task",
+    "finished_tasks",
+    "task_commits",
+    "NOT_RECORDED",
+]
 
 #: The folder of finished tasks inside a run's staging folder.
 TASKS_FOLDER = "tasks"
 
 _KEY = re.compile(r"^[A-Za-z0-9_.=-]+$")
+
+
+#: What :func:`task_commits` says of a task file written before task files recorded their commit.
+NOT_RECORDED = "not recorded"
+
+
+@functools.cache
+def _commit() -> str:
+    """The commit of the code this process runs (read once: a process keeps the code it imported)."""
+    from psirl.analysis.staging import source_commit
+
+    return source_commit()
 
 
 class ResumeError(ValueError):
@@ -145,6 +168,7 @@ class TaskStore:
             "fingerprint": self.fingerprint,
             "task": key,
             "psirl_version": self.version,
+            "commit": _commit(),  # provenance only: a resumed run may carry on under a later commit
             "trees": sorted(trees),
             "payload": _plain(payload),
         }
@@ -178,3 +202,16 @@ def finished_tasks(stage) -> int:
     """How many finished tasks the staging folder ``stage`` holds (0 without a ``tasks/`` folder)."""
     tasks = Path(stage) / TASKS_FOLDER
     return sum(1 for p in tasks.glob("*.json") if p.name != "run.json") if tasks.is_dir() else 0
+
+
+def task_commits(stage) -> dict[str, int]:
+    """``{commit: number of finished tasks}`` of the staging folder ``stage``: the commits that wrote its task
+    files (:data:`NOT_RECORDED` for files from before they recorded it), so that the provenance of a resumed
+    run names the code of the tasks it reused."""
+    tasks = Path(stage) / TASKS_FOLDER
+    counts: collections.Counter = collections.Counter()
+    if tasks.is_dir():
+        for path in tasks.glob("*.json"):
+            if path.name != "run.json":
+                counts[json.loads(path.read_text()).get("commit", NOT_RECORDED)] += 1
+    return dict(counts.most_common())

@@ -16,7 +16,8 @@ import pytest
 from psirl.analysis import recovery
 from psirl.analysis.executor import InProcess, ProcessPool
 from psirl.analysis.methods import Budget, Setting
-from psirl.analysis.tasks import ResumeError, TaskStore, config_differences
+from psirl.analysis.staging import read_provenance, source_commit
+from psirl.analysis.tasks import NOT_RECORDED, ResumeError, TaskStore, config_differences, task_commits
 from psirl.irl.mcem import SIRLConfig
 
 CONFIG = recovery.RecoveryConfig(
@@ -109,6 +110,8 @@ def test_every_executor_resumes(tmp_path, uninterrupted, monkeypatch, executor):
     recovery.run(CONFIG, out, resume=True, executor=InProcess() if executor == "inprocess" else ProcessPool(2))
     assert _summary(out) == uninterrupted
     assert "(resumed: 2 finished tasks reused)" in (out / "report.md").read_text()
+    # the provenance names the code that made the reused tasks (this checkout's commit, both of them)
+    assert read_provenance(out / "report.md")["reused tasks made by"] == f"{source_commit()} (2)"
 
 
 def test_ray_resumes(tmp_path, uninterrupted, monkeypatch):
@@ -164,3 +167,17 @@ def test_config_differences_name_nested_fields():
     old = {"seed": 0, "budget": {"sirl": {"n_max": 40}, "x": float("nan")}}
     new = {"seed": 0, "budget": {"sirl": {"n_max": 80}, "x": float("nan")}, "extra": 1}
     assert config_differences(old, new) == ["budget.sirl.n_max: 40 -> 80", "extra: '(absent)' -> 1"]
+
+
+def test_task_files_record_their_commit_and_older_ones_are_counted_as_not_recorded(tmp_path):
+    store = TaskStore.open(tmp_path, experiment="recovery", config=CONFIG)
+    store.save("trial0-maxent", {"row": {"evd": 1.0}})
+    store.save("trial1-maxent", {"row": {"evd": 2.0}})
+    assert json.loads((tmp_path / "tasks" / "trial0-maxent.json").read_text())["commit"] == source_commit()
+    old = tmp_path / "tasks" / "trial1-maxent.json"
+    record = json.loads(old.read_text())
+    del record["commit"]  # as written before task files recorded their commit
+    old.write_text(json.dumps(record))
+    assert task_commits(tmp_path) == {source_commit(): 1, NOT_RECORDED: 1}
+    assert store.load("trial1-maxent")["row"] == {"evd": 2.0}  # the commit is provenance, not a resume check
+    assert task_commits(tmp_path / "nothing") == {}
