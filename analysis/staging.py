@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 
 from psirl.analysis.tasks import TASKS_FOLDER, finished_tasks, task_commits
-from psirl.files import pid_alive
+from psirl.files import pid_alive, source_commit
 
 #: What an experiment writes into its output folder (and so removes from it before a new run).
 OUTPUT_FILES = ("report.json", "report.md", "report.html", "summary.json")
@@ -203,28 +203,6 @@ def machine() -> str:
     memory = f", {total / 2**30:.0f} GiB memory" if total else ""
     devices = jax.devices()
     return f"{os.cpu_count()} CPU cores{memory}, JAX {jax.default_backend()} ({len(devices)} {devices[0].device_kind})"
-
-
-def source_commit() -> str:
-    """The git commit of the psirl source tree that runs (``+ local changes`` when it has uncommitted edits), or
-    ``"unknown"`` outside a git checkout."""
-    import subprocess
-
-    root = Path(__file__).resolve().parents[1]
-    try:
-        commit = subprocess.run(
-            ["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, check=True, timeout=10
-        ).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-            capture_output=True,
-            text=True,
-            check=True,
-            timeout=10,
-        ).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-    return commit + (" + local changes" if dirty else "")
 
 
 def read_provenance(report) -> dict:

@@ -26,7 +26,7 @@ from typing import Any
 
 import xarray as xr
 
-from psirl.files import ENGINE, atomic_write, digest, psirl_version
+from psirl.files import ENGINE, atomic_write, digest, psirl_version, source_commit
 from psirl.jsonsafe import jsonsafe
 
 __all__ = [
@@ -53,8 +53,6 @@ NOT_RECORDED = "not recorded"
 @functools.cache
 def _commit() -> str:
     """The commit of the code this process runs (read once: a process keeps the code it imported)."""
-    from psirl.analysis.staging import source_commit
-
     return source_commit()
 
 

@@ -27,6 +27,7 @@ import xarray as xr
 __all__ = [
     "ENGINE",
     "psirl_version",
+    "source_commit",
     "temporary_pattern",
     "pid_alive",
     "remove_stale_temporaries",
@@ -47,6 +48,28 @@ def psirl_version() -> str:
         return version("psirl")
     except PackageNotFoundError:  # running from a source tree without installation
         return "0+unknown"
+
+
+def source_commit() -> str:
+    """The git commit of the psirl source tree that runs (``+ local changes`` when it has uncommitted edits), or
+    ``"unknown"`` outside a git checkout."""
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]  # the checkout holding psirl/
+    try:
+        commit = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, check=True, timeout=10
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            check=True,
+            timeout=10,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return commit + (" + local changes" if dirty else "")
 
 
 def temporary_pattern(name: str) -> re.Pattern:
