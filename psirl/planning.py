@@ -71,10 +71,8 @@ DENSE_MAX_STATES = 512
 
 #: How :func:`optimal_q`'s implicit gradient solves its one occupancy system (``"iterative"``, ``"dense"`` or
 #: ``"auto"``: :data:`DENSE_MAX_STATES`). Iterative: the adjoint is one column (or a few) against a
-#: ``gamma``-contraction, where successive approximation beats building and factoring ``I - gamma P_pi^T``.
-#: Measured on BIRL's potential gradient, one core (``python -m psirl.analysis.benchmark --only birl-gradient``,
-#: two runs): Taxi, 500 states, 5.8 -> 3.6 and 9.0 -> 4.9 ms (1.6x, 1.85x); the paper's world (100 states) and
-#: FrozenLake 8x8 (64) within 10% either way. Both agree to 4e-6 relative (float32).
+#: ``gamma``-contraction, where successive approximation beats building and factoring ``I - gamma P_pi^T``
+#: (``python -m psirl.analysis.benchmark --only birl-gradient``; docs/design.md section 12).
 ADJOINT_SOLVE = "iterative"
 
 #: Sparse sums over at most this many actions (:func:`propagate`) or predecessors per state are written out
