@@ -185,9 +185,9 @@ def with_staged_output(run):
     @functools.wraps(run)
     def staged_run(config, out, *args, resume: bool = False, **kwargs):
         with staged_output(out, resume=resume) as stage:
-            t0, reused, commits = time.perf_counter(), finished_tasks(stage), task_commits(stage)
+            t0, reused = time.perf_counter(), task_commits(stage)
             result = run(config, stage, *args, **kwargs)
-            add_provenance(stage, wall_time=time.perf_counter() - t0, reused=reused, reused_commits=commits)
+            add_provenance(stage, wall_time=time.perf_counter() - t0, reused=reused)
             return result
 
     return staged_run
@@ -240,17 +240,18 @@ def provenance_blocks(wall: str, reused_commits: dict[str, int] | None = None) -
     ]
 
 
-def add_provenance(folder, *, wall_time: float, reused: int = 0, reused_commits: dict[str, int] | None = None) -> None:
+def add_provenance(folder, *, wall_time: float, reused: dict[str, int] | None = None) -> None:
     """Add a "Provenance" section (:func:`provenance_blocks`) to the report in ``folder`` (if it has one) and
-    render it again; the wall time says how many finished tasks a resumed run reused, and
-    ``reused_commits`` (:func:`psirl.analysis.tasks.task_commits`) which code made them."""
+    render it again. ``reused`` (:func:`psirl.analysis.tasks.task_commits`: ``{commit: count}``) are the finished
+    tasks a resumed run reused: the wall time says how many, and a row which code made them."""
     from psirl.report import MANIFEST, load_manifest, save_manifest, write_report
 
     folder = Path(folder)
     if not (folder / MANIFEST).is_file():
         return
     manifest = load_manifest(folder)
-    wall = f"{wall_time:.0f} s" + (f" (resumed: {reused} finished tasks reused)" if reused else "")
-    blocks = [*manifest["blocks"], *provenance_blocks(wall, reused_commits if reused else None)]
+    n_reused = sum((reused or {}).values())
+    wall = f"{wall_time:.0f} s" + (f" (resumed: {n_reused} finished tasks reused)" if n_reused else "")
+    blocks = [*manifest["blocks"], *provenance_blocks(wall, reused)]
     save_manifest(folder, manifest.get("title", "psirl report"), blocks)
     write_report(folder)

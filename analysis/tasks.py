@@ -196,20 +196,20 @@ def run_task(store: TaskStore | None, key: str, compute) -> dict:
     return {**payload, "trees": trees}
 
 
+def _task_files(stage) -> list[Path]:
+    """The finished tasks' files in the staging folder ``stage`` (none without a ``tasks/`` folder)."""
+    tasks = Path(stage) / TASKS_FOLDER
+    return [p for p in tasks.glob("*.json") if p.name != "run.json"] if tasks.is_dir() else []
+
+
 def finished_tasks(stage) -> int:
     """How many finished tasks the staging folder ``stage`` holds (0 without a ``tasks/`` folder)."""
-    tasks = Path(stage) / TASKS_FOLDER
-    return sum(1 for p in tasks.glob("*.json") if p.name != "run.json") if tasks.is_dir() else 0
+    return len(_task_files(stage))
 
 
 def task_commits(stage) -> dict[str, int]:
     """``{commit: number of finished tasks}`` of the staging folder ``stage``: the commits that wrote its task
     files (:data:`NOT_RECORDED` for files from before they recorded it), so that the provenance of a resumed
     run names the code of the tasks it reused."""
-    tasks = Path(stage) / TASKS_FOLDER
-    counts: collections.Counter = collections.Counter()
-    if tasks.is_dir():
-        for path in tasks.glob("*.json"):
-            if path.name != "run.json":
-                counts[json.loads(path.read_text()).get("commit", NOT_RECORDED)] += 1
-    return dict(counts.most_common())
+    commits = (json.loads(p.read_text()).get("commit", NOT_RECORDED) for p in _task_files(stage))
+    return dict(collections.Counter(commits).most_common())

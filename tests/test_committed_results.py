@@ -12,7 +12,7 @@ RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
 REPORTS = sorted(RESULTS.glob("*/report.md"))
 FIGURE = re.compile(r"!\[(?P<caption>[^\]]*)\]\((?P<path>[^)]+)\)")
 #: How a caption names the paper's figure, or says there is none.
-PAPER = re.compile(r"paper Fig\. \d|its Fig\. \d|no counterpart in the paper|[Tt]he paper has no|SIRL paper has no")
+PAPER = re.compile(r"paper Fig\. \d|no counterpart in the paper|[Tt]he paper has no|SIRL paper has no")
 #: How a caption states its error bars (or why a figure has none).
 ERRORS = re.compile(r"error bars|±1 s\.e\.|s\.e\. over|no error bars|bands")
 
