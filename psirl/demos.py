@@ -23,6 +23,8 @@ from psirl.episodes import (
     from_minari,
     from_trajectories,
     load_episodes,
+    recorded_lengths,
+    termination_note,
     to_trajectories,
 )
 from psirl.mdp import ROW_SUM_TOL, Demos, TabularMDP, make_demos
@@ -41,6 +43,8 @@ __all__ = [
     "from_trajectories",
     "to_trajectories",
     "final_observations",
+    "recorded_lengths",
+    "termination_note",
     "from_minari",
     "to_minari",
     "rollout",
@@ -96,7 +100,8 @@ def sample_demos(key: jax.Array, mdp: TabularMDP, policy: jax.Array, *, n: int, 
     _check_distribution(policy, "policy rows")
     _check_distribution(start, "start_dist")
     states, actions = _sample(key, mdp, policy, start, int(n), int(length))
-    return Demos(states, actions, jnp.ones(states.shape, dtype=bool))
+    # fixed-length draws through the dynamics: no episode ends (an absorbing state is simply stayed in)
+    return Demos(states, actions, jnp.ones(states.shape, dtype=bool), np.zeros(int(n), dtype=bool))
 
 
 def intent_policies(mdp: TabularMDP, true_rewards, expert: str = "optimal", **kwargs) -> jax.Array:
@@ -132,7 +137,7 @@ def sample_intent_demos(
     log_w = jnp.log(jnp.asarray(w, dtype=policies.dtype))
     intent = jax.random.categorical(k_intent, log_w, shape=(int(n),)).astype(jnp.int32)
     states, actions = _sample_mixed(k_demos, mdp, policies, intent, start, int(n), int(length))
-    return Demos(states, actions, jnp.ones(states.shape, dtype=bool)), np.asarray(intent)
+    return Demos(states, actions, jnp.ones(states.shape, dtype=bool), np.zeros(int(n), dtype=bool)), np.asarray(intent)
 
 
 @jax.jit(static_argnums=(5, 6))
@@ -187,11 +192,14 @@ def rollout(key: jax.Array, env, policy, n: int, max_steps: int) -> Demos:
     ``policy[s, a]`` gives action probabilities per (Discrete) observation. Each episode starts with
     ``env.reset(seed=...)`` and ends when the environment terminates or truncates, or after ``max_steps``
     steps; the seeds of the environment and of the action draws come from ``key``, so the same key gives the
-    same demos. The recorded steps are ``(observation, action)`` pairs (the final observation, in which no
-    action is taken, is checked and is not a step). Requires gymnasium (``pip install "psirl[gym]"``).
+    same demos. The recorded steps are ``(observation, action)`` pairs; an episode the environment
+    **terminated** keeps its final (terminal) observation, padded to the demos' horizon, and one that was
+    truncated (by the environment or ``max_steps``) does not (:func:`psirl.episodes.from_episodes`; the flags
+    are the environment's own ``terminated``, recorded in ``demos.terminated``). Requires gymnasium
+    (``pip install "psirl[gym]"``).
     """
-    n_states, n_actions, episodes = _record(key, env, policy, n, max_steps)
-    return from_episodes(episodes, n_states=n_states, n_actions=n_actions)
+    n_states, n_actions, episodes, flags = _record(key, env, policy, n, max_steps)
+    return from_episodes(episodes, n_states=n_states, n_actions=n_actions, terminated=flags)
 
 
 def to_minari(key: jax.Array, env, policy, n: int, max_steps: int, *, dataset_id: str, **metadata):
@@ -217,8 +225,9 @@ def to_minari(key: jax.Array, env, policy, n: int, max_steps: int, *, dataset_id
 
 
 def _record(key, env, policy, n, max_steps):
-    """``(n_states, n_actions, episodes)``: ``n`` episodes ``(observations, actions)`` of ``policy`` in
-    ``env``, each with its final observation (one more observation than actions)."""
+    """``(n_states, n_actions, episodes, terminated)``: ``n`` episodes ``(observations, actions)`` of
+    ``policy`` in ``env``, each with its final observation (one more observation than actions), and whether the
+    environment terminated each one (``False`` for a truncation or the ``max_steps`` cut)."""
     from psirl.envs.gymnasium import require_gymnasium
 
     require_gymnasium()
@@ -234,11 +243,11 @@ def _record(key, env, policy, n, max_steps):
     _check_distribution(pi, "policy rows")
     pi = pi / pi.sum(axis=1, keepdims=True)
     seeds = np.asarray(jax.random.randint(key, (int(n), 2), 0, np.iinfo(np.int32).max))
-    episodes = []
+    episodes, flags = [], []
     for env_seed, action_seed in seeds:
         rng = np.random.default_rng(int(action_seed))
         obs, _ = env.reset(seed=int(env_seed))
-        states, actions = [int(obs)], []
+        states, actions, terminated = [int(obs)], [], False
         for _ in range(int(max_steps)):
             a = int(rng.choice(int(n_actions), p=pi[int(obs)]))
             actions.append(a)
@@ -247,7 +256,8 @@ def _record(key, env, policy, n, max_steps):
             if terminated or truncated:
                 break
         episodes.append((states, actions))
-    return int(n_states), int(n_actions), episodes
+        flags.append(bool(terminated))
+    return int(n_states), int(n_actions), episodes, flags
 
 
 def split_demos(key: jax.Array, demos: Demos, test_fraction: float) -> tuple[Demos, Demos, np.ndarray, np.ndarray]:
@@ -273,7 +283,10 @@ def split_demos(key: jax.Array, demos: Demos, test_fraction: float) -> tuple[Dem
         mask = np.asarray(demos.mask)[index]
         horizon = int(mask.sum(axis=1).max())
         return make_demos(
-            np.asarray(demos.states)[index, :horizon], np.asarray(demos.actions)[index, :horizon], mask[:, :horizon]
+            np.asarray(demos.states)[index, :horizon],
+            np.asarray(demos.actions)[index, :horizon],
+            mask[:, :horizon],
+            terminated=None if demos.terminated is None else np.asarray(demos.terminated)[index],
         )
 
     return take(train_index), take(test_index), train_index, test_index

@@ -3,8 +3,10 @@ datasets, each checked whole against the world (every observation's range, the f
 every step possible under its dynamics).
 
 A recorded episode is ``L`` steps: observations ``obs[0..L]`` (``L + 1`` of them, the last one seen after the
-last action) and actions ``acts[0..L-1]``. A demo keeps the ``L`` (observation, action) pairs; the final
-observation is checked and dropped (psirl's demos score state-action pairs). :mod:`psirl.demos` re-exports
+last action) and actions ``acts[0..L-1]``. A demo keeps the ``L`` (observation, action) pairs. The final
+observation is checked; if the episode **terminated** there (a terminal, absorbing state of the world, or an
+explicit flag) the demo keeps it, padded up to the demos' horizon, and if it was **truncated** it adds nothing
+(docs/design.md section 21). :mod:`psirl.demos` re-exports
 every public name here.
 """
 
@@ -29,6 +31,8 @@ __all__ = [
     "to_trajectories",
     "from_minari",
     "require_minari",
+    "recorded_lengths",
+    "termination_note",
 ]
 
 
@@ -43,40 +47,88 @@ def _as_int_sequence(values, what: str) -> np.ndarray:
     return arr.astype(np.int64)
 
 
-def from_episodes(episodes, *, n_states: int | None = None, n_actions: int | None = None, world=None) -> Demos:
+def from_episodes(
+    episodes,
+    *,
+    n_states: int | None = None,
+    n_actions: int | None = None,
+    world=None,
+    terminated: Sequence[bool | None] | None = None,
+) -> Demos:
     """Padded, masked :class:`~psirl.mdp.Demos` from recorded episodes of unequal length.
 
     ``episodes`` is a sequence of ``(states, actions)`` pairs (or of mappings with keys ``"states"`` and
-    ``"actions"``), as recorded from ``env.reset`` / ``env.step``: ``states[t]`` is the observation in which
-    ``actions[t]`` was taken. A ``states`` list one longer than ``actions`` (the final observation recorded
-    too) is accepted; its last entry, in which no action was taken, is checked like every other (its range, and
-    with ``world`` that the last step can reach it) and then dropped. Indices are checked against ``world`` (or
-    ``n_states`` / ``n_actions``).
+    ``"actions"``, and optionally ``"terminated"``), as recorded from ``env.reset`` / ``env.step``:
+    ``states[t]`` is the observation in which ``actions[t]`` was taken. A ``states`` list one longer than
+    ``actions`` (the final observation recorded too) is accepted; its last entry, in which no action was taken,
+    is checked like every other (its range, and with ``world`` that the last step can reach it).
+
+    Episodes that end (docs/design.md section 21):
+
+    - **terminated**: the final observation is a terminal (absorbing) state of ``world``, or the episode's
+      flag (``terminated[i]``, or its mapping's ``"terminated"``, as gymnasium's, Minari's and imitation's) says
+      so. The demo keeps that state: it is padded with it, as valid steps (action 0: an absorbing state's
+      actions all lead back to it), up to the demos' horizon ``H = max_i (L_i + [i terminated])``, so every
+      likelihood scores having entered it. A flag at a state ``world`` does not make absorbing is refused.
+    - **truncated** (an explicit ``False``, or a final observation that is not terminal): the demo is its
+      ``L`` recorded steps; the final observation adds nothing.
+    - Without ``world`` and without a flag, an episode counts as truncated, and the demos' ``terminated`` is
+      ``None`` (not recorded) unless every episode has a flag.
+
+    Indices are checked against ``world`` (or ``n_states`` / ``n_actions``).
+
+    Parameters
+    ----------
+    episodes : sequence
+        The recorded episodes.
+    n_states, n_actions : int, optional
+        Index ranges (taken from ``world`` when it is given).
+    world : World, optional
+        The world the episodes were recorded in: its absorbing states are its terminal states.
+    terminated : sequence of bool or None, optional
+        Per-episode termination flags (``None`` entries: decide from ``world``).
+
+    Returns
+    -------
+    Demos
+        With ``terminated[n]`` recorded (or ``None``, see above).
 
     Raises
     ------
     ValueError
-        No episodes, an empty episode, lengths that do not match, non-integer or out-of-range indices; the
-        message names the episode (and step).
+        No episodes, an empty episode, lengths that do not match, non-integer or out-of-range indices, a
+        termination flag without a final observation or at a state the world does not treat as terminal; the
+        message names the episode (and step or state).
     """
+    absorbing = None
     if world is not None:
+        from psirl.mdp import absorbing_states
+
         n_states, n_actions = world.mdp.n_states, world.mdp.n_actions
+        absorbing = absorbing_states(world.mdp)
     if isinstance(episodes, dict):
         raise ValueError("episodes must be a list of (states, actions) pairs, got a mapping")
     episodes = list(episodes)
     if not episodes:
         raise ValueError("no episodes given (need at least one (states, actions) episode)")
-    rows = []
+    if terminated is not None and len(terminated) != len(episodes):
+        raise ValueError(f"need one termination flag per episode ({len(episodes)}), got {len(terminated)}")
+    rows, flags, known = [], [], []
     for i, episode in enumerate(episodes):
+        flag = None if terminated is None else terminated[i]
         if isinstance(episode, dict):
             if "states" not in episode or "actions" not in episode:
                 raise ValueError(f"episode {i} must have keys 'states' and 'actions', got {sorted(episode)}")
             states, actions = episode["states"], episode["actions"]
+            if flag is None:
+                flag = episode.get("terminated")
         else:
             try:
                 states, actions = episode
             except (TypeError, ValueError):
                 raise ValueError(f"episode {i} must be a (states, actions) pair") from None
+        if flag is not None:
+            flag = _as_flag(flag, f"episode {i} terminated")
         states = _as_int_sequence(states, f"episode {i} states")
         actions = _as_int_sequence(actions, f"episode {i} actions")
         final = None
@@ -96,16 +148,68 @@ def from_episodes(episodes, *, n_states: int | None = None, n_actions: int | Non
                 raise ValueError(f"episode {i} step {t}: {what} {int(values[t])} is out of range (must be {limit})")
         if final is not None:
             _check_final(i, states[-1], actions[-1], final, n_states, None if world is None else world.mdp)
-        rows.append((states, actions))
-    horizon = max(len(a) for _, a in rows)
+        if flag and final is None:
+            raise ValueError(f"episode {i} is flagged terminated but has no final observation (need one more state)")
+        if flag and absorbing is not None and not absorbing[final]:
+            raise ValueError(
+                f"episode {i} is flagged terminated at state {final}, which the world does not treat as terminal "
+                "(not absorbing)"
+            )
+        if flag is None and absorbing is not None:
+            flag = final is not None and bool(absorbing[final])
+        known.append(flag is not None)
+        flags.append(bool(flag))
+        rows.append((states, actions, final))
+    horizon = max(len(a) + int(f) for (_, a, _), f in zip(rows, flags, strict=True))
     st = np.zeros((len(rows), horizon), dtype=np.int64)
     ac = np.zeros_like(st)
     mask = np.zeros(st.shape, dtype=bool)
-    for i, (states, actions) in enumerate(rows):
-        st[i, : len(states)] = states
-        ac[i, : len(actions)] = actions
-        mask[i, : len(actions)] = True
-    return make_demos(st, ac, mask, n_states=n_states, n_actions=n_actions)
+    for i, ((states, actions, final), flag) in enumerate(zip(rows, flags, strict=True)):
+        length = len(actions)
+        st[i, :length] = states
+        ac[i, :length] = actions
+        mask[i, :length] = True
+        if flag:  # the terminal state, absorbing: visited at every step left to the horizon
+            st[i, length:] = final
+            mask[i, length:] = True
+    term = np.asarray(flags, dtype=bool) if all(known) else None
+    return make_demos(st, ac, mask, n_states=n_states, n_actions=n_actions, terminated=term)
+
+
+def _as_flag(value, what: str) -> bool:
+    """A termination flag: a bool, or 0 / 1."""
+    if isinstance(value, bool | np.bool_):
+        return bool(value)
+    if isinstance(value, int | np.integer) and int(value) in (0, 1):
+        return bool(value)
+    raise ValueError(f"{what} must be true/false (or 0/1), got {value!r}")
+
+
+def recorded_lengths(demos: Demos) -> np.ndarray:
+    """Each demo's recorded steps ``L_i``: its valid steps, less the terminal-state padding of a terminated
+    demo (its first visit to its last state, the terminal one, is where its episode ended)."""
+    lengths = np.asarray(demos.mask).sum(axis=1)
+    if demos.terminated is None:
+        return lengths
+    states = np.asarray(demos.states)
+    out = lengths.copy()
+    for i in np.flatnonzero(np.asarray(demos.terminated)):
+        last = states[i, lengths[i] - 1]
+        out[i] = int(np.argmax(states[i, : lengths[i]] == last))
+    return out
+
+
+def termination_note(demos: Demos, world) -> str | None:
+    """A one-line note when demos that do not record which episodes terminated (files written before psirl
+    recorded it) meet a world with terminal states; else ``None``."""
+    from psirl.mdp import absorbing_states
+
+    if demos.terminated is not None or not np.any(absorbing_states(world.mdp)):
+        return None
+    return (
+        "note: these demos do not record which episodes terminated (written before psirl kept terminal states); "
+        "a final terminal state is not a visit in them: re-record the episodes to score it"
+    )
 
 
 def _check_final(i: int, state: int, action: int, final: int, n_states: int | None, mdp) -> None:
@@ -128,6 +232,30 @@ def _check_final(i: int, state: int, action: int, final: int, n_states: int | No
 
 def _episodes_from_npz(data, path) -> list:
     keys = set(data.files)
+    episodes = _npz_pairs(data, path, keys)
+    n = len(episodes)
+    extra = {}
+    for name, what in (("terminated", "a termination flag"), ("final", "a final observation")):
+        if name in keys:
+            values = np.asarray(data[name])
+            if values.shape != (n,):
+                raise ValueError(f"{path}: '{name}' must hold {what} per episode, shape ({n},), got {values.shape}")
+            extra[name] = values
+    if not extra:
+        return episodes
+    out = []
+    for i, (states, actions) in enumerate(episodes):
+        states = np.asarray(states)
+        if "final" in extra and len(states) == len(actions):
+            states = np.append(states, extra["final"][i])
+        episode = {"states": states, "actions": actions}
+        if "terminated" in extra:
+            episode["terminated"] = extra["terminated"][i].item()
+        out.append(episode)
+    return out
+
+
+def _npz_pairs(data, path, keys) -> list:
     if {"states", "actions"} <= keys:
         states, actions = data["states"], data["actions"]
         if "lengths" in keys:  # flat concatenation
@@ -166,10 +294,12 @@ def _episodes_from_npz(data, path) -> list:
 def load_episodes(path, *, world=None) -> Demos:
     """Demos from a recorded-episodes file, validated by :func:`from_episodes`.
 
-    JSON: a list of ``[states, actions]`` pairs or of ``{"states": [...], "actions": [...]}`` objects (or an
-    object with such a list under ``"episodes"``). NPZ (read without pickle): ``states`` and ``actions``
-    padded ``[n, T]`` with an optional boolean ``mask``, or flat with ``lengths``; or ``states_0``,
-    ``actions_0``, ``states_1``, ...
+    JSON: a list of ``[states, actions]`` pairs or of ``{"states": [...], "actions": [...], "terminated":
+    true}`` objects (``"terminated"`` optional; or an object with such a list under ``"episodes"``). NPZ (read
+    without pickle): ``states`` and ``actions`` padded ``[n, T]`` with an optional boolean ``mask``, or flat with
+    ``lengths``; or ``states_0``, ``actions_0``, ``states_1``, ...; optionally ``terminated[n]`` (flags) and
+    ``final[n]`` (each episode's final observation, where ``states`` does not hold it). Terminated episodes
+    keep their terminal state (:func:`from_episodes`).
     """
     path = Path(path)
     if path.is_dir():
@@ -205,11 +335,13 @@ def load_episodes(path, *, world=None) -> Demos:
 
 
 class Trajectory(NamedTuple):
-    """One recorded episode in imitation's shape: ``obs[L + 1]`` (the last one seen after the last action) and
-    ``acts[L]``; imitation's ``Trajectory`` and ``TrajectoryWithRew`` have these fields too."""
+    """One recorded episode in imitation's shape: ``obs[L + 1]`` (the last one seen after the last action),
+    ``acts[L]`` and ``terminal`` (whether the episode terminated at ``obs[-1]``; ``None``: not recorded).
+    imitation's ``Trajectory`` and ``TrajectoryWithRew`` have these fields too."""
 
     obs: np.ndarray
     acts: np.ndarray
+    terminal: bool | None = None
 
 
 def _obs_acts(trajectory, i: int) -> tuple[np.ndarray, np.ndarray]:
@@ -235,31 +367,51 @@ def from_trajectories(trajectories: Iterable[Any], *, world=None, n_states=None,
     """Demos from a sequence of trajectories with ``obs`` (``L + 1``) and ``acts`` (``L``), such as imitation's
     ``Trajectory`` / ``TrajectoryWithRew`` (by their fields: imitation itself is not imported).
 
-    Every observation is checked, the final one included (:func:`from_episodes`); with ``world`` every step,
-    the last one into the final observation included, must be possible under its dynamics.
+    A trajectory's ``terminal`` flag, where it has one, says whether it terminated (:func:`from_episodes`:
+    a terminated one keeps its terminal state). Every observation is checked, the final one included; with
+    ``world`` every step, the last one into the final observation included, must be possible under its
+    dynamics.
     """
+    trajectories = list(trajectories)
     episodes = [_obs_acts(t, i) for i, t in enumerate(trajectories)]
-    demos = from_episodes(episodes, world=world, n_states=n_states, n_actions=n_actions)
+    flags = [getattr(t, "terminal", None) for t in trajectories]
+    demos = from_episodes(episodes, world=world, n_states=n_states, n_actions=n_actions, terminated=flags)
     return demos if world is None else check_demo_dynamics(demos, world.mdp)
 
 
 def final_observations(trajectories: Iterable[Any]) -> np.ndarray:
-    """The final observation of each trajectory (``obs[-1]``), which demos do not keep."""
+    """The final observation of each trajectory (``obs[-1]``), which a truncated demo does not keep."""
     return np.array([int(_obs_acts(t, i)[0][-1]) for i, t in enumerate(trajectories)], dtype=np.int64)
 
 
-def to_trajectories(demos: Demos, final_obs: Sequence[int]) -> list[Trajectory]:
-    """Demos as imitation-shaped :class:`Trajectory` s: each demo's valid steps, with ``final_obs[i]`` (the
-    observation after demo ``i``'s last action, e.g. :func:`final_observations` of the trajectories it came
-    from) appended to its observations."""
-    states, actions, mask = (np.asarray(x) for x in demos)
+def to_trajectories(demos: Demos, final_obs: Sequence[int] | None = None) -> list[Trajectory]:
+    """Demos as imitation-shaped :class:`Trajectory` s: each demo's recorded steps (:func:`recorded_lengths`:
+    a terminated demo's terminal-state padding dropped) with its final observation appended and its
+    ``terminal`` flag (``demos.terminated``; ``None`` where not recorded).
+
+    ``final_obs[i]`` is the observation after demo ``i``'s last action (e.g. :func:`final_observations` of the
+    trajectories it came from); a terminated demo's is its terminal state, so ``final_obs`` may be omitted when
+    every demo terminated.
+    """
+    states, actions, mask = (np.asarray(x) for x in demos[:3])
+    lengths = recorded_lengths(demos)
+    flags = np.zeros(len(lengths), bool) if demos.terminated is None else np.asarray(demos.terminated)
+    ends = states[np.arange(len(lengths)), mask.sum(axis=1) - 1]
+    if final_obs is None:
+        if not flags.all():
+            raise ValueError("need the final observations of the demos that did not terminate (final_obs)")
+        final_obs = ends
     final_obs = np.asarray(final_obs)
     if final_obs.shape != (states.shape[0],):
         raise ValueError(f"need one final observation per demo ({states.shape[0]}), got shape {final_obs.shape}")
+    wrong = np.flatnonzero(flags & (final_obs != ends))
+    if wrong.size:
+        i = int(wrong[0])
+        raise ValueError(f"demo {i} terminated at state {int(ends[i])}, but its final_obs is {int(final_obs[i])}")
     out = []
-    for s, a, m, last in zip(states, actions, mask, final_obs, strict=True):
-        length = int(m.sum())
-        out.append(Trajectory(np.append(s[:length], int(last)).astype(np.int64), a[:length].astype(np.int64)))
+    for i, (s, a, last, length) in enumerate(zip(states, actions, final_obs, lengths, strict=True)):
+        terminal = None if demos.terminated is None else bool(flags[i])
+        out.append(Trajectory(np.append(s[:length], int(last)).astype(np.int64), a[:length].astype(np.int64), terminal))
     return out
 
 
@@ -287,7 +439,9 @@ def from_minari(dataset, *, world=None) -> Demos:
     spaces.
 
     Each episode's observations have ``steps + 1`` entries and its actions ``steps``; a termination or a
-    truncation ends the demo (one before the episode's last step is refused). Checked as :func:`from_episodes`
+    truncation ends the demo (one before the episode's last step is refused). A terminated episode (its
+    ``terminations`` flag at the last step) keeps its terminal state (:func:`from_episodes`); a truncated one
+    adds nothing. Checked as :func:`from_episodes`
     checks episodes (every observation, the final one included, and with ``world`` the dynamics of every step).
     Nothing is downloaded: an id that is not a local dataset (``MINARI_DATASETS_PATH``) is an error.
     """
@@ -310,10 +464,11 @@ def from_minari(dataset, *, world=None) -> Demos:
             f"Minari dataset {name}: {n_obs} observations x {n_act} actions, but the world has "
             f"{world.mdp.n_states} states x {world.mdp.n_actions} actions"
         )
-    episodes = []
+    episodes, flags = [], []
     for i, episode in enumerate(dataset.iterate_episodes()):
         obs, acts = np.asarray(episode.observations), np.asarray(episode.actions)
-        ends = np.flatnonzero(np.asarray(episode.terminations) | np.asarray(episode.truncations))
+        terminations = np.asarray(episode.terminations, dtype=bool)
+        ends = np.flatnonzero(terminations | np.asarray(episode.truncations))
         if ends.size and int(ends[0]) != len(acts) - 1:
             raise ValueError(
                 f"Minari dataset {name}: episode {i} terminates or truncates at step {int(ends[0])}, before its "
@@ -325,10 +480,11 @@ def from_minari(dataset, *, world=None) -> Demos:
                 "(need steps + 1 observations)"
             )
         episodes.append((obs, acts))
+        flags.append(bool(terminations[-1]) if terminations.size else False)
     if not episodes:
         raise ValueError(f"Minari dataset {name} holds no episodes")
     try:
-        demos = from_episodes(episodes, world=world, n_states=n_obs, n_actions=n_act)
+        demos = from_episodes(episodes, world=world, n_states=n_obs, n_actions=n_act, terminated=flags)
         return demos if world is None else check_demo_dynamics(demos, world.mdp)
     except ValueError as err:
         raise ValueError(f"Minari dataset {name}: {err}") from None

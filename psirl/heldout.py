@@ -278,7 +278,7 @@ def optimal_action_policy(mdp: TabularMDP, reward, *, rtol: float = 1e-5) -> np.
 def action_agreement(policy, demos: Demos) -> dict:
     """``sum_{i,t} pi(a_t^i | s_t^i) / sum_i L_i`` and its standard error over demos."""
     pi = np.asarray(policy)
-    states, actions, mask = (np.asarray(x) for x in demos)
+    states, actions, mask = (np.asarray(x) for x in demos[:3])
     per_demo = np.where(mask, pi[states, actions], 0.0).sum(axis=1)
     value, se = _ratio(per_demo, mask.sum(axis=1))
     return {"value": value, "se": se}
@@ -304,7 +304,7 @@ def visitation_distance(mdp: TabularMDP, policy, demos: Demos) -> dict:
     """Total variation distance between the demos' state visitation and ``policy``'s expected visitation
     over the same lengths from the same start states; jackknife standard error over demos."""
     demos = check_demos(demos, mdp)
-    states, _, mask = (np.asarray(x) for x in demos)
+    states, _, mask = (np.asarray(x) for x in demos[:3])
     n, n_states = states.shape[0], mdp.n_states
     counts = np.zeros((n, n_states))
     np.add.at(counts, (np.nonzero(mask)[0], states[mask]), 1.0)

@@ -103,14 +103,19 @@ def load_world(path) -> World:
 
 
 def demos_dataset(demos: Demos) -> xr.Dataset:
-    """Demos as a Dataset with dims ``(demo, step)`` (also the ``observed_data`` group of results)."""
-    return xr.Dataset(
+    """Demos as a Dataset with dims ``(demo, step)`` (also the ``observed_data`` group of results), with
+    ``terminated[demo]`` (int8 0/1: the demo's episode ended in a terminal state, kept as padding; docs/design.md
+    section 21) when the demos record it."""
+    ds = xr.Dataset(
         {
             "states": (("demo", "step"), np.asarray(demos.states, dtype=np.int32)),
             "actions": (("demo", "step"), np.asarray(demos.actions, dtype=np.int32)),
             "mask": (("demo", "step"), np.asarray(demos.mask, dtype=np.int8)),
         }
     )
+    if demos.terminated is not None:
+        ds["terminated"] = (("demo",), np.asarray(demos.terminated, dtype=np.int8))
+    return ds
 
 
 def save_demos(demos: Demos, path, *, attrs: dict | None = None, intent=None) -> Path:
@@ -124,8 +129,10 @@ def save_demos(demos: Demos, path, *, attrs: dict | None = None, intent=None) ->
 
 
 def load_demos(path, *, world: World | None = None) -> Demos:
-    """Load and validate demos: integer states and actions, a 0/1 prefix mask; with ``world`` given, indices
-    are checked against its MDP and every step must be possible under its dynamics
+    """Load and validate demos: integer states and actions, a 0/1 prefix mask, and ``terminated`` flags (a file
+    written before psirl recorded them has none: ``demos.terminated`` is ``None``,
+    :func:`psirl.episodes.termination_note`); with ``world`` given, indices are checked against its MDP, every
+    step must be possible under its dynamics and a terminated demo must end in an absorbing state
     (:func:`~psirl.mdp.check_demo_dynamics`). Errors name the file."""
     ds = open_dataset(path, "demos")
     if ds.attrs.get("kind") != "psirl.demos":
@@ -138,7 +145,8 @@ def load_demos(path, *, world: World | None = None) -> Demos:
         if mask.size and not np.all(np.isin(mask, (0, 1))):
             bad = np.unique(mask[~np.isin(mask, (0, 1))])
             raise ValueError(f"mask values must be 0 or 1, got {bad[:5].tolist()}")
-        demos = make_demos(states, actions, mask.astype(bool))
+        terminated = ds["terminated"].values if "terminated" in ds else None
+        demos = make_demos(states, actions, mask.astype(bool), terminated=terminated)
         if world is not None:
             demos = check_demo_dynamics(demos, world.mdp)
     except ValueError as err:

@@ -75,11 +75,19 @@ class TabularMDP(NamedTuple):
 
 
 class Demos(NamedTuple):
-    """Padded expert demonstrations: ``states[n, t]``, ``actions[n, t]``, ``mask[n, t]`` (a prefix)."""
+    """Padded expert demonstrations: ``states[n, t]``, ``actions[n, t]``, ``mask[n, t]`` (a prefix).
+
+    ``terminated[n]`` (bool, NumPy) says which demos come from episodes that ended in a terminal (absorbing)
+    state of the world: such a demo keeps that state and is padded with it, as valid steps, up to the demos'
+    horizon (docs/design.md section 21), so every likelihood scores having entered it. ``None`` means not
+    recorded (demos files written before psirl recorded it). Likelihoods never read the flag: the padding is
+    in ``states`` / ``mask``; the flag lets a round trip to episodes drop the padding again.
+    """
 
     states: Any
     actions: Any
     mask: Any
+    terminated: Any = None
 
     @property
     def n_demos(self) -> int:
@@ -265,13 +273,19 @@ def dense_transitions(mdp: TabularMDP) -> np.ndarray:
     return t
 
 
-def make_demos(states, actions, mask=None, *, n_states: int | None = None, n_actions: int | None = None) -> Demos:
+def make_demos(
+    states, actions, mask=None, *, n_states: int | None = None, n_actions: int | None = None, terminated=None
+) -> Demos:
     """Build validated :class:`Demos` from padded arrays (``mask`` defaults to all valid).
+
+    ``terminated[n]`` (bool, or ``None`` for not recorded) marks demos padded with their terminal state
+    (:class:`Demos`); a terminated demo's padded steps must repeat its last state.
 
     Raises
     ------
     ValueError
-        On empty demos, shape mismatches, a mask that is not a prefix, or indices out of range.
+        On empty demos, shape mismatches, a mask that is not a prefix, indices out of range, or a
+        ``terminated`` flag of the wrong shape.
     """
     st = np.asarray(states)
     ac = np.asarray(actions)
@@ -297,15 +311,61 @@ def make_demos(states, actions, mask=None, *, n_states: int | None = None, n_act
         if values.min() < 0 or (upper is not None and values.max() >= upper):
             allowed = f"in [0, {upper})" if upper is not None else ">= 0"
             raise ValueError(f"demo {what} indices must be {allowed}, got range [{values.min()}, {values.max()}]")
+    term = None if terminated is None else check_terminated(terminated, st.shape[0])
     # padding entries are set to 0 so they are always valid gather indices
     st = np.where(m, st, 0)
     ac = np.where(m, ac, 0)
-    return Demos(jnp.asarray(st, jnp.int32), jnp.asarray(ac, jnp.int32), jnp.asarray(m))
+    return Demos(jnp.asarray(st, jnp.int32), jnp.asarray(ac, jnp.int32), jnp.asarray(m), term)
+
+
+def check_terminated(terminated, n_demos: int) -> np.ndarray:
+    """``terminated[demo]`` as a NumPy bool array of one entry per demo (0/1 or bool values), else a
+    ``ValueError`` naming what is wrong."""
+    flags = np.asarray(terminated)
+    if flags.shape != (int(n_demos),):
+        raise ValueError(f"terminated must have one entry per demo, shape ({n_demos},), got {flags.shape}")
+    if flags.size and not (flags.dtype == bool or np.all(np.isin(flags, (0, 1)))):
+        raise ValueError(f"terminated flags must be 0/1 or booleans, got {np.unique(flags)[:5].tolist()}")
+    return flags.astype(bool)
+
+
+def absorbing_states(mdp: TabularMDP) -> np.ndarray:
+    """``absorbing[s]`` (bool): every action keeps ``s`` where it is with probability 1 (within
+    :data:`ROW_SUM_TOL`). These are the world's terminal states (docs/design.md section 21)."""
+    succ = np.asarray(mdp.successors)
+    p = np.asarray(mdp.probs, dtype=np.float64)
+    stay = np.sum(np.where(succ == np.arange(succ.shape[0])[:, None, None], p, 0.0), axis=-1)  # [S, A]
+    return np.all(stay >= 1.0 - ROW_SUM_TOL, axis=1)
+
+
+def check_terminations(demos: Demos, mdp: TabularMDP) -> Demos:
+    """A demo flagged ``terminated`` must end in a state ``mdp`` makes absorbing (``ValueError`` naming the demo
+    and the state otherwise). Returns the demos."""
+    if demos.terminated is None or not np.any(demos.terminated):
+        return demos
+    last = np.asarray(demos.states)[np.arange(demos.n_demos), np.asarray(demos.mask).sum(axis=1) - 1]
+    bad = np.flatnonzero(np.asarray(demos.terminated) & ~absorbing_states(mdp)[last])
+    if bad.size:
+        i = int(bad[0])
+        raise ValueError(
+            f"demo {i} is flagged terminated at state {int(last[i])}, which the world does not treat as terminal "
+            f"(not absorbing; {bad.size} such demo(s))"
+        )
+    return demos
 
 
 def check_demos(demos: Demos, mdp: TabularMDP) -> Demos:
-    """Validate ``demos`` against ``mdp`` (index ranges); returns the demos."""
-    return make_demos(demos.states, demos.actions, demos.mask, n_states=mdp.n_states, n_actions=mdp.n_actions)
+    """Validate ``demos`` against ``mdp`` (index ranges, and terminations at absorbing states); returns the
+    demos."""
+    demos = make_demos(
+        demos.states,
+        demos.actions,
+        demos.mask,
+        n_states=mdp.n_states,
+        n_actions=mdp.n_actions,
+        terminated=demos.terminated,
+    )
+    return check_terminations(demos, mdp)
 
 
 def check_demo_dynamics(demos: Demos, mdp: TabularMDP) -> Demos:
@@ -318,7 +378,7 @@ def check_demo_dynamics(demos: Demos, mdp: TabularMDP) -> Demos:
         Naming the first impossible step (demo, step, states and action) and how many there are.
     """
     demos = check_demos(demos, mdp)
-    states, actions, mask = (np.asarray(x) for x in demos)
+    states, actions, mask = (np.asarray(x) for x in demos[:3])
     if states.shape[1] < 2:
         return demos
     s, a, nxt = states[:, :-1], actions[:, :-1], states[:, 1:]

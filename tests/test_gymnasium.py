@@ -126,7 +126,7 @@ def test_rollout_steps_the_real_env_and_is_reproducible(lake):
     assert a.n_demos == 20 and a.lengths.min() >= 1 and a.lengths.max() <= 100
     # every recorded step is possible under the world's dynamics
     t = dense_transitions(world.mdp)
-    st, ac, m = (np.asarray(x) for x in a)
+    st, ac, m = (np.asarray(x) for x in a[:3])
     for i in range(a.n_demos):
         for k in range(int(m[i].sum()) - 1):
             assert t[st[i, k], ac[i, k], st[i, k + 1]] > 0

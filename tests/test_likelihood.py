@@ -93,7 +93,7 @@ def worlds(x64, random_dense):
 def _assert_valid(mdp, demos: Demos) -> None:
     """Every demonstrated transition has positive probability under the dense dynamics."""
     t = dense_transitions(mdp)
-    s, a, m = (np.asarray(x) for x in demos)
+    s, a, m = (np.asarray(x) for x in demos[:3])
     step = m[:, 1:]
     assert (t[s[:, :-1], a[:, :-1], s[:, 1:]][step] > 0).all()
 
@@ -124,7 +124,7 @@ def np_boltzmann(t: np.ndarray, r: np.ndarray, gamma: float, temperature: float)
 
 
 def _np_demos(demos: Demos):
-    s, a, m = (np.asarray(x) for x in demos)
+    s, a, m = (np.asarray(x) for x in demos[:3])
     return s, a, m.sum(axis=1)
 
 
@@ -271,7 +271,7 @@ def test_batched_gradient_with_demo_subsets(worlds, name):
     emp, starts = weighted_counts(counts, jnp.asarray(weights))
     g, log_g = _maxent_gradient(mdp, rewards, emp, starts)
     assert g.shape == (n_states, len(SUBSETS)) and log_g.shape == (len(SUBSETS),)
-    states, actions, mask = (np.asarray(x) for x in demos)
+    states, actions, mask = (np.asarray(x) for x in demos[:3])
     for b, rows in enumerate(SUBSETS):
         sub = make_demos(states[rows], actions[rows], mask[rows])
         g_b, log_g_b = analytic(mdp, rewards[:, b], sub)
@@ -289,7 +289,7 @@ def test_padding_does_not_change_the_likelihood(worlds):
     mdp, r, demos = w["mdp"], w["reward"], w["demos"]
     rows = [3, 7]
     assert list(demos.lengths[rows]) == [1, 2]
-    states, actions, mask = (np.asarray(x) for x in demos)
+    states, actions, mask = (np.asarray(x) for x in demos[:3])
     padded = make_demos(states[rows], actions[rows], mask[rows])
     trimmed = make_demos(states[rows, :2], actions[rows, :2], mask[rows, :2])
     g_p, log_g_p = analytic(mdp, r, padded)
@@ -310,7 +310,7 @@ def test_causal_log_density_matches_numpy_loop(worlds, name, discount):
     assert model == pytest.approx(direct, rel=0, abs=TOL)
     assert model == pytest.approx(expected, rel=0, abs=TOL)
     # the padding is masked: changing padded actions changes nothing
-    s, a, m = (np.asarray(x) for x in demos)
+    s, a, m = (np.asarray(x) for x in demos[:3])
     scrambled = Demos(jnp.asarray(s), jnp.asarray(np.where(m, a, (a + 1) % mdp.n_actions)), jnp.asarray(m))
     assert autodiff(mdp, r, scrambled, "causal", discount)[0] == pytest.approx(model, rel=0, abs=TOL)
 

@@ -25,7 +25,7 @@ from psirl.demos import (  # noqa: E402
     to_trajectories,
 )
 from psirl.envs.gymnasium import make_world  # noqa: E402
-from psirl.episodes import Trajectory  # noqa: E402
+from psirl.episodes import Trajectory, recorded_lengths  # noqa: E402
 from psirl.io import save_world  # noqa: E402
 
 
@@ -69,7 +69,15 @@ def test_dataset_made_by_the_data_collector_reads_back_exactly(datasets, lake):
         assert bool(episode.terminations[-1] or episode.truncations[-1])
         np.testing.assert_array_equal(np.asarray(demos.states)[i, :length], episode.observations[:-1])
         np.testing.assert_array_equal(np.asarray(demos.actions)[i, :length], episode.actions)
-        assert int(np.asarray(demos.mask)[i].sum()) == length
+        # a terminated episode keeps its terminal state, padded to the horizon; a truncated one adds nothing
+        assert bool(demos.terminated[i]) == bool(episode.terminations[-1])
+        assert recorded_lengths(demos)[i] == length
+        steps = int(np.asarray(demos.mask)[i].sum())
+        if episode.terminations[-1]:
+            assert steps == demos.horizon > length
+            assert np.all(np.asarray(demos.states)[i, length:] == episode.observations[-1])
+        else:
+            assert steps == length
     # the same episodes rollout records with the same key (the collector is a transparent wrapper)
     env = gymnasium.wrappers.TimeLimit(gymnasium.make("FrozenLake-v1"), max_episode_steps=20)
     same = rollout(jax.random.key(0), env, _uniform(lake), 12, 20)
@@ -121,21 +129,30 @@ def test_minari_demos_through_the_command_line(datasets, lake, capsys):
 class _ImitationTrajectory:
     """Shaped as imitation's TrajectoryWithRew (obs, acts, infos, terminal, rews), without importing it."""
 
-    def __init__(self, obs, acts):
+    def __init__(self, obs, acts, terminal=False):
         self.obs, self.acts = np.asarray(obs), np.asarray(acts)
-        self.infos, self.terminal, self.rews = None, True, np.zeros(len(acts))
+        self.infos, self.terminal, self.rews = None, terminal, np.zeros(len(acts))
 
 
 def test_imitation_shaped_trajectories_round_trip(lake):
-    trajs = [_ImitationTrajectory([0, 4, 8], [1, 1]), _ImitationTrajectory([0, 1], [2])]
+    trajs = [
+        _ImitationTrajectory([0, 4, 8], [1, 1]),
+        _ImitationTrajectory([0, 1], [2]),
+        _ImitationTrajectory([0, 1, 2, 6, 10, 14, 15], [2, 2, 1, 1, 1, 2], terminal=True),  # into the goal
+    ]
     demos = from_trajectories(trajs, world=lake)
-    np.testing.assert_array_equal(np.asarray(demos.states), [[0, 4], [0, 0]])
-    np.testing.assert_array_equal(np.asarray(demos.mask), [[1, 1], [1, 0]])
+    # horizon 7: the terminated demo's 6 steps and its terminal state (15), visited once
+    np.testing.assert_array_equal(
+        np.asarray(demos.states), [[0, 4, 0, 0, 0, 0, 0], [0, 0, 0, 0, 0, 0, 0], [0, 1, 2, 6, 10, 14, 15]]
+    )
+    np.testing.assert_array_equal(np.asarray(demos.mask).sum(axis=1), [2, 1, 7])
+    np.testing.assert_array_equal(demos.terminated, [False, False, True])
     back = to_trajectories(demos, final_observations(trajs))
     assert all(isinstance(t, Trajectory) for t in back)
     for a, b in zip(back, trajs, strict=True):
         np.testing.assert_array_equal(a.obs, b.obs)
         np.testing.assert_array_equal(a.acts, b.acts)
+        assert a.terminal == b.terminal  # the round trip keeps the flag
     again = from_trajectories(back, world=lake)
     for x, y in zip(again, demos, strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
@@ -147,6 +164,7 @@ def test_imitation_shaped_trajectories_round_trip(lake):
         (_ImitationTrajectory([0, 4], [1, 1]), "2 obs and 2 acts"),
         (_ImitationTrajectory([0, 15], [1]), "cannot lead to the final observation 15"),
         (_ImitationTrajectory([0, 99], [1]), "final observation 99 is out of range"),
+        (_ImitationTrajectory([0, 4, 8], [1, 1], terminal=True), "flagged terminated at state 8, which the world"),
         ((0, 1), "has no 'obs' and 'acts'"),
     ],
 )

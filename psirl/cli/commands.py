@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from psirl.cli.methods import FIT_METHODS, first_stage_from_tree
-from psirl.cli.options import UsageError, check_world_fits_result, log_progress
+from psirl.cli.options import UsageError, check_world_fits_result, log_progress, note_termination
 from psirl.jsonsafe import jsonsafe
 
 __all__ = [
@@ -193,6 +193,7 @@ def _load_world_and_demos(world_path: Path, demos_path: Path):
         demos = check_demo_dynamics(demos, world.mdp)
     except ValueError as err:
         raise ValueError(f"demos {demos_path} do not fit world {world_path}: {err}") from None
+    note_termination(demos, world, demos_path)
     return world, demos
 
 

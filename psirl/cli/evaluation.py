@@ -20,7 +20,7 @@ import json
 import math
 from pathlib import Path
 
-from psirl.cli.options import UsageError, add_seed, check_world_fits_result, log_progress
+from psirl.cli.options import UsageError, add_seed, check_world_fits_result, log_progress, note_termination
 from psirl.cli.user_worlds import has_true_reward
 
 __all__ = [
@@ -116,6 +116,7 @@ def load_heldout(path: Path, world, world_path):
         check_demo_dynamics(demos, world.mdp)
     except ValueError as err:
         raise ValueError(f"demos {path} do not fit world {world_path}: {err}") from None
+    note_termination(demos, world, path)
     return demos
 
 

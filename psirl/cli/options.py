@@ -121,6 +121,18 @@ def log_progress(args: argparse.Namespace, message: str) -> None:
         print(message, file=sys.stderr)
 
 
+def note_termination(demos, world, path) -> None:
+    """Print :func:`psirl.episodes.termination_note`'s one-line note (demos that do not record which episodes
+    terminated, on a world with terminal states) to stderr, naming the demos file."""
+    import sys
+
+    from psirl.episodes import termination_note
+
+    note = termination_note(demos, world)
+    if note is not None:
+        print(f"{path}: {note}", file=sys.stderr)
+
+
 def one_line(err: BaseException) -> str:
     """An exception as one line of text (``KeyError`` says which entry is missing)."""
     text = f"missing entry {err}" if isinstance(err, KeyError) else str(err) or type(err).__name__
