@@ -6,7 +6,7 @@ A recorded episode is ``L`` steps: observations ``obs[0..L]`` (``L + 1`` of them
 last action) and actions ``acts[0..L-1]``. A demo keeps the ``L`` (observation, action) pairs. The final
 observation is checked; if the episode **terminated** there (a terminal, absorbing state of the world, or an
 explicit flag) the demo keeps it, padded up to the demos' horizon, and if it was **truncated** it adds nothing
-(docs/design.md section 21). :mod:`psirl.demos` re-exports
+(docs/design.md section 14). :mod:`psirl.demos` re-exports
 every public name here.
 """
 
@@ -63,7 +63,7 @@ def from_episodes(
     ``actions`` (the final observation recorded too) is accepted; its last entry, in which no action was taken,
     is checked like every other (its range, and with ``world`` that the last step can reach it).
 
-    Episodes that end (docs/design.md section 21):
+    Episodes that end (docs/design.md section 14):
 
     - **terminated**: the final observation is a terminal (absorbing) state of ``world``, or the episode's
       flag (``terminated[i]``, or its mapping's ``"terminated"``, as gymnasium's, Minari's and imitation's) says

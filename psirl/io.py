@@ -105,7 +105,7 @@ def load_world(path) -> World:
 def demos_dataset(demos: Demos) -> xr.Dataset:
     """Demos as a Dataset with dims ``(demo, step)`` (also the ``observed_data`` group of results), with
     ``terminated[demo]`` (int8 0/1: the demo's episode ended in a terminal state, kept as padding; docs/design.md
-    section 21) when the demos record it."""
+    section 14) when the demos record it."""
     ds = xr.Dataset(
         {
             "states": (("demo", "step"), np.asarray(demos.states, dtype=np.int32)),

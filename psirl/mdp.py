@@ -79,7 +79,7 @@ class Demos(NamedTuple):
 
     ``terminated[n]`` (bool, NumPy) says which demos come from episodes that ended in a terminal (absorbing)
     state of the world: such a demo keeps that state and is padded with it, as valid steps, up to the demos'
-    horizon (docs/design.md section 21), so every likelihood scores having entered it. ``None`` means not
+    horizon (docs/design.md section 14), so every likelihood scores having entered it. ``None`` means not
     recorded (demos files written before psirl recorded it). Likelihoods never read the flag: the padding is
     in ``states`` / ``mask``; the flag lets a round trip to episodes drop the padding again.
     """
@@ -331,7 +331,7 @@ def check_terminated(terminated, n_demos: int) -> np.ndarray:
 
 def absorbing_states(mdp: TabularMDP) -> np.ndarray:
     """``absorbing[s]`` (bool): every action keeps ``s`` where it is with probability 1 (within
-    :data:`ROW_SUM_TOL`). These are the world's terminal states (docs/design.md section 21)."""
+    :data:`ROW_SUM_TOL`). These are the world's terminal states (docs/design.md section 14)."""
     succ = np.asarray(mdp.successors)
     p = np.asarray(mdp.probs, dtype=np.float64)
     stay = np.sum(np.where(succ == np.arange(succ.shape[0])[:, None, None], p, 0.0), axis=-1)  # [S, A]

@@ -9,6 +9,7 @@ from pathlib import Path
 
 from psirl import __version__
 from psirl.choices import EXPERTS, INTENT_KINDS, OBJECTWORLD_FEATURES, OBJECTWORLD_PRESETS
+from psirl.cli.bound import add_bound_parser
 from psirl.cli.commands import (
     FOUNDATION_METRICS,
     cmd_demos,
@@ -264,6 +265,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_split_parser(commands, [quiet])
     add_compare_fits_parser(commands, [quiet])
+    add_bound_parser(commands, [quiet])
 
     for register in _plugin_commands():
         register(commands, [quiet])

@@ -1,0 +1,177 @@
+"""High-confidence bounds on a policy's loss under a reward distribution (docs/design.md section 9, "Bounds").
+
+Brown & Niekum (AAAI 2018): each reward draw ``r_d`` gives the policy's loss, its expected value difference
+under that draw; the alpha-quantile of the losses over the draws (value at risk) is bounded above, with
+confidence ``1 - delta``, by an order statistic of the losses.
+
+- ``r_d <- r_d / (max_s r_d - min_s r_d)``: EVD ignores a shift and is linear in scale, so the loss is in
+  "reward ranges" and draws of any scale are comparable. A draw of zero range has loss 0 (and is counted).
+- ``loss_d = mean_s [V*_{r_d}(s) - V^pi_{r_d}(s)]``: psirl's EVD mean (:mod:`psirl.metrics`) of the policy
+  ``pi[s, a]`` under ``r_d``, with ``V*`` the exact value of the greedy policy of value iteration (as EVD's).
+- ``var``: the ``k``-th smallest loss, ``k = ceil(alpha D)``.
+- ``upper``: the ``k'``-th smallest loss, ``k'`` the smallest integer with ``binom.cdf(k' - 1, D, alpha) >=
+  1 - delta``: if the draws are i.i.d. from the distribution, ``P(alpha-quantile <= upper) >= 1 - delta``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from psirl.mdp import TabularMDP
+from psirl.planning import greedy_policy, policy_evaluation, value_iteration
+
+__all__ = [
+    "BOUND_BLOCK",
+    "PolicyLosses",
+    "Bound",
+    "normalise_ranges",
+    "policy_losses",
+    "order_statistic_index",
+    "var_bound",
+    "check_policy",
+    "check_level",
+]
+
+#: Draws per compiled loss evaluation (value iteration and two policy evaluations per draw); larger sets run
+#: in blocks of this size, so memory stays bounded and one compilation serves every block.
+BOUND_BLOCK = 256
+
+
+class PolicyLosses(NamedTuple):
+    """``loss[D]`` of a policy under each reward draw (in reward ranges) and how many draws had zero range."""
+
+    loss: np.ndarray
+    zero_range_draws: int
+
+
+class Bound(NamedTuple):
+    """``var`` (the alpha-quantile of the losses), ``upper`` (its ``1 - delta`` upper bound), the order
+    statistics' ranks ``k`` and ``k_upper`` (1-based) and the number of draws."""
+
+    var: float
+    upper: float
+    k: int
+    k_upper: int
+    n_draws: int
+
+
+def check_level(value, name: str) -> float:
+    """``value`` as a float in the open interval (0, 1), else a ``ValueError`` naming ``name`` and the value."""
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number in (0, 1), got {value!r}") from None
+    if not (math.isfinite(x) and 0.0 < x < 1.0):
+        raise ValueError(f"{name} must be in (0, 1), got {value!r}")
+    return x
+
+
+def check_policy(policy, n_states: int, n_actions: int, *, atol: float = 1e-5) -> np.ndarray:
+    """``policy[s, a]`` as float64 if it has shape ``[S, A]``, finite non-negative entries and rows summing to 1
+    (within ``atol``), else a ``ValueError`` naming what is wrong."""
+    pi = np.asarray(policy, dtype=np.float64)
+    if pi.shape != (int(n_states), int(n_actions)):
+        raise ValueError(f"policy must have shape [{n_states}, {n_actions}] (states x actions), got {pi.shape}")
+    if not np.all(np.isfinite(pi)):
+        raise ValueError("policy has NaN or inf entries")
+    if pi.min() < 0:
+        s = int(np.argwhere(pi < 0)[0][0])
+        raise ValueError(f"policy has negative entries (first in state {s})")
+    sums = pi.sum(axis=1)
+    bad = np.flatnonzero(np.abs(sums - 1.0) > atol)
+    if bad.size:
+        raise ValueError(f"policy rows must sum to 1: row {int(bad[0])} sums to {sums[bad[0]]:.6g}")
+    return pi
+
+
+def normalise_ranges(rewards) -> tuple[np.ndarray, np.ndarray]:
+    """``(r / (max r - min r), zero)`` per draw ``rewards[D, S]``; a draw of zero range (``zero[d]``) stays 0."""
+    r = np.asarray(rewards, dtype=np.float64)
+    span = r.max(axis=1) - r.min(axis=1)
+    zero = ~(span > 0)
+    scaled = np.where(zero[:, None], 0.0, (r - r.min(axis=1, keepdims=True)) / np.where(zero, 1.0, span)[:, None])
+    return scaled, zero
+
+
+@jax.jit
+def _losses_block(mdp: TabularMDP, rewards, policy):
+    """``mean_s [V*_r - V^pi_r]`` per column of ``rewards[S, B]``: V* is the value of VI's greedy policy."""
+    _, q = value_iteration(mdp, rewards)
+    v_star = policy_evaluation(mdp, rewards, greedy_policy(q))
+    v_pi = policy_evaluation(mdp, rewards, policy[:, :, None])
+    return (v_star - v_pi).mean(axis=0)
+
+
+def policy_losses(mdp: TabularMDP, rewards, policy) -> PolicyLosses:
+    """The loss of ``policy[s, a]`` under each reward draw ``rewards[D, S]`` (module docstring).
+
+    Parameters
+    ----------
+    mdp : TabularMDP
+        The world's dynamics (``successors[s, a, k]``, ``probs[s, a, k]``, ``discount``).
+    rewards : float[D, S]
+        Reward draws ``r_d[s]``; each is scaled to unit range first.
+    policy : float[S, A]
+        Action probabilities ``pi(a | s)``, rows summing to 1.
+
+    Returns
+    -------
+    PolicyLosses
+        ``loss[D]`` (float64 NumPy; 0 for a draw of zero range) and the number of such draws.
+    """
+    r = np.asarray(rewards)
+    if r.ndim != 2 or r.shape[1] != mdp.n_states or r.shape[0] == 0:
+        raise ValueError(f"rewards must have shape [n_draws >= 1, {mdp.n_states}], got {r.shape}")
+    if not np.all(np.isfinite(r)):
+        raise ValueError("reward draws contain NaN or inf")
+    pi = jnp.asarray(check_policy(policy, mdp.n_states, mdp.n_actions), mdp.probs.dtype)
+    scaled, zero = normalise_ranges(r)
+    n = scaled.shape[0]
+    size = min(BOUND_BLOCK, n)
+    padded = np.concatenate([scaled, np.repeat(scaled[-1:], (-n) % size, axis=0)])
+    parts = [
+        np.asarray(_losses_block(mdp, jnp.asarray(padded[i : i + size].T, mdp.probs.dtype), pi), np.float64)
+        for i in range(0, len(padded), size)
+    ]
+    loss = np.concatenate(parts)[:n]
+    loss = np.where(zero, 0.0, loss)
+    return PolicyLosses(loss, int(zero.sum()))
+
+
+def order_statistic_index(n_draws: int, alpha: float, delta: float) -> int:
+    """The 1-based rank ``k'`` of the bound: the smallest ``k'`` in ``1..D`` with ``binom.cdf(k' - 1, D, alpha) >=
+    1 - delta``; a ``ValueError`` naming the number of draws needed when ``D`` draws are too few."""
+    from scipy import stats
+
+    alpha, delta = check_level(alpha, "alpha"), check_level(delta, "delta")
+    n = int(n_draws)
+    cdf = stats.binom.cdf(np.arange(n), n, alpha)  # cdf[j] = P(Binomial(D, alpha) <= j), j = k' - 1
+    ok = np.flatnonzero(cdf >= 1.0 - delta)
+    if ok.size == 0:
+        # the bound needs alpha^D <= delta (k' = D): D >= log(delta) / log(alpha)
+        needed = math.ceil(math.log(delta) / math.log(alpha))
+        while stats.binom.cdf(needed - 1, needed, alpha) < 1.0 - delta:
+            needed += 1
+        raise ValueError(
+            f"{n} reward draws are too few for an alpha={alpha:g}, delta={delta:g} bound: it needs at least "
+            f"{needed} draws"
+        )
+    return int(ok[0]) + 1
+
+
+def var_bound(losses, alpha: float = 0.95, delta: float = 0.05) -> Bound:
+    """``(var, upper)`` of ``losses[D]`` (module docstring): ``var`` is the ``ceil(alpha D)``-th smallest loss,
+    ``upper`` the ``k'``-th (:func:`order_statistic_index`)."""
+    x = np.sort(np.asarray(losses, dtype=np.float64))
+    if x.ndim != 1 or x.size == 0:
+        raise ValueError(f"losses must be a non-empty vector, got shape {x.shape}")
+    alpha, delta = check_level(alpha, "alpha"), check_level(delta, "delta")
+    n = x.size
+    k = max(1, math.ceil(alpha * n - 1e-9))  # 0.95 * 100 is 95.00000000000001 in floating point
+    k_upper = order_statistic_index(n, alpha, delta)
+    return Bound(float(x[k - 1]), float(x[k_upper - 1]), k, k_upper, n)

@@ -1,0 +1,174 @@
+"""``psirl bound WORLD RESULT``: a high-confidence bound on a policy's loss under a result's reward draws
+(:mod:`psirl.bounds`)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from psirl.cli.options import check_world_fits_result
+from psirl.jsonsafe import jsonsafe
+
+__all__ = ["BOUND_KEYS", "add_bound_parser", "cmd_bound", "bound_of_result", "policy_of"]
+
+#: The keys of ``psirl bound --json``, in order.
+BOUND_KEYS = ("n_draws", "loss_mean", "var", "upper", "true_loss", "within_bound", "alpha", "delta", "zero_range_draws")
+
+#: Results with fewer draws than this are point estimates (one draw).
+_POINT = 1
+
+
+def _level(name: str):
+    from psirl.bounds import check_level
+
+    def parse(text: str) -> float:
+        try:
+            return check_level(text, name)
+        except ValueError as err:
+            raise argparse.ArgumentTypeError(str(err)) from None
+
+    return parse
+
+
+def add_bound_parser(commands, parents) -> None:
+    """Register ``psirl bound``."""
+    bound = commands.add_parser(
+        "bound",
+        parents=parents,
+        help="bound a policy's loss (EVD in reward ranges) under a result's reward draws",
+        description="A 1 - delta upper bound on the alpha-quantile (value at risk) of a policy's loss over the "
+        "reward draws a result stores (Brown & Niekum 2018; docs/design.md section 9). The loss under a draw is "
+        "the policy's EVD mean with the draw scaled to unit range. By default the policy is the optimal policy of "
+        "the result's headline reward.",
+    )
+    bound.add_argument("world", type=Path, help="world file")
+    bound.add_argument("result", type=Path, help="result file with reward draws (BIRL, SIRL, DSIRL)")
+    bound.add_argument(
+        "--policy",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="the policy to bound: another result file (its headline reward's optimal policy) or an NPZ with an "
+        "array 'policy' [S, A] whose rows sum to 1 (default: RESULT's own)",
+    )
+    bound.add_argument("--alpha", type=_level("alpha"), default=0.95, help="quantile of the loss (default 0.95)")
+    bound.add_argument("--delta", type=_level("delta"), default=0.05, help="1 - confidence (default 0.05)")
+    bound.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    bound.set_defaults(command=cmd_bound)
+
+
+def _headline_policy(world, tree) -> np.ndarray:
+    """The optimal policy ``pi[s, a]`` (one-hot, VI's greedy actions) of a result's headline reward."""
+    import jax.numpy as jnp
+
+    from psirl.heldout import representative_reward
+    from psirl.planning import greedy_policy, policy_matrix, value_iteration
+
+    reward = representative_reward(tree)
+    if reward.shape != (world.mdp.n_states,):
+        raise ValueError(f"result reward has shape {reward.shape} but the world has {world.mdp.n_states} states")
+    if not np.all(np.isfinite(reward)):
+        raise ValueError("result's headline reward contains NaN or inf")
+    _, q = value_iteration(world.mdp, jnp.asarray(reward, world.mdp.probs.dtype))
+    return np.asarray(policy_matrix(greedy_policy(q), world.mdp.n_actions), np.float64)
+
+
+def policy_of(world, path: Path, world_path) -> tuple[np.ndarray, str]:
+    """``(policy[S, A], description)`` from ``--policy FILE``: an NPZ with ``policy``, or a result file."""
+    from psirl.bounds import check_policy
+
+    if not path.is_file():
+        raise FileNotFoundError(f"policy file not found: {path}")
+    if path.suffix.lower() == ".npz":
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                if "policy" not in data.files:
+                    raise ValueError(f"policy file {path} has no array 'policy' (found {sorted(data.files)})")
+                pi = data["policy"]
+        except (OSError, EOFError, zipfile.BadZipFile) as err:
+            raise ValueError(f"cannot read policy file {path}: not a valid .npz file ({err})") from None
+        try:
+            return check_policy(pi, world.mdp.n_states, world.mdp.n_actions), f"NPZ policy {path}"
+        except ValueError as err:
+            raise ValueError(f"policy file {path}: {err}") from None
+    from psirl.irl.gpirl_io import result_on_world
+    from psirl.results import load_result
+
+    other = result_on_world(load_result(path), world)
+    check_world_fits_result(world, other, world_path, path)
+    return _headline_policy(world, other), f"optimal policy of {path}'s headline reward"
+
+
+def _draws(tree) -> np.ndarray:
+    """The result's reward draws ``[D, S]`` (its ``rewards`` group), refusing a point estimate."""
+    from psirl.results import reward_draws_array
+
+    draws = reward_draws_array(tree)
+    flat = draws.reshape(-1, draws.shape[-1])
+    if flat.shape[0] <= _POINT:
+        label = tree.attrs.get("method", "this method")
+        raise ValueError(
+            f"{label} result has no reward draws (a point estimate: one draw); bound a result with draws "
+            "(BIRL, SIRL, DSIRL)"
+        )
+    return flat
+
+
+def bound_of_result(world, tree, policy, *, alpha: float = 0.95, delta: float = 0.05) -> dict:
+    """The bound's figures (:data:`BOUND_KEYS`) of ``policy[S, A]`` under a result's draws in ``world``;
+    ``true_loss`` and ``within_bound`` are ``None`` when the world has no true reward."""
+    from psirl.bounds import policy_losses, var_bound
+    from psirl.cli.user_worlds import has_true_reward
+
+    losses = policy_losses(world.mdp, _draws(tree), policy)
+    bound = var_bound(losses.loss, alpha, delta)
+    true_loss = within = None
+    if has_true_reward(world):
+        true_loss = float(policy_losses(world.mdp, np.asarray(world.true_reward)[None], policy).loss[0])
+        within = bool(true_loss <= bound.upper)
+    return {
+        "n_draws": bound.n_draws,
+        "loss_mean": float(losses.loss.mean()),
+        "var": bound.var,
+        "upper": bound.upper,
+        "true_loss": true_loss,
+        "within_bound": within,
+        "alpha": float(alpha),
+        "delta": float(delta),
+        "zero_range_draws": losses.zero_range_draws,
+    }
+
+
+def cmd_bound(args: argparse.Namespace) -> int:
+    """``psirl bound``: print the bound (a table, or ``--json``); writes nothing."""
+    from psirl.io import load_world
+    from psirl.irl.gpirl_io import result_on_world
+    from psirl.results import load_result
+
+    world = load_world(args.world)
+    tree = result_on_world(load_result(args.result), world)
+    check_world_fits_result(world, tree, args.world, args.result)
+    draws = _draws(tree)  # refuse a point estimate before any other work
+    del draws
+    if args.policy is None:
+        policy, what = _headline_policy(world, tree), f"optimal policy of {args.result}'s headline reward"
+    else:
+        policy, what = policy_of(world, args.policy, args.world)
+    out = bound_of_result(world, tree, policy, alpha=args.alpha, delta=args.delta)
+    if args.json:
+        print(json.dumps(jsonsafe(out), allow_nan=False))
+        return 0
+    print(f"policy: {what}")
+    print(f"draws: {out['n_draws']} from {args.result} ({out['zero_range_draws']} of zero range: loss 0)")
+    print(f"loss (EVD mean in reward ranges): mean {out['loss_mean']:.6g}")
+    print(f"VaR at alpha {out['alpha']:g}: {out['var']:.6g}")
+    print(f"upper bound (confidence {1 - out['delta']:g}): {out['upper']:.6g}")
+    if out["true_loss"] is None:
+        print(f"true loss: none (world {args.world} has no true reward)")
+    else:
+        print(f"true loss: {out['true_loss']:.6g} ({'within' if out['within_bound'] else 'above'} the bound)")
+    return 0
