@@ -414,6 +414,26 @@ def _report_blocks(config: GymConfig, stats: dict, rows: list[dict], rankings: l
     return blocks
 
 
+def _add_options(parser) -> None:
+    parser.add_argument(
+        "--envs",
+        default=None,
+        help="comma-separated subset of the environments (frozenlake8x8, taxi): a part of the run that fits one "
+        "sitting, in its own --out folder (default: every environment)",
+    )
+
+
+def _apply_options(args, config: GymConfig) -> GymConfig:
+    if getattr(args, "envs", None) is None:
+        return config
+    names = [n.strip() for n in args.envs.split(",") if n.strip()]
+    known = {spec.name: spec for spec in config.envs}
+    unknown = [n for n in names if n not in known]
+    if unknown or not names or len(set(names)) != len(names):
+        raise ValueError(f"--envs must name distinct environments of {', '.join(known)}, got {args.envs!r}")
+    return dataclasses.replace(config, envs=tuple(known[n] for n in names))
+
+
 #: The command line: ``python -m psirl.analysis.gym`` and ``psirl experiment gym``.
 COMMAND = driver.ExperimentCommand(
     __doc__,
@@ -423,6 +443,8 @@ COMMAND = driver.ExperimentCommand(
     out="results/gym",
     full_help="200 demos per environment, every method, full budgets, 3 trials",
     methods=ALL_METHODS,
+    extra_arguments=_add_options,
+    apply_extra_arguments=_apply_options,
 )
 
 

@@ -94,3 +94,15 @@ def test_process_pool_runs_fit_by_fit_with_the_same_numbers(tmp_path):
         ("birl", "lake4", 1),
     ]
     assert len(units) == 12 and [u.method for u in units[-4:]] == ["maxent"] * 4
+
+
+def test_envs_option_runs_a_part_of_the_environments():
+    import argparse
+
+    args = argparse.Namespace(envs="taxi")
+    part = gym._apply_options(args, gym.FULL)
+    assert [spec.name for spec in part.envs] == ["taxi"] and part.envs[0] == gym.FULL.envs[1]
+    assert gym._apply_options(argparse.Namespace(envs=None), gym.FULL) == gym.FULL
+    for bad in ("lake", "taxi,taxi", ","):
+        with pytest.raises(ValueError, match="--envs must name distinct environments of frozenlake8x8, taxi"):
+            gym._apply_options(argparse.Namespace(envs=bad), gym.FULL)
