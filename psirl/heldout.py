@@ -331,12 +331,10 @@ def visitation_distance(mdp: TabularMDP, policy, demos: Demos) -> dict:
 
 
 def representative_reward(tree: xr.DataTree) -> np.ndarray:
-    """The reward a result stands for: the mixture mean's (SIRL/DSIRL), the weighted mean of the components'
-    (EM-MLIRL), else the mean over draws."""
-    for group in ("mixture", "components"):
-        if group in tree.children and "mean_reward" in tree[group].data_vars:
-            return np.asarray(tree[group]["mean_reward"].values)
-    return np.asarray(reward_draws(tree).mean(("chain", "draw")).values)
+    """The reward a result stands for (:func:`psirl.results.headline_reward`)."""
+    from psirl.results import headline_reward
+
+    return headline_reward(tree)[0]
 
 
 def heldout_metrics(

@@ -236,14 +236,11 @@ def grid_image(reward, grid_size: int | None = None) -> np.ndarray:
 
 
 def result_reward(tree: xr.DataTree) -> tuple[np.ndarray, str]:
-    """The reward map to show for a result and its label: the reward of the mixture mean for SIRL/DSIRL
-    (the paper's headline, as ``psirl evaluate``), else the posterior mean of ``rewards/reward``."""
-    if "mixture" in tree.children and "mean_reward" in tree["mixture"].data_vars:
-        return np.asarray(tree["mixture"]["mean_reward"].values), "reward of the mixture mean"
-    from psirl.results import reward_draws
+    """The reward map to show for a result and its label (:func:`psirl.results.headline_reward`, as
+    ``psirl evaluate``)."""
+    from psirl.results import headline_reward
 
-    reward = reward_draws(tree)
-    return np.asarray(reward.mean(("chain", "draw")).values).reshape(-1), "posterior mean reward"
+    return headline_reward(tree)
 
 
 def plot_reward(

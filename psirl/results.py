@@ -54,6 +54,7 @@ __all__ = [
     "weight_draws",
     "reward_draws_array",
     "mean_reward",
+    "headline_reward",
     "is_mcmc",
 ]
 
@@ -259,6 +260,27 @@ def reward_draws_array(tree: xr.DataTree) -> np.ndarray:
     ``[chain, draw, state]``."""
     posterior_group(tree)
     return per_draw(reward_draws(tree), "rewards/reward")
+
+
+def headline_reward(tree: xr.DataTree) -> tuple[np.ndarray, str]:
+    """The reward a result stands for, and its label: the one rule that ``psirl evaluate``, held-out scores,
+    bounds and figures all use.
+
+    - SIRL / DSIRL: the reward of the mixture mean (``mixture/mean_reward``, the paper's headline);
+    - EM-MLIRL: the weight-averaged reward of its components (``components/mean_reward``);
+    - a bootstrapped point fit: the point fit's own reward (``point/reward``; its ``rewards`` are the
+      bootstrap refits);
+    - otherwise the mean of ``rewards/reward`` over chains and draws (a point fit's single draw, BIRL's
+      posterior mean).
+    """
+    if "mixture" in tree.children and "mean_reward" in tree["mixture"].data_vars:
+        return np.asarray(tree["mixture"]["mean_reward"].values), "reward of the mixture mean"
+    if "components" in tree.children and "mean_reward" in tree["components"].data_vars:
+        return np.asarray(tree["components"]["mean_reward"].values), "weighted mean of the components' rewards"
+    if "point" in tree.children and "reward" in tree["point"].data_vars:
+        return np.asarray(tree["point"]["reward"].values), "point fit's reward (its draws: bootstrap refits)"
+    draws = reward_draws(tree)
+    return np.asarray(draws.mean(("chain", "draw")).values).reshape(-1), "posterior mean reward"
 
 
 def mean_reward(tree: xr.DataTree) -> np.ndarray:

@@ -251,20 +251,15 @@ def _warn_divergence(tree) -> None:
 def evaluate_result(world, tree) -> dict:
     """Metrics of a result DataTree's reward in ``world``.
 
-    The reward evaluated is the posterior mean of ``rewards/reward`` over ``(chain, draw)`` (the single
-    draw of a point fit). Returns the foundation keys :data:`FOUNDATION_METRICS` from
-    :func:`psirl.metrics.evaluate_reward`, plus whatever the result method's ``FitMethod.evaluate`` adds.
+    The reward evaluated is the result's headline (:func:`psirl.results.headline_reward`: the mixture mean's for
+    SIRL/DSIRL, the point fit's, or the posterior mean of ``rewards/reward``). Returns the foundation keys
+    :data:`FOUNDATION_METRICS` from :func:`psirl.metrics.evaluate_reward`, plus whatever the result method's
+    ``FitMethod.evaluate`` adds.
     """
     from psirl.metrics import evaluate_reward
-    from psirl.results import reward_draws
+    from psirl.results import headline_reward
 
-    draws = reward_draws(tree)
-    if "mixture" in tree.children:  # SIRL / DSIRL: the paper's headline is the mixture mean's reward
-        reward = tree["mixture"]["mean_reward"].values
-    elif "components" in tree.children:  # EM-MLIRL: the weighted mean of its components' rewards
-        reward = tree["components"]["mean_reward"].values
-    else:
-        reward = draws.mean(("chain", "draw")).values
+    reward = headline_reward(tree)[0]
     if reward.shape != (world.mdp.n_states,):
         raise ValueError(f"result reward has shape {reward.shape} but the world has {world.mdp.n_states} states")
     metrics = evaluate_reward(world.mdp, world.true_reward, reward)

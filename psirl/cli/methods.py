@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from psirl.cli.evaluation import add_select_arguments, components_list, select_components
-from psirl.cli.options import hidden_sizes, int_at_least
+from psirl.cli.options import hidden_sizes, int_at_least, log_progress
 from psirl.config import add_arguments, from_args
 
 __all__ = ["FIT_METHODS", "FitMethod", "first_stage_from_tree"]
@@ -41,6 +41,15 @@ def _add_point_fit_arguments(parser: argparse.ArgumentParser, *, defaults=None) 
         "gradient steps of 0.01 (options set to other values than their defaults still apply)",
     )
     add_arguments(parser, PointFitConfig, defaults=defaults)
+    parser.add_argument(
+        "--bootstrap",
+        type=int_at_least(2),
+        default=None,
+        metavar="B",
+        help="also refit on B resamples of the demos (with replacement, keyed by --seed): the result keeps the "
+        "point fit as its headline and the B refits as its reward draws (for psirl bound, EVD over draws, held-out "
+        "lpd); all B in one compiled batch",
+    )
 
 
 def _add_hidden(parser: argparse.ArgumentParser, default: tuple[int, ...], what: str) -> None:
@@ -88,33 +97,59 @@ def _fit_and_warn(fit, *args, **kwargs):
     return result
 
 
+def _with_bootstrap(args, world, demos, tree, config, model):
+    """``tree`` with ``--bootstrap B`` refits (:func:`psirl.irl.bootstrap.bootstrap_point`), or as it is."""
+    if getattr(args, "bootstrap", None) is None:
+        return tree
+    import jax
+
+    from psirl.irl.bootstrap import bootstrap_point, resample_key
+    from psirl.irl.point_io import bootstrap_datatree
+
+    key = jax.random.key(args.seed)
+    log_progress(args, f"bootstrap: {args.bootstrap} refits on resampled demos ...")
+    boot = bootstrap_point(
+        resample_key(key), world.mdp, world.features, demos, model, config=config, n_boot=args.bootstrap, init_key=key
+    )
+    if not boot.converged.all():
+        print(
+            f"psirl: warning: bootstrap: {int((~boot.converged).sum())} of {args.bootstrap} refits stopped at "
+            "--epochs without meeting --grad-tol",
+            file=sys.stderr,
+        )
+    return bootstrap_datatree(tree, boot, mdp=world.mdp)
+
+
 def _run_maxent(args, world, demos):
     import jax
 
-    from psirl.irl.maxent import fit_maxent
+    from psirl.irl.maxent import fit_maxent, maxent_model
     from psirl.irl.point_io import point_fit_datatree
 
     config = _point_fit_config(args)
     result = _fit_and_warn(fit_maxent, jax.random.key(args.seed), world.mdp, world.features, demos, config=config)
-    return point_fit_datatree(result, demos, seed=args.seed, mdp=world.mdp)
+    tree = point_fit_datatree(result, demos, seed=args.seed, mdp=world.mdp)
+    return _with_bootstrap(args, world, demos, tree, config, maxent_model(world.features, config))
 
 
 def _run_deep_maxent(args, world, demos):
     import jax
 
-    from psirl.irl.maxent import DEEP_MAXENT_CONFIG, fit_deep_maxent
+    from psirl.irl.maxent import DEEP_MAXENT_CONFIG, deep_maxent_model, fit_deep_maxent
     from psirl.irl.point_io import point_fit_datatree
 
+    config = _point_fit_config(args, default=DEEP_MAXENT_CONFIG)
     result = _fit_and_warn(
         fit_deep_maxent,
         jax.random.key(args.seed),
         world.mdp,
         world.features,
         demos,
-        config=_point_fit_config(args, default=DEEP_MAXENT_CONFIG),
+        config=config,
         hidden=args.hidden,
     )
-    return point_fit_datatree(result, demos, seed=args.seed, mdp=world.mdp)
+    tree = point_fit_datatree(result, demos, seed=args.seed, mdp=world.mdp)
+    return _with_bootstrap(args, world, demos, tree, config, deep_maxent_model(world.features, config, args.hidden))
 
 
 def _add_sirl_arguments(parser: argparse.ArgumentParser, *, defaults=None) -> None:

@@ -201,12 +201,27 @@ def _ascend_until_converged(model, unravel, config, mdp, features, empirical, st
     return p, ll, gn, steps
 
 
+def maxent_model(features, config: PointFitConfig) -> rewards.RewardModel:
+    """MaxEnt's reward model: linear in the features, ``w ~ N(0, init_scale^2)`` at the start."""
+    return rewards.linear(jnp.shape(features)[1], init_scale=config.init_scale)
+
+
+def deep_maxent_model(
+    features, config: PointFitConfig, hidden=rewards.DEFAULT_HIDDEN, activation: Any = None
+) -> rewards.RewardModel:
+    """Deep MaxEnt's reward model: an MLP of the features (sigmoid hidden layers by default)."""
+    return rewards.mlp(
+        jnp.shape(features)[1],
+        hidden=tuple(hidden),
+        activation=jax.nn.sigmoid if activation is None else activation,
+        init_scale=config.init_scale,
+    )
+
+
 def fit_maxent(key, mdp, features, demos, *, config: PointFitConfig = PointFitConfig()) -> PointFitResult:
     """MaxEnt IRL with a linear reward ``r = features @ w``, ``w ~ N(0, init_scale^2)`` at the start; trained to
     convergence by default (:class:`PointFitConfig`; the paper's budget: ``PointFitConfig.paper()``)."""
-    n_features = jnp.shape(features)[1]
-    model = rewards.linear(n_features, init_scale=config.init_scale)
-    return fit_point(key, mdp, features, demos, model, config=config, method="maxent")
+    return fit_point(key, mdp, features, demos, maxent_model(features, config), config=config, method="maxent")
 
 
 def fit_deep_maxent(
@@ -222,11 +237,5 @@ def fit_deep_maxent(
     """Deep MaxEnt IRL: the reward is an MLP of the features (sigmoid hidden layers by default); Adam at rate
     0.005 towards convergence by default (:data:`DEEP_MAXENT_CONFIG`; the paper's budget:
     ``PointFitConfig.paper()``)."""
-    n_features = jnp.shape(features)[1]
-    model = rewards.mlp(
-        n_features,
-        hidden=tuple(hidden),
-        activation=jax.nn.sigmoid if activation is None else activation,
-        init_scale=config.init_scale,
-    )
+    model = deep_maxent_model(features, config, hidden, activation)
     return fit_point(key, mdp, features, demos, model, config=config, method="deepmaxent")

@@ -14,7 +14,7 @@ from psirl.io import demos_dataset
 from psirl.mdp import Demos
 from psirl.results import likelihood_scale, posterior_groups, result_root_attrs
 
-__all__ = ["point_fit_datatree"]
+__all__ = ["point_fit_datatree", "bootstrap_datatree"]
 
 
 def point_fit_datatree(result, demos: Demos, *, seed=None, mdp=None) -> xr.DataTree:
@@ -43,4 +43,34 @@ def point_fit_datatree(result, demos: Demos, *, seed=None, mdp=None) -> xr.DataT
             "observed_data": demos_dataset(demos),
         }
     )
+    return tree if mdp is None else attach_log_likelihood(tree, mdp)
+
+
+def bootstrap_datatree(point: xr.DataTree, boot, *, mdp=None) -> xr.DataTree:
+    """A point fit's tree (:func:`point_fit_datatree`) with its bootstrap (:class:`psirl.irl.bootstrap.
+    BootstrapResult`): ``posterior`` / ``rewards`` hold the B refits as one chain of B draws, so bounds, EVD
+    over draws and held-out scores read them as any distribution's; ``point`` keeps the point fit's ``W`` and
+    ``reward`` (the headline, :func:`psirl.results.headline_reward`); ``bootstrap``: each refit's copies of each
+    demo (``counts[demo, draw]``), ``converged[draw]`` and ``steps[draw]``, attrs ``n_boot`` and ``wall_time``.
+    With ``mdp`` the ``log_likelihood`` group is recomputed over the B draws."""
+    tree = point.copy()
+    w = point["posterior"]["W"].values[0, 0]
+    r = point["rewards"]["reward"].values[0, 0]
+    groups = posterior_groups(np.asarray(boot.params)[None], np.asarray(boot.reward)[None])
+    tree["posterior"] = xr.DataTree(groups["posterior"])
+    tree["rewards"] = xr.DataTree(groups["rewards"])
+    tree["point"] = xr.DataTree(xr.Dataset({"W": (("weight",), w), "reward": (("state",), r)}))
+    n_boot = int(np.asarray(boot.reward).shape[0])
+    tree["bootstrap"] = xr.DataTree(
+        xr.Dataset(
+            {
+                "counts": (("demo", "draw"), np.asarray(boot.counts, dtype=np.int32)),
+                "converged": (("draw",), np.asarray(boot.converged, dtype=np.int8)),
+                "steps": (("draw",), np.asarray(boot.steps, dtype=np.int32)),
+            },
+            attrs={"n_boot": n_boot, "wall_time": float(boot.wall_time)},
+        )
+    )
+    if "log_likelihood" in tree.children:
+        del tree["log_likelihood"]
     return tree if mdp is None else attach_log_likelihood(tree, mdp)
