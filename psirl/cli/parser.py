@@ -9,7 +9,6 @@ from pathlib import Path
 
 from psirl import __version__
 from psirl.choices import EXPERTS, INTENT_KINDS, OBJECTWORLD_FEATURES, OBJECTWORLD_PRESETS
-from psirl.cli.bound import add_bound_parser
 from psirl.cli.commands import (
     FOUNDATION_METRICS,
     cmd_demos,
@@ -20,6 +19,7 @@ from psirl.cli.commands import (
     cmd_solutions,
     cmd_world,
 )
+from psirl.cli.decide import add_bound_parser, add_query_parser
 from psirl.cli.evaluation import add_compare_fits_parser, add_split_parser
 from psirl.cli.methods import FIT_METHODS
 from psirl.cli.options import Parser, add_out, add_seed, int_at_least, intent_weights, one_line
@@ -266,6 +266,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_split_parser(commands, [quiet])
     add_compare_fits_parser(commands, [quiet])
     add_bound_parser(commands, [quiet])
+    add_query_parser(commands, [quiet])
 
     for register in _plugin_commands():
         register(commands, [quiet])

@@ -1,5 +1,5 @@
-"""``psirl bound WORLD RESULT``: a high-confidence bound on a policy's loss under a result's reward draws
-(:mod:`psirl.bounds`)."""
+"""Deciding with a result's reward draws: ``psirl bound`` (a high-confidence bound on a policy's loss,
+:mod:`psirl.bounds`) and ``psirl query`` (where to ask the expert next, :mod:`psirl.active`)."""
 
 from __future__ import annotations
 
@@ -10,10 +10,19 @@ from pathlib import Path
 
 import numpy as np
 
-from psirl.cli.options import check_world_fits_result
+from psirl.cli.options import check_world_fits_result, int_at_least
 from psirl.jsonsafe import jsonsafe
 
-__all__ = ["BOUND_KEYS", "add_bound_parser", "cmd_bound", "bound_of_result", "policy_of"]
+__all__ = [
+    "BOUND_KEYS",
+    "add_bound_parser",
+    "cmd_bound",
+    "bound_of_result",
+    "policy_of",
+    "add_query_parser",
+    "cmd_query",
+    "model_beta",
+]
 
 #: The keys of ``psirl bound --json``, in order.
 BOUND_KEYS = ("n_draws", "loss_mean", "var", "upper", "true_loss", "within_bound", "alpha", "delta", "zero_range_draws")
@@ -171,4 +180,55 @@ def cmd_bound(args: argparse.Namespace) -> int:
         print(f"true loss: none (world {args.world} has no true reward)")
     else:
         print(f"true loss: {out['true_loss']:.6g} ({'within' if out['within_bound'] else 'above'} the bound)")
+    return 0
+
+
+# ------------------------------------------------------------------------------------------------------ query
+
+
+def add_query_parser(commands, parents) -> None:
+    """Register ``psirl query``."""
+    query = commands.add_parser(
+        "query",
+        parents=parents,
+        help="the states where a result's reward draws disagree most about the expert's action (active IRL)",
+        description="Score each state by how much the reward draws' Boltzmann policies disagree there: the mean "
+        "over actions of the entropy of a 10-bin histogram on [0, 1] of that action's probability over the draws "
+        "(Lopes, Melo & Montesano 2009; docs/design.md section 9). Prints the K best states to ask the expert about.",
+    )
+    query.add_argument("world", type=Path, help="world file")
+    query.add_argument("result", type=Path, help="result file with reward draws")
+    query.add_argument("--k", type=int_at_least(1), default=5, help="how many states (default 5)")
+    query.add_argument("--json", action="store_true", help='print {"states": [...], "scores": [...]}')
+    query.set_defaults(command=cmd_query)
+
+
+def model_beta(tree) -> float:
+    """The Boltzmann rationality of a result's likelihood: BIRL's ``beta``, else 1."""
+    from psirl.heldout import likelihood_of
+
+    return float(likelihood_of(tree).get("beta", 1.0))
+
+
+def cmd_query(args: argparse.Namespace) -> int:
+    """``psirl query``: the ``--k`` highest-scoring states; writes nothing."""
+    from psirl.active import query_scores, top_states
+    from psirl.io import load_world
+    from psirl.irl.gpirl_io import result_on_world
+    from psirl.results import load_result
+
+    world = load_world(args.world)
+    if args.k > world.mdp.n_states:
+        raise ValueError(f"--k {args.k} is more than the world's {world.mdp.n_states} states")
+    tree = result_on_world(load_result(args.result), world)
+    check_world_fits_result(world, tree, args.world, args.result)
+    draws = _draws(tree)
+    beta = model_beta(tree)
+    states, scores = top_states(query_scores(world.mdp, draws, beta=beta), args.k)
+    if args.json:
+        print(json.dumps({"states": [int(s) for s in states], "scores": [float(v) for v in scores]}))
+        return 0
+    print(f"{len(draws)} reward draws, Boltzmann policies at beta {beta:g}; the {args.k} states to ask about:")
+    for s, v in zip(states, scores, strict=True):
+        print(f"state {int(s):>6}  score {float(v):.6g}")
     return 0
