@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from psirl.mdp import TabularMDP
-from psirl.planning import optimal_q
+from psirl.planning import value_iteration
 
 __all__ = ["QUERY_BINS", "QUERY_BLOCK", "draw_policies", "histogram_entropy", "query_scores", "top_states"]
 
@@ -26,7 +26,7 @@ QUERY_BLOCK = 256
 
 @jax.jit
 def _policies_block(mdp: TabularMDP, rewards, beta):
-    q = optimal_q(mdp, rewards)  # [S, A, B]
+    _, q = value_iteration(mdp, rewards)  # Q*[S, A, B]
     return jax.nn.softmax(beta * q, axis=1)
 
 

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from psirl import rewards
-from psirl.irl.maxent import PointFitConfig, _ascend, _ascend_until_converged
+from psirl.irl.maxent import PointFitConfig, ascend_epochs, ascend_until_converged
 from psirl.likelihood import demo_counts, demo_scale, weighted_counts
 from psirl.mdp import Demos, check_demos, check_features
 
@@ -74,13 +74,13 @@ def _refits(model, unravel, config, mdp, features, empirical, starts, params0, n
     if config.stop_at_grad_tol:
 
         def one(emp, st, steps):
-            p, _, gn, t = _ascend_until_converged(model, unravel, config, mdp, features, emp, st, params0, steps, scale)
+            p, _, gn, t = ascend_until_converged(model, unravel, config, mdp, features, emp, st, params0, steps, scale)
             return p, gn[jnp.maximum(t - 1, 0)], t
 
     else:
 
         def one(emp, st, steps):
-            p, _, gn = _ascend(model, unravel, config, mdp, features, emp, st, params0, steps, scale)
+            p, _, gn = ascend_epochs(model, unravel, config, mdp, features, emp, st, params0, steps, scale)
             return p, gn[-1], jnp.asarray(config.epochs)
 
     return jax.vmap(one)(empirical, starts, n_steps)

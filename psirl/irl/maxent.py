@@ -44,6 +44,10 @@ __all__ = [
     "ConvergenceWarning",
     "PointFitResult",
     "fit_point",
+    "ascend_epochs",
+    "ascend_until_converged",
+    "maxent_model",
+    "deep_maxent_model",
     "fit_maxent",
     "fit_deep_maxent",
 ]
@@ -129,10 +133,10 @@ def fit_point(
     t0 = time.perf_counter()
     args = (mdp, features, empirical, starts, params0, float(demos.mask.sum()), scale)
     if config.stop_at_grad_tol:
-        params, ll, gn, steps = jax.block_until_ready(_ascend_until_converged(model, unravel, config, *args))
+        params, ll, gn, steps = jax.block_until_ready(ascend_until_converged(model, unravel, config, *args))
         ll, gn = ll[: int(steps)], gn[: int(steps)]
     else:
-        params, ll, gn = jax.block_until_ready(_ascend(model, unravel, config, *args))
+        params, ll, gn = jax.block_until_ready(ascend_epochs(model, unravel, config, *args))
     wall = time.perf_counter() - t0
     reward = model.apply(unravel(params), features)
     converged = bool(gn[-1] < config.grad_tol)
@@ -157,7 +161,7 @@ def fit_point(
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 2))
-def _ascend(model, unravel, config, mdp, features, empirical, starts, params0, n_steps, scale):
+def ascend_epochs(model, unravel, config, mdp, features, empirical, starts, params0, n_steps, scale):
     """``config.epochs`` optimiser steps on ``scale * log g`` (compiled once per model and config)."""
     opt = make_optimizer(config.optimizer, config.learning_rate)
 
@@ -175,7 +179,7 @@ def _ascend(model, unravel, config, mdp, features, empirical, starts, params0, n
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 2))
-def _ascend_until_converged(model, unravel, config, mdp, features, empirical, starts, params0, n_steps, scale):
+def ascend_until_converged(model, unravel, config, mdp, features, empirical, starts, params0, n_steps, scale):
     """Optimiser steps on ``scale * log g`` until the gradient norm per demo step is below ``config.grad_tol``
     (that step included) or ``config.epochs`` steps: ``(params, log_likelihood[epochs], grad_norm[epochs],
     steps)``, the traces NaN past ``steps``."""
