@@ -1,5 +1,6 @@
 """Deciding with a result's reward draws: ``psirl bound`` (a high-confidence bound on a policy's loss,
-:mod:`psirl.bounds`) and ``psirl query`` (where to ask the expert next, :mod:`psirl.active`)."""
+:mod:`psirl.bounds`), ``psirl policy`` (a risk-averse policy, :mod:`psirl.broil`) and ``psirl query`` (where to ask
+the expert next, :mod:`psirl.active`)."""
 
 from __future__ import annotations
 
@@ -22,6 +23,8 @@ __all__ = [
     "add_query_parser",
     "cmd_query",
     "model_beta",
+    "add_policy_parser",
+    "cmd_policy",
 ]
 
 #: The keys of ``psirl bound --json``, in order.
@@ -72,18 +75,14 @@ def add_bound_parser(commands, parents) -> None:
 
 def _headline_policy(world, tree) -> np.ndarray:
     """The optimal policy ``pi[s, a]`` (one-hot, VI's greedy actions) of a result's headline reward."""
-    import jax.numpy as jnp
-
     from psirl.heldout import representative_reward
-    from psirl.planning import greedy_policy, policy_matrix, value_iteration
 
     reward = representative_reward(tree)
     if reward.shape != (world.mdp.n_states,):
         raise ValueError(f"result reward has shape {reward.shape} but the world has {world.mdp.n_states} states")
     if not np.all(np.isfinite(reward)):
         raise ValueError("result's headline reward contains NaN or inf")
-    _, q = value_iteration(world.mdp, jnp.asarray(reward, world.mdp.probs.dtype))
-    return np.asarray(policy_matrix(greedy_policy(q), world.mdp.n_actions), np.float64)
+    return _optimal_policy(world, reward)
 
 
 def policy_of(world, path: Path, world_path) -> tuple[np.ndarray, str]:
@@ -232,3 +231,104 @@ def cmd_query(args: argparse.Namespace) -> int:
     for s, v in zip(states, scores, strict=True):
         print(f"state {int(s):>6}  score {float(v):.6g}")
     return 0
+
+
+# ----------------------------------------------------------------------------------------------------- policy
+
+
+def _lam(text: str) -> float:
+    from psirl.broil import check_lam
+
+    try:
+        return check_lam(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
+def add_policy_parser(commands, parents) -> None:
+    """Register ``psirl policy``."""
+    policy = commands.add_parser(
+        "policy",
+        parents=parents,
+        help="a policy for a result's reward draws: the mean reward's optimal policy, or risk-averse (BROIL)",
+        description="BROIL (Brown, Niekum & Petrik 2020; docs/design.md section 9): the occupancy linear program "
+        "that maximises lam * E[psi] + (1 - lam) * CVaR_alpha[psi] over the result's reward draws, psi_d = r_d . u "
+        "(or, with --regret, r_d . (u - u_E), u_E the result's demos' discounted occupancy), solved by HiGHS. "
+        "--objective mean gives the mean reward's optimal policy instead. Writes an NPZ with policy[S, A] (the "
+        "format psirl bound --policy reads), the objective, the expected return and the CVaR under the draws.",
+    )
+    policy.add_argument("world", type=Path, help="world file")
+    policy.add_argument("result", type=Path, help="result file with reward draws")
+    policy.add_argument("--objective", choices=("broil", "mean"), default="broil", help="default: broil")
+    policy.add_argument("--lam", type=_lam, default=0.5, help="weight of the expected return in [0, 1] (0.5)")
+    policy.add_argument("--alpha", type=_level("alpha"), default=0.95, help="CVaR level in (0, 1) (0.95)")
+    policy.add_argument("--regret", action="store_true", help="psi_d is the return's regret against the demos'")
+    policy.add_argument("--json", action="store_true", help="print the figures as one JSON object")
+    policy.add_argument("--out", type=Path, required=True, metavar="POLICY.npz", help="policy file to write (.npz)")
+    policy.set_defaults(command=cmd_policy)
+
+
+def cmd_policy(args: argparse.Namespace) -> int:
+    """``psirl policy``: solve, then write ``--out`` (atomically) and print its figures."""
+    from psirl.broil import broil_policy, cvar, demo_occupancy, occupancy_of_policy
+    from psirl.files import atomic_write
+    from psirl.io import load_world
+    from psirl.irl.gpirl_io import result_on_world
+    from psirl.mdp import make_demos
+    from psirl.results import load_result
+
+    if args.out.suffix.lower() != ".npz":
+        raise ValueError(f"--out {args.out} must be an .npz file")
+    world = load_world(args.world)
+    tree = result_on_world(load_result(args.result), world)
+    check_world_fits_result(world, tree, args.world, args.result)
+    draws = _draws(tree).astype(np.float64)
+    mdp = world.mdp
+    u_e = None
+    if args.regret:
+        obs = tree["observed_data"]
+        demos = make_demos(obs["states"].values, obs["actions"].values, obs["mask"].values.astype(bool))
+        u_e = demo_occupancy(demos, mdp.n_states, mdp.n_actions, float(mdp.discount))
+    if args.objective == "mean":
+        pi = _optimal_policy(world, draws.mean(axis=0))
+        u = occupancy_of_policy(mdp, pi)
+        offset = 0.0 if u_e is None else -(draws @ u_e.sum(axis=1))
+        psi = draws @ u.sum(axis=1) + offset
+        expected, tail, status = float(psi.mean()), cvar(psi, args.alpha), "optimal policy of the mean reward"
+        objective = args.lam * expected + (1 - args.lam) * tail
+    else:
+        res = broil_policy(mdp, draws, lam=args.lam, alpha=args.alpha, regret_occupancy=u_e)
+        pi, expected, tail, objective, status = res.policy, res.expected_return, res.cvar, res.objective, res.status
+    figures = {
+        "objective_kind": args.objective,
+        "lam": float(args.lam),
+        "alpha": float(args.alpha),
+        "regret": bool(args.regret),
+        "n_draws": int(len(draws)),
+        "objective": float(objective),
+        "expected_return": float(expected),
+        "cvar": float(tail),
+    }
+
+    def write(tmp):
+        with open(tmp, "wb") as f:
+            np.savez(f, policy=pi, **{k: np.asarray(v) for k, v in figures.items()})
+
+    atomic_write(args.out, write)
+    if args.json:
+        print(json.dumps(jsonsafe({**figures, "status": status, "out": str(args.out)}), allow_nan=False))
+        return 0
+    kind = "BROIL" if args.objective == "broil" else "mean reward"
+    print(f"{kind} policy over {len(draws)} draws ({'regret' if args.regret else 'return'}; {status})")
+    print(f"objective {objective:.6g} = {args.lam:g} * E[psi] {expected:.6g} + {1 - args.lam:g} * CVaR {tail:.6g}")
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _optimal_policy(world, reward) -> np.ndarray:
+    import jax.numpy as jnp
+
+    from psirl.planning import greedy_policy, policy_matrix, value_iteration
+
+    _, q = value_iteration(world.mdp, jnp.asarray(reward, world.mdp.probs.dtype))
+    return np.asarray(policy_matrix(greedy_policy(q), world.mdp.n_actions), np.float64)

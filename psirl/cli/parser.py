@@ -19,7 +19,7 @@ from psirl.cli.commands import (
     cmd_solutions,
     cmd_world,
 )
-from psirl.cli.decide import add_bound_parser, add_query_parser
+from psirl.cli.decide import add_bound_parser, add_policy_parser, add_query_parser
 from psirl.cli.evaluation import add_compare_fits_parser, add_split_parser
 from psirl.cli.methods import FIT_METHODS
 from psirl.cli.options import Parser, add_out, add_seed, int_at_least, intent_weights, one_line
@@ -267,6 +267,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_compare_fits_parser(commands, [quiet])
     add_bound_parser(commands, [quiet])
     add_query_parser(commands, [quiet])
+    add_policy_parser(commands, [quiet])
 
     for register in _plugin_commands():
         register(commands, [quiet])
