@@ -35,9 +35,9 @@ _POINT = 1
 
 
 def _level(name: str):
-    from psirl.bounds import check_level
-
     def parse(text: str) -> float:
+        from psirl.bounds import check_level  # at parse time: building the parser imports no JAX
+
         try:
             return check_level(text, name)
         except ValueError as err:
