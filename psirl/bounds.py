@@ -33,6 +33,7 @@ __all__ = [
     "policy_losses",
     "order_statistic_index",
     "var_bound",
+    "weighted_quantile",
     "check_policy",
     "check_level",
 ]
@@ -175,3 +176,19 @@ def var_bound(losses, alpha: float = 0.95, delta: float = 0.05) -> Bound:
     k = max(1, math.ceil(alpha * n - 1e-9))  # 0.95 * 100 is 95.00000000000001 in floating point
     k_upper = order_statistic_index(n, alpha, delta)
     return Bound(float(x[k - 1]), float(x[k_upper - 1]), k, k_upper, n)
+
+
+def weighted_quantile(losses, weights, alpha: float) -> float:
+    """The alpha-quantile of a discrete distribution: the smallest loss whose cumulative weight reaches
+    ``alpha`` (weights normalised). For a mixture of point masses (EM-MLIRL's components) it is the exact VaR:
+    there is no sampling error to bound."""
+    x = np.asarray(losses, dtype=np.float64)
+    w = np.asarray(weights, dtype=np.float64)
+    if x.shape != w.shape or x.ndim != 1 or x.size == 0:
+        raise ValueError(f"losses and weights must be vectors of one length, got {x.shape} and {w.shape}")
+    if not np.all(np.isfinite(w)) or w.min() < 0 or not w.sum() > 0:
+        raise ValueError("weights must be finite, non-negative and not all zero")
+    alpha = check_level(alpha, "alpha")
+    order = np.argsort(x, kind="stable")
+    cum = np.cumsum(w[order]) / w.sum()
+    return float(x[order][int(np.searchsorted(cum, alpha - 1e-12))])

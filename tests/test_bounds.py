@@ -225,3 +225,54 @@ def test_same_key_same_bound(lake_world):
     a = var_bound(policy_losses(world.mdp, draws, pi).loss, 0.9, 0.05)
     b = var_bound(policy_losses(world.mdp, draws, pi).loss, 0.9, 0.05)
     assert a == b
+
+
+def test_weighted_quantile_is_the_discrete_distributions_quantile():
+    from psirl.bounds import weighted_quantile
+
+    losses, weights = np.array([0.3, 0.1, 0.2]), np.array([0.2, 0.5, 0.3])
+    # sorted: 0.1 (0.5), 0.2 (0.8 cumulative), 0.3 (1.0)
+    assert weighted_quantile(losses, weights, 0.5) == 0.1
+    assert weighted_quantile(losses, weights, 0.51) == 0.2
+    assert weighted_quantile(losses, weights, 0.95) == 0.3
+    # equal weights of repeated values agree with the order statistic of the repeated sample
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=40)
+    for alpha in (0.5, 0.8, 0.95):
+        assert weighted_quantile(x, np.ones(40), alpha) == var_bound(x, alpha, 0.5).var
+
+
+def test_emirl_components_are_bounded_as_weighted_point_masses(lake, lake_world, capsys, tmp_path):
+    from psirl.results import load_result
+
+    out = tmp_path / "em.nc"
+    assert (
+        main(
+            [
+                "-q",
+                "fit",
+                "emirl",
+                str(lake / "lake.nc"),
+                str(lake / "train.nc"),
+                "--components",
+                "2",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    got = _bound_json(capsys, lake / "lake.nc", out)
+    comp = load_result(out)["components"]
+    rewards, weights = comp["component_reward"].values, comp["weights"].values
+    t = dense_transitions(lake_world.mdp)
+    gamma = float(lake_world.mdp.discount)
+    from psirl.heldout import representative_reward
+
+    pi = _numpy_greedy(t, gamma, representative_reward(load_result(out)).astype(np.float64))
+    losses = np.array([_numpy_loss(t, gamma, r.astype(np.float64), pi) for r in rewards])
+    order = np.argsort(losses)
+    want = losses[order][np.searchsorted(np.cumsum(weights[order]) / weights.sum(), 0.95 - 1e-12)]
+    assert got["n_draws"] == 2 and got["var"] == got["upper"] == pytest.approx(want, rel=1e-3, abs=1e-5)
+    assert main(["-q", "bound", str(lake / "lake.nc"), str(out)]) == 0
+    assert "alpha-weighted point masses" in capsys.readouterr().out

@@ -126,21 +126,42 @@ def _draws(tree) -> np.ndarray:
     return flat
 
 
+def _point_masses(tree):
+    """``(rewards[K, S], weights[K])`` of a result whose distribution is a weighted set of point rewards
+    (EM-MLIRL's components), else ``None``."""
+    if "components" in tree.children and {"component_reward", "weights"} <= set(tree["components"].data_vars):
+        return np.asarray(tree["components"]["component_reward"].values), np.asarray(tree["components"]["weights"])
+    return None
+
+
 def bound_of_result(world, tree, policy, *, alpha: float = 0.95, delta: float = 0.05) -> dict:
     """The bound's figures (:data:`BOUND_KEYS`) of ``policy[S, A]`` under a result's draws in ``world``;
-    ``true_loss`` and ``within_bound`` are ``None`` when the world has no true reward."""
-    from psirl.bounds import policy_losses, var_bound
+    ``true_loss`` and ``within_bound`` are ``None`` when the world has no true reward.
+
+    A result of weighted point rewards (EM-MLIRL: its components, weighted by alpha) is its own exact
+    distribution: ``var`` is the weighted alpha-quantile of the components' losses and ``upper`` equals it
+    (there are no draws, so no sampling error); ``n_draws`` counts the components and ``point_masses`` is
+    true."""
+    from psirl.bounds import Bound, policy_losses, var_bound, weighted_quantile
     from psirl.cli.user_worlds import has_true_reward
 
-    losses = policy_losses(world.mdp, _draws(tree), policy)
-    bound = var_bound(losses.loss, alpha, delta)
+    masses = _point_masses(tree)
+    if masses is not None:
+        losses = policy_losses(world.mdp, masses[0], policy)
+        q = weighted_quantile(losses.loss, masses[1], alpha)
+        bound = Bound(q, q, 0, 0, len(losses.loss))
+        loss_mean = float(np.average(losses.loss, weights=masses[1]))
+    else:
+        losses = policy_losses(world.mdp, _draws(tree), policy)
+        bound = var_bound(losses.loss, alpha, delta)
+        loss_mean = float(losses.loss.mean())
     true_loss = within = None
     if has_true_reward(world):
         true_loss = float(policy_losses(world.mdp, np.asarray(world.true_reward)[None], policy).loss[0])
         within = bool(true_loss <= bound.upper)
     return {
         "n_draws": bound.n_draws,
-        "loss_mean": float(losses.loss.mean()),
+        "loss_mean": loss_mean,
         "var": bound.var,
         "upper": bound.upper,
         "true_loss": true_loss,
@@ -148,6 +169,7 @@ def bound_of_result(world, tree, policy, *, alpha: float = 0.95, delta: float = 
         "alpha": float(alpha),
         "delta": float(delta),
         "zero_range_draws": losses.zero_range_draws,
+        **({"point_masses": True} if masses is not None else {}),
     }
 
 
@@ -160,18 +182,24 @@ def cmd_bound(args: argparse.Namespace) -> int:
     world = load_world(args.world)
     tree = result_on_world(load_result(args.result), world)
     check_world_fits_result(world, tree, args.world, args.result)
-    draws = _draws(tree)  # refuse a point estimate before any other work
-    del draws
+    if _point_masses(tree) is None:
+        _draws(tree)  # refuse a point estimate before any other work
     if args.policy is None:
         policy, what = _headline_policy(world, tree), f"optimal policy of {args.result}'s headline reward"
     else:
         policy, what = policy_of(world, args.policy, args.world)
     out = bound_of_result(world, tree, policy, alpha=args.alpha, delta=args.delta)
     if args.json:
-        print(json.dumps(jsonsafe(out), allow_nan=False))
+        print(json.dumps(jsonsafe({k: out[k] for k in BOUND_KEYS}), allow_nan=False))
         return 0
     print(f"policy: {what}")
-    print(f"draws: {out['n_draws']} from {args.result} ({out['zero_range_draws']} of zero range: loss 0)")
+    if out.get("point_masses"):
+        print(
+            f"draws: none; {out['n_draws']} components of {args.result} as alpha-weighted point masses (their exact "
+            "quantile: the bound equals the VaR, no sampling error)"
+        )
+    else:
+        print(f"draws: {out['n_draws']} from {args.result} ({out['zero_range_draws']} of zero range: loss 0)")
     print(f"loss (EVD mean in reward ranges): mean {out['loss_mean']:.6g}")
     print(f"VaR at alpha {out['alpha']:g}: {out['var']:.6g}")
     print(f"upper bound (confidence {1 - out['delta']:g}): {out['upper']:.6g}")
