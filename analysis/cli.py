@@ -20,6 +20,7 @@ EXPERIMENTS = {
     "restarts": "psirl.analysis.restarts",
     "intentions": "psirl.analysis.intentions",
     "levine": "psirl.analysis.levine",
+    "bounds": "psirl.analysis.bounds",
 }
 
 
@@ -56,7 +57,8 @@ def register_experiment(commands, parents) -> None:
     commands.add_parser(
         "experiment",
         parents=parents,
-        help="run one experiment (recovery, robustness, hyperparameter, transfer, gym, restarts, intentions, levine) "
+        help="run one experiment (recovery, robustness, hyperparameter, transfer, gym, restarts, intentions, levine, "
+        "bounds) "
         "and write its report",
         description="Run one of the paper's experiments (or the transfer experiment); quick by default.",
         populate=populate,

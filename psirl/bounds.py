@@ -26,7 +26,13 @@ from psirl.mdp import TabularMDP
 from psirl.planning import greedy_policy, policy_evaluation, value_iteration
 
 __all__ = [
+    "BOUND_KEYS",
     "BOUND_BLOCK",
+    "bound_of_result",
+    "headline_policy",
+    "optimal_policy_matrix",
+    "point_masses",
+    "reward_draw_matrix",
     "PolicyLosses",
     "Bound",
     "normalise_ranges",
@@ -37,6 +43,9 @@ __all__ = [
     "check_policy",
     "check_level",
 ]
+
+#: The keys of a bound's figures (``psirl bound --json``), in order.
+BOUND_KEYS = ("n_draws", "loss_mean", "var", "upper", "true_loss", "within_bound", "alpha", "delta", "zero_range_draws")
 
 #: Draws per compiled loss evaluation (value iteration and two policy evaluations per draw); larger sets run
 #: in blocks of this size, so memory stays bounded and one compilation serves every block.
@@ -192,3 +201,88 @@ def weighted_quantile(losses, weights, alpha: float) -> float:
     order = np.argsort(x, kind="stable")
     cum = np.cumsum(w[order]) / w.sum()
     return float(x[order][int(np.searchsorted(cum, alpha - 1e-12))])
+
+
+# ------------------------------------------------------------------------------------- a result's bound
+
+
+def optimal_policy_matrix(mdp: TabularMDP, reward) -> np.ndarray:
+    """The optimal policy ``pi[s, a]`` (one-hot: value iteration's greedy actions) of ``reward[S]``, float64."""
+    from psirl.planning import policy_matrix
+
+    r = np.asarray(reward)
+    if r.shape != (mdp.n_states,):
+        raise ValueError(f"reward has shape {r.shape} but the world has {mdp.n_states} states")
+    if not np.all(np.isfinite(r)):
+        raise ValueError("reward contains NaN or inf")
+    _, q = value_iteration(mdp, jnp.asarray(r, mdp.probs.dtype))
+    return np.asarray(policy_matrix(greedy_policy(q), mdp.n_actions), np.float64)
+
+
+def headline_policy(world, tree) -> np.ndarray:
+    """The optimal policy of a result's headline reward (:func:`psirl.results.headline_reward`)."""
+    from psirl.results import headline_reward
+
+    try:
+        return optimal_policy_matrix(world.mdp, headline_reward(tree)[0])
+    except ValueError as err:
+        raise ValueError(f"result's headline {err}") from None
+
+
+def reward_draw_matrix(tree) -> np.ndarray:
+    """A result's reward draws ``[D, S]`` (its ``rewards`` group), refusing a point estimate (one draw)."""
+    from psirl.results import reward_draws_array
+
+    draws = reward_draws_array(tree)
+    flat = draws.reshape(-1, draws.shape[-1])
+    if flat.shape[0] <= 1:
+        label = tree.attrs.get("method", "this method")
+        raise ValueError(
+            f"{label} result has no reward draws (a point estimate: one draw); bound a result with draws "
+            "(BIRL, SIRL, DSIRL, EM-MLIRL, or a point fit with --bootstrap B)"
+        )
+    return flat
+
+
+def point_masses(tree):
+    """``(rewards[K, S], weights[K])`` of a result whose distribution is a weighted set of point rewards
+    (EM-MLIRL's components), else ``None``."""
+    if "components" in tree.children and {"component_reward", "weights"} <= set(tree["components"].data_vars):
+        return np.asarray(tree["components"]["component_reward"].values), np.asarray(tree["components"]["weights"])
+    return None
+
+
+def bound_of_result(world, tree, policy, *, alpha: float = 0.95, delta: float = 0.05) -> dict:
+    """The bound's figures (:data:`BOUND_KEYS`) of ``policy[S, A]`` under a result's draws in ``world``;
+    ``true_loss`` and ``within_bound`` are ``None`` when the world has no true reward.
+
+    A result of weighted point rewards (EM-MLIRL: its components, weighted by alpha) is its own exact
+    distribution: ``var`` is the weighted alpha-quantile of the components' losses and ``upper`` equals it
+    (there are no draws, so no sampling error); ``n_draws`` counts the components and ``point_masses`` is
+    true."""
+    masses = point_masses(tree)
+    if masses is not None:
+        losses = policy_losses(world.mdp, masses[0], policy)
+        q = weighted_quantile(losses.loss, masses[1], alpha)
+        bound = Bound(q, q, 0, 0, len(losses.loss))
+        loss_mean = float(np.average(losses.loss, weights=masses[1]))
+    else:
+        losses = policy_losses(world.mdp, reward_draw_matrix(tree), policy)
+        bound = var_bound(losses.loss, alpha, delta)
+        loss_mean = float(losses.loss.mean())
+    true_loss = within = None
+    if bool(world.settings.get("has_true_reward", True)):
+        true_loss = float(policy_losses(world.mdp, np.asarray(world.true_reward)[None], policy).loss[0])
+        within = bool(true_loss <= bound.upper)
+    return {
+        "n_draws": bound.n_draws,
+        "loss_mean": loss_mean,
+        "var": bound.var,
+        "upper": bound.upper,
+        "true_loss": true_loss,
+        "within_bound": within,
+        "alpha": float(alpha),
+        "delta": float(delta),
+        "zero_range_draws": losses.zero_range_draws,
+        "point_masses": masses is not None,
+    }

@@ -15,10 +15,8 @@ from psirl.cli.options import check_world_fits_result, int_at_least
 from psirl.jsonsafe import jsonsafe
 
 __all__ = [
-    "BOUND_KEYS",
     "add_bound_parser",
     "cmd_bound",
-    "bound_of_result",
     "policy_of",
     "add_query_parser",
     "cmd_query",
@@ -26,12 +24,6 @@ __all__ = [
     "add_policy_parser",
     "cmd_policy",
 ]
-
-#: The keys of ``psirl bound --json``, in order.
-BOUND_KEYS = ("n_draws", "loss_mean", "var", "upper", "true_loss", "within_bound", "alpha", "delta", "zero_range_draws")
-
-#: Results with fewer draws than this are point estimates (one draw).
-_POINT = 1
 
 
 def _level(name: str):
@@ -73,21 +65,9 @@ def add_bound_parser(commands, parents) -> None:
     bound.set_defaults(command=cmd_bound)
 
 
-def _headline_policy(world, tree) -> np.ndarray:
-    """The optimal policy ``pi[s, a]`` (one-hot, VI's greedy actions) of a result's headline reward."""
-    from psirl.heldout import representative_reward
-
-    reward = representative_reward(tree)
-    if reward.shape != (world.mdp.n_states,):
-        raise ValueError(f"result reward has shape {reward.shape} but the world has {world.mdp.n_states} states")
-    if not np.all(np.isfinite(reward)):
-        raise ValueError("result's headline reward contains NaN or inf")
-    return _optimal_policy(world, reward)
-
-
 def policy_of(world, path: Path, world_path) -> tuple[np.ndarray, str]:
     """``(policy[S, A], description)`` from ``--policy FILE``: an NPZ with ``policy``, or a result file."""
-    from psirl.bounds import check_policy
+    from psirl.bounds import check_policy, headline_policy
 
     if not path.is_file():
         raise FileNotFoundError(f"policy file not found: {path}")
@@ -108,73 +88,12 @@ def policy_of(world, path: Path, world_path) -> tuple[np.ndarray, str]:
 
     other = result_on_world(load_result(path), world)
     check_world_fits_result(world, other, world_path, path)
-    return _headline_policy(world, other), f"optimal policy of {path}'s headline reward"
-
-
-def _draws(tree) -> np.ndarray:
-    """The result's reward draws ``[D, S]`` (its ``rewards`` group), refusing a point estimate."""
-    from psirl.results import reward_draws_array
-
-    draws = reward_draws_array(tree)
-    flat = draws.reshape(-1, draws.shape[-1])
-    if flat.shape[0] <= _POINT:
-        label = tree.attrs.get("method", "this method")
-        raise ValueError(
-            f"{label} result has no reward draws (a point estimate: one draw); bound a result with draws "
-            "(BIRL, SIRL, DSIRL)"
-        )
-    return flat
-
-
-def _point_masses(tree):
-    """``(rewards[K, S], weights[K])`` of a result whose distribution is a weighted set of point rewards
-    (EM-MLIRL's components), else ``None``."""
-    if "components" in tree.children and {"component_reward", "weights"} <= set(tree["components"].data_vars):
-        return np.asarray(tree["components"]["component_reward"].values), np.asarray(tree["components"]["weights"])
-    return None
-
-
-def bound_of_result(world, tree, policy, *, alpha: float = 0.95, delta: float = 0.05) -> dict:
-    """The bound's figures (:data:`BOUND_KEYS`) of ``policy[S, A]`` under a result's draws in ``world``;
-    ``true_loss`` and ``within_bound`` are ``None`` when the world has no true reward.
-
-    A result of weighted point rewards (EM-MLIRL: its components, weighted by alpha) is its own exact
-    distribution: ``var`` is the weighted alpha-quantile of the components' losses and ``upper`` equals it
-    (there are no draws, so no sampling error); ``n_draws`` counts the components and ``point_masses`` is
-    true."""
-    from psirl.bounds import Bound, policy_losses, var_bound, weighted_quantile
-    from psirl.cli.user_worlds import has_true_reward
-
-    masses = _point_masses(tree)
-    if masses is not None:
-        losses = policy_losses(world.mdp, masses[0], policy)
-        q = weighted_quantile(losses.loss, masses[1], alpha)
-        bound = Bound(q, q, 0, 0, len(losses.loss))
-        loss_mean = float(np.average(losses.loss, weights=masses[1]))
-    else:
-        losses = policy_losses(world.mdp, _draws(tree), policy)
-        bound = var_bound(losses.loss, alpha, delta)
-        loss_mean = float(losses.loss.mean())
-    true_loss = within = None
-    if has_true_reward(world):
-        true_loss = float(policy_losses(world.mdp, np.asarray(world.true_reward)[None], policy).loss[0])
-        within = bool(true_loss <= bound.upper)
-    return {
-        "n_draws": bound.n_draws,
-        "loss_mean": loss_mean,
-        "var": bound.var,
-        "upper": bound.upper,
-        "true_loss": true_loss,
-        "within_bound": within,
-        "alpha": float(alpha),
-        "delta": float(delta),
-        "zero_range_draws": losses.zero_range_draws,
-        **({"point_masses": True} if masses is not None else {}),
-    }
+    return headline_policy(world, other), f"optimal policy of {path}'s headline reward"
 
 
 def cmd_bound(args: argparse.Namespace) -> int:
     """``psirl bound``: print the bound (a table, or ``--json``); writes nothing."""
+    from psirl.bounds import BOUND_KEYS, bound_of_result, headline_policy, point_masses, reward_draw_matrix
     from psirl.io import load_world
     from psirl.irl.gpirl_io import result_on_world
     from psirl.results import load_result
@@ -182,10 +101,10 @@ def cmd_bound(args: argparse.Namespace) -> int:
     world = load_world(args.world)
     tree = result_on_world(load_result(args.result), world)
     check_world_fits_result(world, tree, args.world, args.result)
-    if _point_masses(tree) is None:
-        _draws(tree)  # refuse a point estimate before any other work
+    if point_masses(tree) is None:
+        reward_draw_matrix(tree)  # refuse a point estimate before any other work
     if args.policy is None:
-        policy, what = _headline_policy(world, tree), f"optimal policy of {args.result}'s headline reward"
+        policy, what = headline_policy(world, tree), f"optimal policy of {args.result}'s headline reward"
     else:
         policy, what = policy_of(world, args.policy, args.world)
     out = bound_of_result(world, tree, policy, alpha=args.alpha, delta=args.delta)
@@ -240,6 +159,7 @@ def model_beta(tree) -> float:
 def cmd_query(args: argparse.Namespace) -> int:
     """``psirl query``: the ``--k`` highest-scoring states; writes nothing."""
     from psirl.active import query_scores, top_states
+    from psirl.bounds import reward_draw_matrix
     from psirl.io import load_world
     from psirl.irl.gpirl_io import result_on_world
     from psirl.results import load_result
@@ -249,7 +169,7 @@ def cmd_query(args: argparse.Namespace) -> int:
         raise ValueError(f"--k {args.k} is more than the world's {world.mdp.n_states} states")
     tree = result_on_world(load_result(args.result), world)
     check_world_fits_result(world, tree, args.world, args.result)
-    draws = _draws(tree)
+    draws = reward_draw_matrix(tree)
     beta = model_beta(tree)
     states, scores = top_states(query_scores(world.mdp, draws, beta=beta), args.k)
     if args.json:
@@ -298,6 +218,7 @@ def add_policy_parser(commands, parents) -> None:
 
 def cmd_policy(args: argparse.Namespace) -> int:
     """``psirl policy``: solve, then write ``--out`` (atomically) and print its figures."""
+    from psirl.bounds import optimal_policy_matrix, reward_draw_matrix
     from psirl.broil import broil_policy, cvar, demo_occupancy, occupancy_of_policy
     from psirl.files import atomic_write
     from psirl.io import load_world
@@ -310,7 +231,7 @@ def cmd_policy(args: argparse.Namespace) -> int:
     world = load_world(args.world)
     tree = result_on_world(load_result(args.result), world)
     check_world_fits_result(world, tree, args.world, args.result)
-    draws = _draws(tree).astype(np.float64)
+    draws = reward_draw_matrix(tree).astype(np.float64)
     mdp = world.mdp
     u_e = None
     if args.regret:
@@ -318,7 +239,7 @@ def cmd_policy(args: argparse.Namespace) -> int:
         demos = make_demos(obs["states"].values, obs["actions"].values, obs["mask"].values.astype(bool))
         u_e = demo_occupancy(demos, mdp.n_states, mdp.n_actions, float(mdp.discount))
     if args.objective == "mean":
-        pi = _optimal_policy(world, draws.mean(axis=0))
+        pi = optimal_policy_matrix(world.mdp, draws.mean(axis=0))
         u = occupancy_of_policy(mdp, pi)
         offset = 0.0 if u_e is None else -(draws @ u_e.sum(axis=1))
         psi = draws @ u.sum(axis=1) + offset
@@ -351,12 +272,3 @@ def cmd_policy(args: argparse.Namespace) -> int:
     print(f"objective {objective:.6g} = {args.lam:g} * E[psi] {expected:.6g} + {1 - args.lam:g} * CVaR {tail:.6g}")
     print(f"wrote {args.out}")
     return 0
-
-
-def _optimal_policy(world, reward) -> np.ndarray:
-    import jax.numpy as jnp
-
-    from psirl.planning import greedy_policy, policy_matrix, value_iteration
-
-    _, q = value_iteration(world.mdp, jnp.asarray(reward, world.mdp.probs.dtype))
-    return np.asarray(policy_matrix(greedy_policy(q), world.mdp.n_actions), np.float64)
