@@ -446,14 +446,15 @@ def _report_blocks(config: BoundsConfig, summary: dict) -> list[dict]:
         {
             "type": "figure",
             "path": "figures/reliability.png",
-            "caption": "Reliability: coverage of the bound at each alpha (demo counts pooled; Clopper-Pearson 95% "
-            "intervals); no counterpart in the SIRL paper. Brown & Niekum report 98% at 0.95 on their gridworld.",
+            "caption": "Reliability: coverage of the bound at each alpha (demo counts pooled; error bars: "
+            "Clopper-Pearson 95% intervals); no counterpart in the paper. Brown & Niekum report 98% at 0.95 on their "
+            "gridworld.",
         },
         {
             "type": "figure",
             "path": "figures/accuracy.png",
             "caption": "The 0.95-VaR bound and the true loss against the number of demos (±1 s.e. over worlds); "
-            "no counterpart in the SIRL paper (Brown & Niekum 2018, Table 1, for another world).",
+            "no counterpart in the paper (Brown & Niekum 2018 measured it on another world).",
         },
         table(
             "Brown & Niekum (AAAI 2018), another world (9x9 gridworld, 200 replicates), for orientation only",
