@@ -194,21 +194,47 @@ def test_old_demos_file_meeting_a_world_with_terminal_states_prints_a_note(tmp_p
     assert err.count("do not record which episodes terminated") == 1
 
 
-def test_frozenlake_maxent_learns_the_goal_from_recorded_episodes():
-    """Deterministic FrozenLake 4x4, 50 recorded episodes of an eps-noisy (0.1) optimal policy. Before terminal
-    states were kept, MaxEnt gave the goal -3.99, lower than 12 of 16 states (reward correlation -0.25)."""
+@pytest.fixture(scope="module")
+def frozen_lake():
+    """Deterministic FrozenLake 4x4 and 50 recorded episodes of an eps-noisy (0.1) optimal policy."""
     gymnasium = pytest.importorskip("gymnasium")
     from psirl.demos import noisy_policy, rollout
     from psirl.envs.gymnasium import from_env
-    from psirl.irl.maxent import fit_maxent
-    from psirl.metrics import reward_correlation
 
     env = gymnasium.make("FrozenLake-v1", map_name="4x4", is_slippery=False)
     world = from_env(env)
-    assert set(np.flatnonzero(absorbing_states(world.mdp))) == {5, 7, 11, 12, 15}
-    pi = noisy_policy(world.mdp, world.true_reward, epsilon=0.1)
-    demos = rollout(jax.random.key(2), env, pi, 50, 100)
+    demos = rollout(jax.random.key(2), env, noisy_policy(world.mdp, world.true_reward, epsilon=0.1), 50, 100)
     env.close()
+    return world, demos
+
+
+def test_frozenlake_sirl_mixture_mean_learns_the_goal(frozen_lake):
+    """As MaxEnt below: with the terminal state dropped (the old rule) SIRL's mixture mean gave the goal -0.22,
+    below 11 states (correlation -0.05); kept, 1.38, the highest (0.47)."""
+    import psirl.models.sirl as linear_sirl
+    from psirl.irl.mcem import SIRLConfig
+    from psirl.irl.sirl import mixture_mean
+    from psirl.metrics import reward_correlation
+
+    world, demos = frozen_lake
+    result = linear_sirl.fit(
+        jax.random.key(0), world.mdp, world.features, demos, config=SIRLConfig(max_iterations=4, n_max=160)
+    )
+    stage = linear_sirl.first_stage(world.mdp, world.features, demos)
+    reward = np.asarray(stage.reward(mixture_mean(result.mixture)[None])).reshape(-1)
+    assert int(np.argmax(reward)) == 15
+    assert reward_correlation(world.true_reward, reward) > 0.3
+
+
+def test_frozenlake_maxent_learns_the_goal_from_recorded_episodes(frozen_lake):
+    """Deterministic FrozenLake 4x4, 50 recorded episodes of an eps-noisy (0.1) optimal policy. With the terminal
+    state dropped (the old rule) MaxEnt gives the goal -4.03, below 10 of 16 states (reward correlation -0.27;
+    the issue measured -3.99 and -0.25 on its own episodes); kept, 3.71, the highest (0.37)."""
+    from psirl.irl.maxent import fit_maxent
+    from psirl.metrics import reward_correlation
+
+    world, demos = frozen_lake
+    assert set(np.flatnonzero(absorbing_states(world.mdp))) == {5, 7, 11, 12, 15}
     assert demos.terminated.sum() == 50
     fit = fit_maxent(jax.random.key(0), world.mdp, world.features, demos)
     reward = np.asarray(fit.reward)
