@@ -57,9 +57,18 @@ ONE_INTENT_DIGESTS = {
 }
 
 
+#: Demos files gained ``terminated[demo]`` (docs/design.md section 14, episodes that end): sampled demos record
+#: all zeros. The digests above are of the files without it; the test checks that it is the only change.
+NEW_DEMO_VARIABLES = ("terminated",)
+
+
 def _file_digest(path) -> str:
     with xr.open_dataset(path, engine="h5netcdf") as ds:
         ds = ds.load()
+    for name in NEW_DEMO_VARIABLES:
+        if name in ds.data_vars:
+            assert ds.attrs.get("kind") == "psirl.demos" and not ds[name].values.any()  # sampled: none ended
+            ds = ds.drop_vars(name)
     attrs = {k: v for k, v in ds.attrs.items() if k not in ("psirl_version", "world_file")}
     arrays = {k: ds[k].values for k in sorted(ds.data_vars)}
     return digest(
