@@ -152,14 +152,21 @@ def _headline_actions(world, tree) -> np.ndarray:
 
 
 def bound_row(config: BoundsConfig, world, tree, policy) -> dict:
-    """The bound of ``policy`` under ``tree``'s draws at every alpha, and its true loss."""
-    from psirl.bounds import bound_of_result
+    """The bound of ``policy`` under ``tree``'s draws at every alpha (``None`` where the draws are too few for
+    it), its mean loss and its true loss."""
+    from psirl.bounds import bound_of_result, order_statistic_index
 
-    out = {"upper": {}, "var": {}}
+    base = bound_of_result(world, tree, policy, alpha=0.5, delta=0.5)  # the figures that need no alpha
+    out = {"upper": {}, "var": {}, **{k: base[k] for k in ("n_draws", "loss_mean", "true_loss", "zero_range_draws")}}
     for alpha in config.alphas:
+        if not base["point_masses"]:
+            try:
+                order_statistic_index(base["n_draws"], alpha, config.delta)
+            except ValueError:  # too few draws for this alpha: no bound there, said in the report
+                out["upper"][str(alpha)] = out["var"][str(alpha)] = None
+                continue
         b = bound_of_result(world, tree, policy, alpha=alpha, delta=config.delta)
         out["upper"][str(alpha)], out["var"][str(alpha)] = b["upper"], b["var"]
-    out.update({k: b[k] for k in ("n_draws", "loss_mean", "true_loss", "zero_range_draws")})
     return out
 
 
@@ -258,11 +265,19 @@ def passes_diagnostics(row: dict) -> bool:
     return rhat is not None and ess is not None and rhat <= RHAT_MAX and ess >= ESS_MIN_PER_CHAIN
 
 
-def coverage(rows: list[dict], alpha: float) -> dict:
-    """How often ``true_loss <= upper`` at ``alpha``, with its Clopper-Pearson interval."""
+def coverage(rows: list[dict], alpha: float) -> dict | None:
+    """How often ``true_loss <= upper`` at ``alpha``, with its Clopper-Pearson interval, over the fits with a bound
+    there (``None`` when none has: too few draws)."""
+    rows = [r for r in rows if r["upper"][str(alpha)] is not None]
+    if not rows:
+        return None
     hits = sum(r["true_loss"] <= r["upper"][str(alpha)] for r in rows)
     lo, hi = clopper_pearson(hits, len(rows))
     return {"rate": hits / len(rows), "k": int(hits), "n": len(rows), "lo": lo, "hi": hi}
+
+
+def _mean_se_or_none(values):
+    return mean_se(values) if values else None
 
 
 def summarise(rows: list[dict], config: BoundsConfig) -> dict:
@@ -284,12 +299,14 @@ def summarise(rows: list[dict], config: BoundsConfig) -> dict:
                     "coverage": {str(al): coverage(sub, al) for al in config.alphas},
                     "coverage_passing": {str(al): coverage(passing, al) for al in config.alphas} if passing else None,
                     "n_passing": len(passing),
-                    "bound_error": mean_se([r["upper"][a] - r["true_loss"] for r in sub]),
-                    "upper": mean_se([r["upper"][a] for r in sub]),
+                    "bound_error": _mean_se_or_none(
+                        [r["upper"][a] - r["true_loss"] for r in sub if r["upper"][a] is not None]
+                    ),
+                    "upper": _mean_se_or_none([r["upper"][a] for r in sub if r["upper"][a] is not None]),
                     "true_loss": mean_se([r["true_loss"] for r in sub]),
                 }
                 out["cells"].append(cell)
-                if first_bound is None and cell["upper"]["mean"] < config.sufficiency:
+                if first_bound is None and cell["upper"] is not None and cell["upper"]["mean"] < config.sufficiency:
                     first_bound = n
                 if first_true is None and cell["true_loss"]["mean"] < config.sufficiency:
                     first_true = n
@@ -357,15 +374,18 @@ def plot_reliability(summary: dict, config: BoundsConfig):
     for ax, expert in zip(axes, config.experts, strict=True):
         for i, method in enumerate(_methods_in(summary)):
             cells = [c for c in summary["cells"] if (c["method"], c["expert"]) == (method, expert)]
-            rates, lo, hi = [], [], []
+            xs, rates, lo, hi = [], [], [], []
             for al in config.alphas:
-                k = sum(c["coverage"][str(al)]["k"] for c in cells)
-                n = sum(c["coverage"][str(al)]["n"] for c in cells)
+                covered = [c["coverage"][str(al)] for c in cells if c["coverage"][str(al)] is not None]
+                if not covered:  # too few draws for this alpha
+                    continue
+                k, n = sum(c["k"] for c in covered), sum(c["n"] for c in covered)
                 low, high = clopper_pearson(k, n)
+                xs.append(al)
                 rates.append(k / n)
                 lo.append(k / n - low)
                 hi.append(high - k / n)
-            x = np.asarray(config.alphas) + 0.004 * (i - 2)
+            x = np.asarray(xs) + 0.004 * (i - 2)
             ax.errorbar(x, rates, yerr=[lo, hi], fmt="-o", capsize=2, ms=3, label=LABELS[method])
         ax.axhline(1 - config.delta, ls="--", color="k", lw=1, label=f"promised {1 - config.delta:g}")
         ax.set_xlabel("alpha (quantile bounded)")
@@ -384,7 +404,9 @@ def plot_accuracy(summary: dict, config: BoundsConfig):
     axes = np.atleast_1d(fig.subplots(1, len(config.experts), sharey=True))
     for ax, expert in zip(axes, config.experts, strict=True):
         for i, method in enumerate(_methods_in(summary)):
-            cells = [c for c in summary["cells"] if (c["method"], c["expert"]) == (method, expert)]
+            cells = [
+                c for c in summary["cells"] if (c["method"], c["expert"]) == (method, expert) and c["upper"] is not None
+            ]
             n = [c["n_demos"] for c in cells]
             for key, style in (("upper", "-o"), ("true_loss", ":x")):
                 ax.errorbar(
@@ -407,7 +429,7 @@ def plot_accuracy(summary: dict, config: BoundsConfig):
 
 def _pct(c: dict | None) -> str:
     if c is None:
-        return "–"
+        return "– (too few draws)"
     return f"{c['rate']:.2f} [{c['lo']:.2f}, {c['hi']:.2f}] ({c['k']}/{c['n']})"
 
 
@@ -436,8 +458,8 @@ def _report_blocks(config: BoundsConfig, summary: dict) -> list[dict]:
                     c["expert"],
                     str(c["n_demos"]),
                     _pct(c["coverage"][a]),
-                    _pct((c["coverage_passing"] or {}).get(a)) if c["method"] == "birl" else "–",
-                    format_mean_se(c["bound_error"], 4),
+                    _pct((c["coverage_passing"] or {}).get(a)) if c["method"] == "birl" else "",
+                    "–" if c["bound_error"] is None else format_mean_se(c["bound_error"], 4),
                     format_mean_se(c["true_loss"], 4),
                 ]
                 for c in cells

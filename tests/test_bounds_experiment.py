@@ -24,7 +24,7 @@ TINY = bounds.BoundsConfig(
     methods=("maxent_boot", "emirl", "sirl", "birl_svi", "birl"),
     experts=("boltzmann",),
     demo_counts=(1, 3),
-    alphas=(0.5, 0.95),
+    alphas=(0.5, 0.95, 0.99),
     n_boot=60,
     n_trials=1,
 )
@@ -52,6 +52,8 @@ def test_bounds_tiny(tmp_path):
     assert len(rows) == 2 * 5
     for r in rows:
         assert r["true_loss"] >= -1e-5 and r["upper"]["0.95"] >= r["upper"]["0.5"] - 1e-9
+        # 0.99 needs 299 draws: fewer have no bound there (the bootstrap's 60); EM-MLIRL's exact quantile has one
+        assert (r["upper"]["0.99"] is None) == (r["method"] != "emirl" and r["n_draws"] < 299)
         assert len(r["actions"]) == 25
     em = [r for r in rows if r["method"] == "emirl"]
     assert [r["n_draws"] for r in em] == [1, 2]  # K = min(2, demos): point masses
@@ -60,6 +62,7 @@ def test_bounds_tiny(tmp_path):
     # the ranking's own policy is the row's: the same true loss
     assert all(r["ranking"]["true_loss"]["birl"] == pytest.approx(r["true_loss"]) for r in birl)
     cells = payload["summary"]["cells"]
+    assert all(c["coverage"]["0.99"] is None for c in cells if c["method"] == "maxent_boot")
     assert {(c["method"], c["n_demos"]) for c in cells} == {(m, n) for m in TINY.methods for n in (1, 3)}
     md = (tmp_path / "report.md").read_text()
     assert "Calibration at alpha 0.95" in md and "Brown & Niekum" in md and "Reduced budgets" in md
