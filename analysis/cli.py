@@ -21,6 +21,7 @@ EXPERIMENTS = {
     "intentions": "psirl.analysis.intentions",
     "levine": "psirl.analysis.levine",
     "bounds": "psirl.analysis.bounds",
+    "active": "psirl.analysis.active",
 }
 
 
@@ -58,7 +59,7 @@ def register_experiment(commands, parents) -> None:
         "experiment",
         parents=parents,
         help="run one experiment (recovery, robustness, hyperparameter, transfer, gym, restarts, intentions, levine, "
-        "bounds) "
+        "bounds, active) "
         "and write its report",
         description="Run one of the paper's experiments (or the transfer experiment); quick by default.",
         populate=populate,
