@@ -22,6 +22,7 @@ EXPERIMENTS = {
     "levine": "psirl.analysis.levine",
     "bounds": "psirl.analysis.bounds",
     "active": "psirl.analysis.active",
+    "robust": "psirl.analysis.robust",
 }
 
 
@@ -59,7 +60,7 @@ def register_experiment(commands, parents) -> None:
         "experiment",
         parents=parents,
         help="run one experiment (recovery, robustness, hyperparameter, transfer, gym, restarts, intentions, levine, "
-        "bounds, active) "
+        "bounds, active, robust) "
         "and write its report",
         description="Run one of the paper's experiments (or the transfer experiment); quick by default.",
         populate=populate,
