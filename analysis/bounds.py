@@ -433,6 +433,13 @@ def _pct(c: dict | None) -> str:
     return f"{c['rate']:.2f} [{c['lo']:.2f}, {c['hi']:.2f}] ({c['k']}/{c['n']})"
 
 
+def _passing(cell: dict, alpha: str) -> str:
+    """The coverage over the fits that pass their diagnostics, or why there is none."""
+    if not cell["n_passing"]:
+        return "– (no fit passed its diagnostics)"
+    return _pct(cell["coverage_passing"][alpha])
+
+
 def _report_blocks(config: BoundsConfig, summary: dict) -> list[dict]:
     s, a = config.setting, str(config.headline_alpha)
     quick = config != FULL
@@ -458,7 +465,7 @@ def _report_blocks(config: BoundsConfig, summary: dict) -> list[dict]:
                     c["expert"],
                     str(c["n_demos"]),
                     _pct(c["coverage"][a]),
-                    _pct((c["coverage_passing"] or {}).get(a)) if c["method"] == "birl" else "",
+                    _passing(c, a) if c["method"] == "birl" else "",
                     "–" if c["bound_error"] is None else format_mean_se(c["bound_error"], 4),
                     format_mean_se(c["true_loss"], 4),
                 ]
