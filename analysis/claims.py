@@ -45,6 +45,12 @@ COMMANDS = {
     "restarts": "psirl experiment restarts --full --executor process --workers 2",
     "transfer": "psirl experiment transfer --full --executor process --workers 2",
     "gym": "psirl experiment gym --full --executor process --workers 2",
+    "bounds": "psirl experiment bounds --full --executor process --workers 2",
+    "bounds_quick": "psirl experiment bounds",
+    "active": "psirl experiment active --full --executor process --workers 2",
+    "active_quick": "psirl experiment active",
+    "robust": "psirl experiment robust --full --executor process --workers 2",
+    "robust_quick": "psirl experiment robust",
 }
 
 
@@ -304,12 +310,18 @@ EXPERIMENTS = {
     "intentions_K2": "several experts, the K_true = 2 part (--intents 2), 20 worlds",
     "intentions_K3": "several experts, the K_true = 3 part (--intents 3), 20 worlds",
     "levine": "the GPIRL paper's benchmark (levine objectworld)",
+    "bounds": "bounds: calibration of each method's loss bound, 50 worlds",
+    "bounds_quick": "bounds, quick run (2 worlds, reduced budgets: a first look)",
+    "active": "active IRL: query by disagreement vs at random, 20 worlds",
+    "active_quick": "active IRL, quick run (2 worlds, 4 queries: a first look)",
+    "robust": "robust policies (BROIL) vs the mean policy, 50 worlds",
+    "robust_quick": "robust policies, quick run (3 worlds: a first look)",
 }
 
 
 #: The experiments the full-scale results must hold (the hyperparameter sweeps whole or one folder per sweep);
 #: one not yet run is listed under the runs table with its command (:data:`COMMANDS`).
-FULL_SCALE = ("recovery", "robustness", "hyperparameter", "transfer", "gym")
+FULL_SCALE = ("recovery", "robustness", "hyperparameter", "transfer", "gym", "bounds", "active", "robust")
 
 
 def missing_experiments(results: Path) -> list[str]:
@@ -347,6 +359,46 @@ def experiments_markdown(results: Path) -> str:
     return "\n".join(lines)
 
 
+def distribution_markdown(results: Path) -> list[str]:
+    """ "What the distribution buys": each method's bound accuracy at alpha 0.95 per expert and demo count (with
+    its Clopper-Pearson interval), from the bounds study (its quick run, labelled, until the full one exists)."""
+    name = "bounds" if (results / "bounds" / "summary.json").is_file() else "bounds_quick"
+    s = _load(results, name)
+    head = ["## What the distribution buys", ""]
+    if s is None:
+        return [*head, f"The bounds study has not run yet (`{COMMANDS['bounds']}`).", ""]
+    alpha = str(s["config"]["headline_alpha"])
+    note = (
+        "the full study"
+        if name == "bounds"
+        else f"**its quick run only** (`{COMMANDS['bounds_quick']}`: {s['config']['n_trials']} worlds, reduced "
+        f"budgets), not the full study (`{COMMANDS['bounds']}`): with so few worlds the intervals are wide"
+    )
+    lines = [
+        *head,
+        f"Does each method's {alpha}-VaR bound on its own policy's loss hold as often as promised "
+        f"(>= {1 - s['config']['delta']:g})? From [`{name}/`]({name}/report.md), {note}. Accuracy: the fraction of "
+        "worlds whose true loss is within the bound [Clopper-Pearson 95% interval] (k/n).",
+        "",
+        "| method | expert | demos | accuracy | mean true loss |",
+        "|---|---|---|---|---|",
+    ]
+    from psirl.analysis.bounds import LABELS
+
+    for c in s["summary"]["cells"]:
+        cov = c["coverage"][alpha]
+        acc = (
+            "no bound (too few draws)"
+            if cov is None
+            else (f"{cov['rate']:.2f} [{cov['lo']:.2f}, {cov['hi']:.2f}] ({cov['k']}/{cov['n']})")
+        )
+        t = c["true_loss"]
+        lines.append(
+            f"| {LABELS[c['method']]} | {c['expert']} | {c['n_demos']} | {acc} | {t['mean']:.3f} ± {t['se']:.3f} |"
+        )
+    return [*lines, ""]
+
+
 def claims_markdown(results: Path) -> str:
     """The claims table as Markdown (one row per claim; the measurements as lines within their cell)."""
     rows = []
@@ -375,6 +427,7 @@ def claims_markdown(results: Path) -> str:
             "|---|---|---|---|---|",
             *rows,
             "",
+            *distribution_markdown(results),
             "## The runs",
             "",
             "Each folder holds `report.md`, `report.html`, `summary.json` and the figures (the netCDF fits are "

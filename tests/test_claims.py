@@ -57,6 +57,9 @@ def test_experiments_table_reads_the_provenance(tmp_path):
         "hyperparameter_eps",
         "transfer",
         "gym",
+        "bounds",
+        "active",
+        "robust",
     ]
     assert "**gym** (`psirl experiment gym --full --executor process --workers 2 --resume`)" in table
     assert "**robustness**" not in table
@@ -86,3 +89,24 @@ def test_hyperparameter_claims_merge_one_sweep_runs(tmp_path):
     assert "does not hold" not in claims.overall_verdict(c4)
     c5 = claims.claim_c5(tmp_path)
     assert c5 == ["40 demos, SIRL − maxent_long: -0.200 ± 0.050 [-0.300, -0.100], 8/10 → **holds**"]
+
+
+def test_distribution_table_reads_the_bounds_study_and_says_which(tmp_path):
+    import json
+
+    assert "has not run yet" in "\n".join(claims.distribution_markdown(tmp_path))
+    cell = {
+        "method": "birl",
+        "expert": "optimal",
+        "n_demos": 5,
+        "coverage": {"0.95": {"rate": 0.9, "k": 9, "n": 10, "lo": 0.555, "hi": 0.997}},
+        "true_loss": {"mean": 0.05, "se": 0.01},
+    }
+    summary = {"config": {"headline_alpha": 0.95, "delta": 0.05, "n_trials": 10}, "summary": {"cells": [cell]}}
+    (tmp_path / "bounds_quick").mkdir()
+    (tmp_path / "bounds_quick" / "summary.json").write_text(json.dumps(summary))
+    text = "\n".join(claims.distribution_markdown(tmp_path))
+    assert "**its quick run only**" in text and "| BIRL (NUTS) | optimal | 5 | 0.90 [0.56, 1.00] (9/10) |" in text
+    (tmp_path / "bounds").mkdir()
+    (tmp_path / "bounds" / "summary.json").write_text(json.dumps(summary))
+    assert "the full study" in "\n".join(claims.distribution_markdown(tmp_path))
