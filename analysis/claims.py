@@ -45,6 +45,10 @@ COMMANDS = {
     "restarts": "psirl experiment restarts --full --executor process --workers 2",
     "transfer": "psirl experiment transfer --full --executor process --workers 2",
     "gym": "psirl experiment gym --full --executor process --workers 2",
+    "gym_before": "psirl experiment gym --full --executor process --workers 2 (at commit 61b1dff, before terminal "
+    "states were kept)",
+    "gym_frozenlake": "psirl experiment gym --full --envs frozenlake8x8 --executor process --workers 2",
+    "gym_taxi": "psirl experiment gym --full --envs taxi --executor process --workers 2",
     "bounds": "psirl experiment bounds --full --executor process --workers 2",
     "bounds_quick": "psirl experiment bounds",
     "active": "psirl experiment active --full --executor process --workers 2",
@@ -304,6 +308,9 @@ EXPERIMENTS = {
     "hyperparameter_eps": "hyperparameter: eps (paper Fig. 5), 7 points x 10 worlds",
     "transfer": "transfer (5 worlds x 5 new layouts)",
     "gym": "gym: FrozenLake 8x8 and Taxi, 200 demos, 3 trials",
+    "gym_before": "gym before terminal states were kept (a terminal state was never a visit), 3 trials",
+    "gym_frozenlake": "gym, the FrozenLake 8x8 part (--envs frozenlake8x8), terminal states kept, 3 trials",
+    "gym_taxi": "gym, the Taxi part (--envs taxi), terminal states kept, 3 trials",
     "restarts": "restarts (claim C6), 20 worlds",
     "intentions": "several experts (K = 1, 2, 3 true intents), 20 worlds",
     "intentions_K1": "several experts, the K_true = 1 part (--intents 1), 20 worlds",
@@ -321,7 +328,20 @@ EXPERIMENTS = {
 
 #: The experiments the full-scale results must hold (the hyperparameter sweeps whole or one folder per sweep);
 #: one not yet run is listed under the runs table with its command (:data:`COMMANDS`).
-FULL_SCALE = ("recovery", "robustness", "hyperparameter", "transfer", "gym", "bounds", "active", "robust")
+FULL_SCALE = (
+    "recovery",
+    "robustness",
+    "hyperparameter",
+    "transfer",
+    "gym_frozenlake",
+    "gym_taxi",
+    "bounds",
+    "active",
+    "robust",
+)
+
+#: The gym parts run after terminal states were kept, by environment, and the run from before (the comparison).
+GYM_PARTS = {"frozenlake8x8": "gym_frozenlake", "taxi": "gym_taxi"}
 
 
 def missing_experiments(results: Path) -> list[str]:
@@ -357,6 +377,45 @@ def experiments_markdown(results: Path) -> str:
             "Not run at full scale yet: " + "; ".join(f"**{m}** (`{c} --resume`)" for m, c in commands.items()),
         ]
     return "\n".join(lines)
+
+
+def _env_evd(summary: dict, env: str) -> dict:
+    """``{method: mean_se of EVD mean over trials}`` of one environment of a gym summary."""
+    rows = [r for r in summary["rows"] if r["env"] == env]
+    return {
+        m: mean_se([r["evd_mean"] for r in rows if r["method"] == m]) for m in dict.fromkeys(r["method"] for r in rows)
+    }
+
+
+def gym_markdown(results: Path) -> list[str]:
+    """The gym experiment before and after terminal states were kept: EVD mean per method and environment (mean ±
+    s.e. over trials), from ``gym_before/`` and the parts ``gym_frozenlake/``, ``gym_taxi/``."""
+    before = _load(results, "gym_before")
+    if before is None:
+        return []
+    lines = [
+        "## Episodes that end: the gym experiment before and after",
+        "",
+        "A recorded episode that ends in a terminal state keeps it (padded to the demos' horizon); before, the "
+        "terminal state was never a visit. EVD mean per method, mean ± s.e. over trials (lower is better), from "
+        "[`gym_before/`](gym_before/report.md) and the parts run after.",
+        "",
+        "| environment | method | before | after |",
+        "|---|---|---|---|",
+    ]
+    for env, name in GYM_PARTS.items():
+        after = _load(results, name)
+        b = _env_evd(before, env)
+        a = _env_evd(after, env) if after is not None else {}
+        for method, stat in b.items():
+            label = METHOD_LABELS.get(method, "constant reward (reference)")
+            now = (
+                f"{a[method]['mean']:.4f} ± {a[method]['se']:.4f}"
+                if method in a
+                else f"not run yet (`{COMMANDS[name]}`)"
+            )
+            lines.append(f"| {env} | {label} | {stat['mean']:.4f} ± {stat['se']:.4f} | {now} |")
+    return [*lines, ""]
 
 
 def distribution_markdown(results: Path) -> list[str]:
@@ -428,6 +487,7 @@ def claims_markdown(results: Path) -> str:
             *rows,
             "",
             *distribution_markdown(results),
+            *gym_markdown(results),
             "## The runs",
             "",
             "Each folder holds `report.md`, `report.html`, `summary.json` and the figures (the netCDF fits are "

@@ -56,12 +56,13 @@ def test_experiments_table_reads_the_provenance(tmp_path):
         "hyperparameter_demo_length",
         "hyperparameter_eps",
         "transfer",
-        "gym",
+        "gym_frozenlake",
+        "gym_taxi",
         "bounds",
         "active",
         "robust",
     ]
-    assert "**gym** (`psirl experiment gym --full --executor process --workers 2 --resume`)" in table
+    assert "**gym_taxi** (`psirl experiment gym --full --envs taxi --executor process --workers 2 --resume`)" in table
     assert "**robustness**" not in table
 
 
