@@ -21,6 +21,8 @@ One module per family of benchmarks:
 - :mod:`~psirl.analysis.benchmark.gpirl`: a GPIRL fit at 32x32 with 64 demos, and its objective's cost
   against MaxEnt's gradient (``gpirl``);
 - :mod:`~psirl.analysis.benchmark.startup`: the command line's start-up time (``cli``);
+- :mod:`~psirl.analysis.benchmark.deciding`: the bootstrap's cost per refit (``bootstrap``) and BROIL's linear
+  program by world size and draws (``broil``);
 - :mod:`~psirl.analysis.benchmark.ladder`: the scale ladder (``--scale``);
 - :mod:`~psirl.analysis.benchmark.timing`: what they share (timing a call, peak memory, the paper's world).
 

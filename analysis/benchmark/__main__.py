@@ -9,6 +9,7 @@ import jax
 
 import psirl.analysis.benchmark as package
 from psirl.analysis.benchmark.birl import bench_birl, bench_birl_gradient
+from psirl.analysis.benchmark.deciding import bench_bootstrap, bench_broil
 from psirl.analysis.benchmark.first_stage import bench_first_stage
 from psirl.analysis.benchmark.fits import bench_maxent, bench_numpy_maxent, bench_sirl
 from psirl.analysis.benchmark.gpirl import bench_gpirl
@@ -27,6 +28,8 @@ BENCHES = {
     "birl-gradient": bench_birl_gradient,
     "gpirl": bench_gpirl,
     "cli": bench_cli,
+    "bootstrap": bench_bootstrap,
+    "broil": bench_broil,
 }
 
 
