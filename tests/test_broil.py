@@ -111,6 +111,13 @@ def test_policy_command_writes_what_bound_reads(lake, capsys, tmp_path):
         assert main(["-q", "bound", str(world), str(birl), "--policy", str(out), "--json"]) == 0
         assert json.loads(capsys.readouterr().out)["n_draws"] == 120
     assert outs["broil"]["cvar"] >= outs["mean"]["cvar"] - 1e-6
+    # --max-draws: evenly spaced draws, said on stderr
+    assert (
+        main(["-q", "policy", str(world), str(birl), "--max-draws", "30", "--json", "--out", str(tmp_path / "s.npz")])
+        == 0
+    )
+    captured = capsys.readouterr()
+    assert json.loads(captured.out)["n_draws"] == 30 and "uses 30 of the result's 120 draws" in captured.err
     assert outs["mean"]["expected_return"] >= outs["broil"]["expected_return"] - 1e-6
 
 

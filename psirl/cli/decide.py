@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import zipfile
 from pathlib import Path
 
@@ -193,6 +194,11 @@ def _lam(text: str) -> float:
         raise argparse.ArgumentTypeError(str(err)) from None
 
 
+#: ``psirl policy``'s default cap on the draws BROIL's LP uses (32x32 with 1,000 draws solves in ~30 s on 2 cores;
+#: 64x64 with 1,000 in ~7 min: docs/design.md section 9, "Risk-averse policies").
+BROIL_MAX_DRAWS = 1000
+
+
 def add_policy_parser(commands, parents) -> None:
     """Register ``psirl policy``."""
     policy = commands.add_parser(
@@ -211,6 +217,13 @@ def add_policy_parser(commands, parents) -> None:
     policy.add_argument("--lam", type=_lam, default=0.5, help="weight of the expected return in [0, 1] (0.5)")
     policy.add_argument("--alpha", type=_level("alpha"), default=0.95, help="CVaR level in (0, 1) (0.95)")
     policy.add_argument("--regret", action="store_true", help="psi_d is the return's regret against the demos'")
+    policy.add_argument(
+        "--max-draws",
+        type=int_at_least(1),
+        default=BROIL_MAX_DRAWS,
+        help=f"use at most this many of the result's draws, evenly spaced (default {BROIL_MAX_DRAWS}: the LP's time "
+        "grows with draws x states; measured in the benchmark, psirl.analysis.benchmark --only broil)",
+    )
     policy.add_argument("--json", action="store_true", help="print the figures as one JSON object")
     policy.add_argument("--out", type=Path, required=True, metavar="POLICY.npz", help="policy file to write (.npz)")
     policy.set_defaults(command=cmd_policy)
@@ -232,6 +245,10 @@ def cmd_policy(args: argparse.Namespace) -> int:
     tree = result_on_world(load_result(args.result), world)
     check_world_fits_result(world, tree, args.world, args.result)
     draws = reward_draw_matrix(tree).astype(np.float64)
+    n_stored = len(draws)
+    if n_stored > args.max_draws:  # evenly spaced, so that chains and restarts are all represented
+        draws = draws[np.unique(np.linspace(0, n_stored - 1, args.max_draws).astype(int))]
+        print(f"psirl: note: policy uses {len(draws)} of the result's {n_stored} draws (--max-draws)", file=sys.stderr)
     mdp = world.mdp
     u_e = None
     if args.regret:
@@ -254,6 +271,7 @@ def cmd_policy(args: argparse.Namespace) -> int:
         "alpha": float(args.alpha),
         "regret": bool(args.regret),
         "n_draws": int(len(draws)),
+        "n_draws_stored": int(n_stored),
         "objective": float(objective),
         "expected_return": float(expected),
         "cvar": float(tail),
