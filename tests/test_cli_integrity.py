@@ -68,6 +68,7 @@ COMMANDS = {
         ["split", "{demos}", "--out-train", "{dir}/never_train.nc", "--out-test", "{OUT}"],
         ["demos"],
     ),
+    "policy": (["policy", "{world}", "{sirl}", "--out", "{OUT}"], ["world", "sirl"]),
     "fit sirl --checkpoint": (
         ["fit", "sirl", "{world}", "{demos}", "--checkpoint", "{OUT}", "--out", "{dir}/never.nc"],
         ["world", "demos"],
