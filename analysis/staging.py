@@ -219,13 +219,33 @@ def read_provenance(report) -> dict:
     return rows
 
 
+def portable_argument(arg: str, cwd: Path | None = None) -> str:
+    """``arg`` with every absolute path inside ``cwd`` (default: the working directory) written relative to it
+    (also in ``--opt=PATH`` and comma-separated lists), so that a committed report names no path of the machine
+    that made it."""
+    base = Path.cwd() if cwd is None else Path(cwd)
+
+    def one(text: str) -> str:
+        path = Path(text)
+        if not path.is_absolute():
+            return text
+        try:
+            return str(path.relative_to(base)) or "."
+        except ValueError:
+            return text
+
+    head, eq, tail = arg.partition("=") if arg.startswith("--") else ("", "", arg)
+    return head + eq + ",".join(one(part) for part in tail.split(","))
+
+
 def provenance_blocks(wall: str, reused_commits: dict[str, int] | None = None) -> list[dict]:
     """The report blocks of a "Provenance" section: this command line, the psirl version and commit, the
     machine, ``wall`` (the wall time, in words) and, for a resumed run, the commits that wrote the finished
     tasks it reused (``{commit: count}``)."""
     from psirl.files import psirl_version
 
-    command = " ".join(["psirl" if Path(sys.argv[0]).name == "psirl" else Path(sys.argv[0]).name, *sys.argv[1:]])
+    program = "psirl" if Path(sys.argv[0]).name == "psirl" else Path(sys.argv[0]).name
+    command = " ".join([program, *(portable_argument(a) for a in sys.argv[1:])])
     rows = [
         ["command", f"`{command}`"],
         ["psirl", f"{psirl_version()}, commit {source_commit()}"],

@@ -38,3 +38,29 @@ def test_every_report_records_its_command_commit_machine_and_wall_time(report):
         assert rows.get(key), f"{report} has no {key!r} in its Provenance: {sorted(rows)}"
     assert (report.parent / "summary.json").is_file()
     assert not list(report.parent.rglob("*.nc")), f"{report.parent} holds netCDF fits"
+
+
+#: Absolute paths of the machines that make the runs; a committed file must name none.
+MACHINE_PATHS = re.compile(r"(?<![\w.])/(?:work|tmp|home|root)/")
+
+
+def test_no_committed_result_names_a_path_of_the_machine_that_wrote_it():
+    found = []
+    for path in sorted(RESULTS.rglob("*")):
+        if path.suffix in (".md", ".html", ".json"):
+            for n, line in enumerate(path.read_text().splitlines(), 1):
+                if MACHINE_PATHS.search(line):
+                    found.append(f"{path.relative_to(RESULTS)}:{n}")
+    assert not found, f"machine paths in {found[:5]} ({len(found)} lines)"
+    assert MACHINE_PATHS.search("--out /work/runs/out/gym") and not MACHINE_PATHS.search("--out out/gym")
+
+
+def test_provenance_writes_paths_inside_the_working_directory_relative(tmp_path):
+    from psirl.analysis.staging import portable_argument
+
+    assert portable_argument(str(tmp_path / "out" / "gym"), tmp_path) == "out/gym"
+    merged = f"{tmp_path / 'a'},{tmp_path / 'b'}"
+    assert portable_argument(merged, tmp_path) == "a,b"
+    assert portable_argument(f"--out={tmp_path / 'r'}", tmp_path) == "--out=r"
+    assert portable_argument("--full", tmp_path) == "--full" and portable_argument("out/x", tmp_path) == "out/x"
+    assert portable_argument("/elsewhere/x", tmp_path) == "/elsewhere/x"  # outside: as given (the test above flags it)
