@@ -30,7 +30,7 @@ import numpy as np
 
 from psirl.analysis import driver
 from psirl.analysis.executor import Executor, InProcess
-from psirl.analysis.methods import Budget, Setting, fit_method, make_world, trial_key
+from psirl.analysis.methods import Budget, Setting, converging_config, fit_method, make_world, trial_key
 from psirl.analysis.staging import prepare_output, save_figure, with_staged_output, write_json
 from psirl.analysis.stats import mean_se
 from psirl.analysis.tables import config_block, format_mean_se, table
@@ -119,10 +119,10 @@ def _fit_tree(config: BoundsConfig, method: str, key, world, demos):
         return fit.tree, {"evd_mean": fit.row["evd_mean"], "converged": fit.row["converged"]}
     if method == "maxent_boot":
         from psirl.irl.bootstrap import bootstrap_point, resample_key
-        from psirl.irl.maxent import ConvergenceWarning, PointFitConfig, fit_maxent, maxent_model
+        from psirl.irl.maxent import ConvergenceWarning, fit_maxent, maxent_model
         from psirl.irl.point_io import bootstrap_datatree, point_fit_datatree
 
-        cfg = dataclasses.replace(PointFitConfig(), gradient_scale=config.budget.gradient_scale)
+        cfg = converging_config(False, config.budget)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ConvergenceWarning)
             point = fit_maxent(key, world.mdp, world.features, demos, config=cfg)
@@ -153,10 +153,11 @@ def _headline_actions(world, tree) -> np.ndarray:
 
 def bound_row(config: BoundsConfig, world, tree, policy) -> dict:
     """The bound of ``policy`` under ``tree``'s draws at every alpha (``None`` where the draws are too few for
-    it), its mean loss and its true loss."""
-    from psirl.bounds import bound_of_result, order_statistic_index
+    it), its mean loss and its true loss; the losses are computed once."""
+    from psirl.bounds import bound_from_losses, order_statistic_index, result_losses
 
-    base = bound_of_result(world, tree, policy, alpha=0.5, delta=0.5)  # the figures that need no alpha
+    losses = result_losses(world, tree, policy)
+    base = bound_from_losses(losses, alpha=0.5, delta=0.5)  # the figures that need no alpha
     out = {"upper": {}, "var": {}, **{k: base[k] for k in ("n_draws", "loss_mean", "true_loss", "zero_range_draws")}}
     for alpha in config.alphas:
         if not base["point_masses"]:
@@ -165,7 +166,7 @@ def bound_row(config: BoundsConfig, world, tree, policy) -> dict:
             except ValueError:  # too few draws for this alpha: no bound there, said in the report
                 out["upper"][str(alpha)] = out["var"][str(alpha)] = None
                 continue
-        b = bound_of_result(world, tree, policy, alpha=alpha, delta=config.delta)
+        b = bound_from_losses(losses, alpha=alpha, delta=config.delta)
         out["upper"][str(alpha)], out["var"][str(alpha)] = b["upper"], b["var"]
     return out
 

@@ -82,7 +82,7 @@ def run_world(task: Task) -> dict:
 
     def compute():
         from psirl.bounds import optimal_policy_matrix, reward_draw_matrix
-        from psirl.broil import broil_policy, cvar, demo_occupancy, occupancy_of_policy
+        from psirl.broil import broil_policy, demo_occupancy, occupancy_of_policy, return_figures
         from psirl.demos import optimal_policy, sample_demos
 
         world = make_world(trial_key(config.seed, task.trial, "world"), config.setting)
@@ -110,12 +110,8 @@ def run_world(task: Task) -> dict:
                 status[f"broil_{kind}_lam{lam:g}"] = res.status
         out = {}
         for name, pi in policies.items():
-            psi = draws @ occupancy_of_policy(mdp, pi).sum(axis=1)  # the robust return under each draw
-            out[name] = {
-                "true_evd": true_evd(mdp, world.true_reward, pi),
-                "expected_return": float(psi.mean()),
-                "cvar": cvar(psi, config.alpha),
-            }
+            expected, tail = return_figures(draws, occupancy_of_policy(mdp, pi), config.alpha)  # the robust return
+            out[name] = {"true_evd": true_evd(mdp, world.true_reward, pi), "expected_return": expected, "cvar": tail}
         row = {
             "trial": task.trial,
             "n_demos": task.n_demos,

@@ -10,7 +10,6 @@ score of state ``s`` is ``mean_a H(hist_d pi_d(a | s))``: for each action, the e
 from __future__ import annotations
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from psirl.mdp import TabularMDP
@@ -32,21 +31,13 @@ def _policies_block(mdp: TabularMDP, rewards, beta):
 
 def draw_policies(mdp: TabularMDP, rewards, *, beta: float) -> np.ndarray:
     """``pi[d, s, a]``: the Boltzmann policy ``softmax(beta Q*_{r_d}(s, .))`` of each draw ``rewards[D, S]``."""
-    r = np.asarray(rewards)
-    if r.ndim != 2 or r.shape[1] != mdp.n_states or r.shape[0] == 0:
-        raise ValueError(f"rewards must have shape [n_draws >= 1, {mdp.n_states}], got {r.shape}")
-    if not np.all(np.isfinite(r)):
-        raise ValueError("reward draws contain NaN or inf")
+    from psirl.bounds import check_reward_draws, map_reward_blocks
+
+    r = check_reward_draws(rewards, mdp.n_states)
     if not (np.isfinite(beta) and beta > 0):
         raise ValueError(f"beta must be a positive finite number, got {beta!r}")
-    n = r.shape[0]
-    size = min(QUERY_BLOCK, n)
-    padded = np.concatenate([r, np.repeat(r[-1:], (-n) % size, axis=0)])
-    parts = [
-        np.moveaxis(np.asarray(_policies_block(mdp, jnp.asarray(padded[i : i + size].T, mdp.probs.dtype), beta)), -1, 0)
-        for i in range(0, len(padded), size)
-    ]
-    return np.concatenate(parts)[:n].astype(np.float64)
+    pis = map_reward_blocks(lambda block: _policies_block(mdp, block, beta), mdp, r, QUERY_BLOCK)
+    return pis.astype(np.float64)
 
 
 def histogram_entropy(values, *, bins: int = QUERY_BINS) -> np.ndarray:

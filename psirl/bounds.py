@@ -29,6 +29,9 @@ __all__ = [
     "BOUND_KEYS",
     "BOUND_BLOCK",
     "bound_of_result",
+    "bound_from_losses",
+    "result_losses",
+    "ResultLosses",
     "headline_policy",
     "optimal_policy_matrix",
     "point_masses",
@@ -36,6 +39,8 @@ __all__ = [
     "PolicyLosses",
     "Bound",
     "normalise_ranges",
+    "check_reward_draws",
+    "map_reward_blocks",
     "policy_losses",
     "order_statistic_index",
     "var_bound",
@@ -134,23 +139,35 @@ def policy_losses(mdp: TabularMDP, rewards, policy) -> PolicyLosses:
     PolicyLosses
         ``loss[D]`` (float64 NumPy; 0 for a draw of zero range) and the number of such draws.
     """
-    r = np.asarray(rewards)
-    if r.ndim != 2 or r.shape[1] != mdp.n_states or r.shape[0] == 0:
-        raise ValueError(f"rewards must have shape [n_draws >= 1, {mdp.n_states}], got {r.shape}")
-    if not np.all(np.isfinite(r)):
-        raise ValueError("reward draws contain NaN or inf")
+    r = check_reward_draws(rewards, mdp.n_states)
     pi = jnp.asarray(check_policy(policy, mdp.n_states, mdp.n_actions), mdp.probs.dtype)
     scaled, zero = normalise_ranges(r)
-    n = scaled.shape[0]
-    size = min(BOUND_BLOCK, n)
-    padded = np.concatenate([scaled, np.repeat(scaled[-1:], (-n) % size, axis=0)])
+    loss = map_reward_blocks(lambda block: _losses_block(mdp, block, pi), mdp, scaled, BOUND_BLOCK)
+    return PolicyLosses(np.where(zero, 0.0, loss.astype(np.float64)), int(zero.sum()))
+
+
+def check_reward_draws(rewards, n_states: int) -> np.ndarray:
+    """``rewards[D, S]`` as an array if it has that shape (``D >= 1``) and finite entries, else a ``ValueError``."""
+    r = np.asarray(rewards)
+    if r.ndim != 2 or r.shape[1] != n_states or r.shape[0] == 0:
+        raise ValueError(f"rewards must have shape [n_draws >= 1, {n_states}], got {r.shape}")
+    if not np.all(np.isfinite(r)):
+        raise ValueError("reward draws contain NaN or inf")
+    return r
+
+
+def map_reward_blocks(fn, mdp: TabularMDP, rewards: np.ndarray, block: int) -> np.ndarray:
+    """``fn`` over reward draws ``rewards[D, S]`` in blocks of ``min(block, D)``: ``fn(r[S, b])`` returns an array
+    whose last axis is the block's draws; the results come back concatenated, draws first (``[D, ...]``). The last
+    block is padded by repeating its last draw, so one compiled ``fn`` serves every block."""
+    n = rewards.shape[0]
+    size = min(block, n)
+    padded = np.concatenate([rewards, np.repeat(rewards[-1:], (-n) % size, axis=0)])
     parts = [
-        np.asarray(_losses_block(mdp, jnp.asarray(padded[i : i + size].T, mdp.probs.dtype), pi), np.float64)
+        np.moveaxis(np.asarray(fn(jnp.asarray(padded[i : i + size].T, mdp.probs.dtype))), -1, 0)
         for i in range(0, len(padded), size)
     ]
-    loss = np.concatenate(parts)[:n]
-    loss = np.where(zero, 0.0, loss)
-    return PolicyLosses(loss, int(zero.sum()))
+    return np.concatenate(parts)[:n]
 
 
 def order_statistic_index(n_draws: int, alpha: float, delta: float) -> int:
@@ -208,15 +225,14 @@ def weighted_quantile(losses, weights, alpha: float) -> float:
 
 def optimal_policy_matrix(mdp: TabularMDP, reward) -> np.ndarray:
     """The optimal policy ``pi[s, a]`` (one-hot: value iteration's greedy actions) of ``reward[S]``, float64."""
-    from psirl.planning import policy_matrix
+    from psirl.demos import optimal_policy
 
     r = np.asarray(reward)
     if r.shape != (mdp.n_states,):
         raise ValueError(f"reward has shape {r.shape} but the world has {mdp.n_states} states")
     if not np.all(np.isfinite(r)):
         raise ValueError("reward contains NaN or inf")
-    _, q = value_iteration(mdp, jnp.asarray(r, mdp.probs.dtype))
-    return np.asarray(policy_matrix(greedy_policy(q), mdp.n_actions), np.float64)
+    return np.asarray(optimal_policy(mdp, jnp.asarray(r, mdp.probs.dtype)), np.float64)
 
 
 def headline_policy(world, tree) -> np.ndarray:
@@ -252,37 +268,57 @@ def point_masses(tree):
     return None
 
 
-def bound_of_result(world, tree, policy, *, alpha: float = 0.95, delta: float = 0.05) -> dict:
-    """The bound's figures (:data:`BOUND_KEYS`) of ``policy[S, A]`` under a result's draws in ``world``;
-    ``true_loss`` and ``within_bound`` are ``None`` when the world has no true reward.
+class ResultLosses(NamedTuple):
+    """A policy's losses under a result's distribution: ``loss[D]`` over its draws (or its point masses, then
+    ``weights[K]``), the zero-range draws, and ``true_loss`` under the world's true reward (``None``: it has none)."""
 
-    A result of weighted point rewards (EM-MLIRL: its components, weighted by alpha) is its own exact
-    distribution: ``var`` is the weighted alpha-quantile of the components' losses and ``upper`` equals it
-    (there are no draws, so no sampling error); ``n_draws`` counts the components and ``point_masses`` is
-    true."""
+    loss: np.ndarray
+    weights: np.ndarray | None
+    zero_range_draws: int
+    true_loss: float | None
+
+
+def result_losses(world, tree, policy) -> ResultLosses:
+    """The losses of ``policy[S, A]`` under a result's draws in ``world`` (:func:`policy_losses`), computed once
+    for any number of bounds (:func:`bound_from_losses`)."""
     masses = point_masses(tree)
-    if masses is not None:
-        losses = policy_losses(world.mdp, masses[0], policy)
-        q = weighted_quantile(losses.loss, masses[1], alpha)
-        bound = Bound(q, q, 0, 0, len(losses.loss))
-        loss_mean = float(np.average(losses.loss, weights=masses[1]))
-    else:
-        losses = policy_losses(world.mdp, reward_draw_matrix(tree), policy)
-        bound = var_bound(losses.loss, alpha, delta)
-        loss_mean = float(losses.loss.mean())
-    true_loss = within = None
+    rewards, weights = masses if masses is not None else (reward_draw_matrix(tree), None)
+    losses = policy_losses(world.mdp, rewards, policy)
+    true_loss = None
     if bool(world.settings.get("has_true_reward", True)):
         true_loss = float(policy_losses(world.mdp, np.asarray(world.true_reward)[None], policy).loss[0])
-        within = bool(true_loss <= bound.upper)
+    return ResultLosses(losses.loss, weights, losses.zero_range_draws, true_loss)
+
+
+def bound_from_losses(losses: ResultLosses, *, alpha: float = 0.95, delta: float = 0.05) -> dict:
+    """The bound's figures (:data:`BOUND_KEYS`, and ``point_masses``) of :func:`result_losses` at ``alpha`` /
+    ``delta``. Weighted point rewards (EM-MLIRL's components, weighted by alpha) are their own exact
+    distribution: ``var`` is their weighted alpha-quantile and ``upper`` equals it (no draws, so no sampling
+    error); ``n_draws`` then counts the components."""
+    if losses.weights is not None:
+        q = weighted_quantile(losses.loss, losses.weights, alpha)
+        bound = Bound(q, q, 0, 0, len(losses.loss))
+        loss_mean = float(np.average(losses.loss, weights=losses.weights))
+    else:
+        bound = var_bound(losses.loss, alpha, delta)
+        loss_mean = float(losses.loss.mean())
+    true_loss = losses.true_loss
     return {
         "n_draws": bound.n_draws,
         "loss_mean": loss_mean,
         "var": bound.var,
         "upper": bound.upper,
         "true_loss": true_loss,
-        "within_bound": within,
+        "within_bound": None if true_loss is None else bool(true_loss <= bound.upper),
         "alpha": float(alpha),
         "delta": float(delta),
         "zero_range_draws": losses.zero_range_draws,
-        "point_masses": masses is not None,
+        "point_masses": losses.weights is not None,
     }
+
+
+def bound_of_result(world, tree, policy, *, alpha: float = 0.95, delta: float = 0.05) -> dict:
+    """The bound's figures (:data:`BOUND_KEYS`) of ``policy[S, A]`` under a result's draws in ``world``
+    (:func:`result_losses`, then :func:`bound_from_losses`); ``true_loss`` and ``within_bound`` are ``None`` when
+    the world has no true reward."""
+    return bound_from_losses(result_losses(world, tree, policy), alpha=alpha, delta=delta)

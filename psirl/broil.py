@@ -26,6 +26,7 @@ from psirl.mdp import Demos, TabularMDP
 __all__ = [
     "BROILResult",
     "cvar",
+    "return_figures",
     "demo_occupancy",
     "occupancy_of_policy",
     "broil_policy",
@@ -66,6 +67,16 @@ def cvar(values, alpha: float) -> float:
     full = int(math.floor(tail + 1e-12))
     total = x[:full].sum() + (tail - full) * (x[full] if full < n else 0.0)
     return float(total / tail)
+
+
+def return_figures(rewards, occupancy, alpha: float, regret_occupancy=None) -> tuple[float, float]:
+    """``(E_d[psi_d], CVaR_alpha[psi_d])`` of an occupancy ``u[S, A]`` under draws ``rewards[D, S]``:
+    ``psi_d = r_d . u`` (state rewards), or ``r_d . (u - u_E)`` with ``regret_occupancy`` ``u_E``."""
+    u = np.asarray(occupancy, dtype=np.float64)
+    if regret_occupancy is not None:
+        u = u - np.asarray(regret_occupancy, dtype=np.float64)
+    psi = np.asarray(rewards, dtype=np.float64) @ u.sum(axis=1)
+    return float(psi.mean()), cvar(psi, alpha)
 
 
 def _flow_matrix(mdp: TabularMDP):
@@ -165,12 +176,10 @@ def broil_policy(
 
     lam = check_lam(lam)
     alpha = check_level(alpha, "alpha")
-    r = np.asarray(rewards, dtype=np.float64)
+    from psirl.bounds import check_reward_draws
+
     n_states, n_actions = mdp.n_states, mdp.n_actions
-    if r.ndim != 2 or r.shape[1] != n_states or r.shape[0] == 0:
-        raise ValueError(f"rewards must have shape [n_draws >= 1, {n_states}], got {r.shape}")
-    if not np.all(np.isfinite(r)):
-        raise ValueError("reward draws contain NaN or inf")
+    r = check_reward_draws(rewards, n_states).astype(np.float64)
     n_draws, n_u = r.shape[0], n_states * n_actions
     r_sa = np.repeat(r, n_actions, axis=1)  # psi_d = r_sa[d] @ vec(u) (+ offset_d)
     offset = np.zeros(n_draws)
@@ -196,8 +205,7 @@ def broil_policy(
     if res.status != 0 or res.x is None:
         raise ValueError(f"BROIL's linear program was not solved: HiGHS status {res.status} ({res.message})")
     u = np.clip(res.x[:n_u].reshape(n_states, n_actions), 0.0, None)
-    psi = r_sa @ u.reshape(-1) + offset
-    expected, tail = float(psi.mean()), cvar(psi, alpha)
+    expected, tail = return_figures(r, u, alpha, regret_occupancy)
     return BROILResult(
         policy=policy_from_occupancy(u),
         occupancy=u,

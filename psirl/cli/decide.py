@@ -232,7 +232,7 @@ def add_policy_parser(commands, parents) -> None:
 def cmd_policy(args: argparse.Namespace) -> int:
     """``psirl policy``: solve, then write ``--out`` (atomically) and print its figures."""
     from psirl.bounds import optimal_policy_matrix, reward_draw_matrix
-    from psirl.broil import broil_policy, cvar, demo_occupancy, occupancy_of_policy
+    from psirl.broil import broil_policy, demo_occupancy, occupancy_of_policy, return_figures
     from psirl.files import atomic_write
     from psirl.io import load_world
     from psirl.irl.gpirl_io import result_on_world
@@ -257,10 +257,8 @@ def cmd_policy(args: argparse.Namespace) -> int:
         u_e = demo_occupancy(demos, mdp.n_states, mdp.n_actions, float(mdp.discount))
     if args.objective == "mean":
         pi = optimal_policy_matrix(world.mdp, draws.mean(axis=0))
-        u = occupancy_of_policy(mdp, pi)
-        offset = 0.0 if u_e is None else -(draws @ u_e.sum(axis=1))
-        psi = draws @ u.sum(axis=1) + offset
-        expected, tail, status = float(psi.mean()), cvar(psi, args.alpha), "optimal policy of the mean reward"
+        expected, tail = return_figures(draws, occupancy_of_policy(mdp, pi), args.alpha, u_e)
+        status = "optimal policy of the mean reward"
         objective = args.lam * expected + (1 - args.lam) * tail
     else:
         res = broil_policy(mdp, draws, lam=args.lam, alpha=args.alpha, regret_occupancy=u_e)
